@@ -1,0 +1,1 @@
+"""The bundle format specification, shipped as package data (SPEC.md, JSON Schema, examples)."""
