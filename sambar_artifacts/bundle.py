@@ -1,0 +1,640 @@
+"""The bundle: weights + running importance Ω̄ + task count and ledger + lineage, on disk.
+
+A :class:`Bundle` is loaded lazily (tensors are read through ``safe_open`` on access), saved
+atomically (a temporary sibling directory renamed into place), and verified against its
+manifest. See ``spec/SPEC.md`` for the format.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from . import __version__
+from .atomic import atomic_dir, atomic_write_bytes
+from .card import render_card
+from .constants import (
+    CARD_NAME,
+    DEFAULT_MAX_SHARD_BYTES,
+    FORMAT_NAME,
+    IMPORTANCE_ESTIMATOR,
+    MANIFEST_NAME,
+    PICKLE_SUFFIXES,
+    SPEC_VERSION,
+)
+from .errors import BundleError
+from .spec import TOOL_NAME, Manifest, compute_content_id, read_manifest, schema_errors, utc_now
+from .tensorio import (
+    LazyTensors,
+    MemoryTensors,
+    TensorInfo,
+    TensorSet,
+    check_index,
+    files_from_index,
+    read_header,
+    sha256_file,
+    write_bytes,
+    write_sharded,
+)
+
+ROLES = ("pretrain", "finetune")
+
+
+@dataclass(frozen=True)
+class TaskCount:
+    """The number of tasks a bundle has learned: ``m`` pretraining and ``n`` finetuned."""
+
+    pretrain: int
+    finetune: int
+
+    @property
+    def total(self) -> int:
+        return self.pretrain + self.finetune
+
+
+def task_entry(
+    name: str,
+    instruction: str,
+    role: str = "finetune",
+    demos: Mapping[str, Any] | None = None,
+    method: str | None = None,
+    hyperparameters: Mapping[str, Any] | None = None,
+    added_at: str | None = None,
+) -> dict[str, Any]:
+    """One task-ledger entry (see SPEC.md, "Task ledger")."""
+    if role not in ROLES:
+        raise BundleError(f"task {name!r}: role must be one of {ROLES}, got {role!r}")
+    return {
+        "name": name,
+        "instruction": instruction,
+        "role": role,
+        "demos": dict(demos) if demos is not None else None,
+        "added_at": added_at or utc_now(),
+        "method": method,
+        "hyperparameters": dict(hyperparameters or {}),
+    }
+
+
+def default_provenance(task_count: int, **fields: Any) -> dict[str, Any]:
+    """Importance provenance with the fields a caller did not know left as null."""
+    prov = {
+        "estimator": IMPORTANCE_ESTIMATOR,
+        "granularity": "batch",
+        "batch_size": None,
+        "num_batches": None,
+        "loss": None,
+        "reduction": None,
+        "seed": None,
+        "dtype": "float32",
+        "model_mode": None,
+        "task_count": task_count,
+    }
+    prov.update(fields)
+    return prov
+
+
+def check_importance_values(importance: TensorSet, where: str = "importance") -> list[str]:
+    """Problems with importance values: non-float32 storage, NaN, Inf or negative entries."""
+    problems = []
+    for name in sorted(importance):
+        info = importance.info(name)
+        if info.dtype != "F32":
+            hint = " (float16 underflows small Fisher values)" if info.dtype in ("F16", "BF16") else ""
+            problems.append(f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32{hint}")
+            continue
+        t = importance[name]
+        if not bool(torch.isfinite(t).all()):
+            problems.append(f"{where}: tensor {name!r} has NaN or Inf values")
+        elif t.numel() and float(t.min()) < 0:
+            problems.append(f"{where}: tensor {name!r} has negative values (min {float(t.min()):.3g})")
+    return problems
+
+
+def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[str, TensorInfo]) -> list[str]:
+    """Problems where importance disagrees with the weights on names or shapes."""
+    problems = []
+    for name in sorted(set(importance) - set(weights)):
+        problems.append(f"importance: tensor {name!r} has no weight of that name")
+    for name in sorted(set(importance) & set(weights)):
+        w, i = weights[name], importance[name]
+        if w.shape != i.shape:
+            problems.append(f"importance: tensor {name!r} has shape {list(i.shape)}, the weight has {list(w.shape)}")
+        if not w.torch_dtype.is_floating_point:
+            problems.append(f"importance: tensor {name!r} covers a {w.dtype} weight (only floating-point weights are trained)")
+    return problems
+
+
+def _count_dtypes(infos: Mapping[str, TensorInfo]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for info in infos.values():
+        key = str(info.torch_dtype).removeprefix("torch.")
+        out[key] = out.get(key, 0) + info.numel
+    return dict(sorted(out.items()))
+
+
+def _safe_relpath(root: Path, rel: str) -> Path:
+    """Resolve a manifest path inside ``root``, refusing anything that escapes it."""
+    if not rel or rel.startswith("/") or "\\" in rel or ".." in Path(rel).parts or os.path.isabs(rel):
+        raise BundleError(f"{root / MANIFEST_NAME}: file entry {rel!r} points outside the bundle")
+    p = root / rel
+    real_root = root.resolve()
+    try:
+        p.resolve().relative_to(real_root)
+    except ValueError:
+        raise BundleError(f"{root / MANIFEST_NAME}: file entry {rel!r} points outside the bundle (symlink to {p.resolve()})") from None
+    if p.suffix.lower() in PICKLE_SUFFIXES:
+        raise BundleError(f"{root / MANIFEST_NAME}: file entry {rel!r} is a pickle file, which is never loaded")
+    return p
+
+
+def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[Path]:
+    if index:
+        paths = files_from_index(_safe_relpath(root, index))
+        listed = {str(p.relative_to(root)) for p in paths}
+        if listed != set(files):
+            raise BundleError(f"{root / index}: shards {sorted(listed)} differ from the manifest's {sorted(files)}")
+    return [_safe_relpath(root, f) for f in files]
+
+
+class Bundle:
+    """A SAMBAR bundle: policy weights, running importance Ω̄, task count, ledger and lineage.
+
+    Create one with :meth:`create` (from a state dict or tensors) or :meth:`load` (from a
+    directory); write it with :meth:`save`; check it with :meth:`verify`.
+    """
+
+    def __init__(
+        self,
+        manifest: dict[str, Any],
+        weights: TensorSet | None,
+        importance: TensorSet | None,
+        path: Path | None = None,
+    ):
+        self._data = manifest
+        self._weights = weights
+        self._importance = importance
+        self.path = path
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def create(
+        cls,
+        weights: Mapping[str, torch.Tensor] | TensorSet,
+        *,
+        policy: Mapping[str, Any],
+        importance: Mapping[str, torch.Tensor] | TensorSet | None = None,
+        provenance: Mapping[str, Any] | None = None,
+        tasks: Iterable[Mapping[str, Any]] = (),
+        task_count: TaskCount | None = None,
+        operation: Mapping[str, Any] | None = None,
+        parents: Sequence["Bundle"] = (),
+        weights_ref: Mapping[str, Any] | None = None,
+    ) -> "Bundle":
+        """Build an unsaved bundle from tensors.
+
+        Args:
+            weights: Parameter tensors (a state dict, or a lazy :class:`TensorSet`).
+            policy: ``{"family": ..., "config": {...}}``; parameter count and dtypes are filled in.
+            importance: Ω̄ keyed like ``weights`` (a subset: see SPEC.md); stored as float32.
+            provenance: How Ω̄ was estimated; missing fields are null, ``task_count`` defaults to m+n.
+            tasks: Task-ledger entries (see :func:`task_entry`).
+            task_count: m and n; defaults to the ledger's counts per role.
+            operation: ``{"kind": "init"|"pretrain"|"finetune"|"merge", "method", "params"}``.
+            parents: Bundles this one was made from (their content ids enter the lineage).
+            weights_ref: Pin the weights to another repo instead of storing them
+                (``{"repo_id", "revision", "files": [{"path", "size", "sha256"}]}``).
+
+        Raises:
+            BundleError: Importance disagrees with the weights or has bad values, counts are
+                smaller than the ledger, or a task name repeats.
+        """
+        wset = weights if isinstance(weights, TensorSet) else MemoryTensors(weights)
+        iset = None
+        if importance is not None:
+            iset = importance if isinstance(importance, TensorSet) else MemoryTensors(importance)
+            problems = agreement_problems(wset.infos(), iset.infos()) + check_importance_values(iset)
+            if problems:
+                raise BundleError(problems[0] + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
+        tasks = [dict(t) for t in tasks]
+        if task_count is None:
+            task_count = TaskCount(
+                sum(t["role"] == "pretrain" for t in tasks), sum(t["role"] == "finetune" for t in tasks)
+            )
+        infos = wset.infos()
+        ancestors: list[str] = []
+        for p in parents:
+            for cid in [p.content_id, *p.lineage.get("ancestors", [])]:
+                if cid not in ancestors:
+                    ancestors.append(cid)
+        data: dict[str, Any] = {
+            "format": FORMAT_NAME,
+            "spec_version": SPEC_VERSION,
+            "tool": {"name": TOOL_NAME, "version": __version__},
+            "created_at": utc_now(),
+            "content_id": None,
+            "files": [],
+            "policy": {
+                "family": policy["family"],
+                "config": dict(policy.get("config") or {}),
+                "num_parameters": sum(i.numel for i in infos.values()),
+                "dtypes": _count_dtypes(infos),
+            },
+            "weights": {"files": [], "index": None, "ref": copy.deepcopy(dict(weights_ref)) if weights_ref else None},
+            "importance": None
+            if iset is None
+            else {"files": [], "index": None, "provenance": default_provenance(task_count.total, **dict(provenance or {}))},
+            "task_count": {"pretrain": task_count.pretrain, "finetune": task_count.finetune},
+            "tasks": tasks,
+            "lineage": {
+                "operation": {"kind": "init", "method": None, "params": {}, **dict(operation or {})},
+                "parents": [
+                    {"content_id": p.content_id, "task_count": dict(p.manifest.task_count), "source": p.lineage.get("source")}
+                    for p in parents
+                ],
+                "ancestors": ancestors,
+                "source": None,
+            },
+            "evaluations": [],
+        }
+        bundle = cls(data, wset, iset)
+        problems = bundle._ledger_problems()
+        if problems:
+            raise BundleError(problems[0])
+        return bundle
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Bundle":
+        """Open a bundle directory lazily and run the cheap checks.
+
+        Reads the manifest (schema, version), checks that every listed file is inside the
+        bundle and has its recorded size, and parses the safetensors headers (truncation,
+        key/shape/dtype agreement of weights and importance). Hashes and importance values
+        are checked by :meth:`verify`.
+
+        Raises:
+            BundleError: With the file and the problem.
+        """
+        root = Path(path)
+        if root.is_file():
+            if root.suffix.lower() in PICKLE_SUFFIXES:
+                raise BundleError(f"{root}: is a pickle file, which is never loaded; a bundle is a directory")
+            raise BundleError(f"{root}: is a file; a bundle is a directory with {MANIFEST_NAME}")
+        if not root.is_dir():
+            raise BundleError(f"{root}: no such bundle directory")
+        manifest = read_manifest(root / MANIFEST_NAME)
+        data = manifest.data
+        for entry in data["files"]:
+            p = _safe_relpath(root, entry["path"])
+            if not p.is_file():
+                raise BundleError(f"{p}: file listed in the manifest is missing")
+            size = p.stat().st_size
+            if size != entry["size"]:
+                raise BundleError(f"{p}: size is {size} bytes, the manifest says {entry['size']}")
+        listed = {f["path"] for f in data["files"]}
+        for group in ("weights", "importance"):
+            section = data[group]
+            for f in ([section["index"]] if section and section["index"] else []) + (section["files"] if section else []):
+                if f not in listed:
+                    raise BundleError(f"{root / MANIFEST_NAME}: {group} file {f!r} has no entry in 'files'")
+        w = data["weights"]
+        weights = None
+        if w["files"]:
+            weights = LazyTensors(_tensor_files(root, w["files"], w["index"]))
+        elif not w["ref"]:
+            raise BundleError(f"{root / MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
+        importance = None
+        if data["importance"]:
+            imp = data["importance"]
+            importance = LazyTensors(_tensor_files(root, imp["files"], imp["index"]))
+            for name in importance:
+                dt = importance.info(name).dtype
+                if dt != "F32":
+                    raise BundleError(f"{importance.file_of(name)}: importance tensor {name!r} is {dt}; importance must be float32 (float16 underflows small Fisher values)")
+            if weights is not None:
+                problems = agreement_problems(weights.infos(), importance.infos())
+                if problems:
+                    raise BundleError(f"{root}: {problems[0]}")
+        return cls(data, weights, importance, root)
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def manifest(self) -> Manifest:
+        """The manifest (``manifest.data`` is the JSON dict of ``sambar.json``)."""
+        return Manifest(self._data)
+
+    @property
+    def weights(self) -> TensorSet:
+        """The policy parameters, a lazy mapping name -> tensor."""
+        if self._weights is None:
+            ref = self._data["weights"]["ref"]
+            raise BundleError(
+                f"{self.path or 'bundle'}: weights are pinned to {ref['repo_id']}@{ref['revision']} and not attached; "
+                "pull the bundle (sambar pull / Bundle.from_pretrained) to fetch them"
+            )
+        return self._weights
+
+    @property
+    def has_weights(self) -> bool:
+        return self._weights is not None
+
+    @property
+    def importance(self) -> TensorSet | None:
+        """Ω̄, the running importance of every task learned so far, or ``None``."""
+        return self._importance
+
+    @property
+    def task_count(self) -> TaskCount:
+        tc = self._data["task_count"]
+        return TaskCount(tc["pretrain"], tc["finetune"])
+
+    @property
+    def tasks(self) -> list[dict[str, Any]]:
+        return self._data["tasks"]
+
+    @property
+    def lineage(self) -> dict[str, Any]:
+        return self._data["lineage"]
+
+    @property
+    def content_id(self) -> str | None:
+        """The content id, known once the bundle has been saved or loaded."""
+        return self._data["content_id"]
+
+    @property
+    def policy(self) -> dict[str, Any]:
+        return self._data["policy"]
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every weight tensor, loaded into memory."""
+        return self.weights.to_dict()
+
+    def __repr__(self) -> str:
+        tc = self.task_count
+        return f"Bundle({str(self.path) if self.path else '<unsaved>'}, family={self.policy['family']!r}, tasks={tc.pretrain}+{tc.finetune})"
+
+    def attach_weights(self, directory: str | Path, verify: bool = True) -> None:
+        """Attach the pinned weights of a weights-by-reference bundle from a local directory.
+
+        Args:
+            directory: Holds the files named in ``weights.ref.files`` (e.g. a Hub snapshot).
+            verify: Check each file's size and sha256 against the pin.
+
+        Raises:
+            BundleError: A pinned file is missing or does not match.
+        """
+        ref = self._data["weights"]["ref"]
+        if not ref:
+            raise BundleError(f"{self.path or 'bundle'}: has no weights reference to attach")
+        directory = Path(directory)
+        files = []
+        for entry in ref["files"]:
+            p = _safe_relpath(directory, entry["path"])
+            if not p.is_file():
+                raise BundleError(f"{p}: pinned weight file is missing")
+            if verify:
+                if p.stat().st_size != entry["size"]:
+                    raise BundleError(f"{p}: size {p.stat().st_size} differs from the pinned {entry['size']}")
+                if sha256_file(p) != entry["sha256"]:
+                    raise BundleError(f"{p}: sha256 differs from the pinned {entry['sha256']}")
+            if p.name.endswith(".safetensors"):
+                files.append(p)
+        weights = LazyTensors(files)
+        if self._importance is not None:
+            problems = agreement_problems(weights.infos(), self._importance.infos())
+            if problems:
+                raise BundleError(f"{directory}: {problems[0]}")
+        self._weights = weights
+
+    # ------------------------------------------------------------------ derivation
+    def derive(
+        self,
+        *,
+        operation: Mapping[str, Any],
+        weights: Mapping[str, torch.Tensor] | TensorSet | None = None,
+        importance: Mapping[str, torch.Tensor] | TensorSet | None = None,
+        provenance: Mapping[str, Any] | None = None,
+        new_tasks: Iterable[Mapping[str, Any]] = (),
+        task_count: TaskCount | None = None,
+        policy: Mapping[str, Any] | None = None,
+    ) -> "Bundle":
+        """A new unsaved bundle made from this one: lineage points here, the ledger grows.
+
+        Unchanged parts (weights, importance, provenance) are carried over when not given.
+        """
+        if self.content_id is None:
+            raise BundleError("derive: save the parent bundle first (it has no content id yet)")
+        new_tasks = [dict(t) for t in new_tasks]
+        if task_count is None:
+            tc = self.task_count
+            task_count = TaskCount(
+                tc.pretrain + sum(t["role"] == "pretrain" for t in new_tasks),
+                tc.finetune + sum(t["role"] == "finetune" for t in new_tasks),
+            )
+        if importance is None and self._importance is not None:
+            importance = self._importance
+        prov = None
+        if importance is not None:
+            base = self.manifest.importance_provenance or {}
+            prov = {**base, **dict(provenance or {})}
+            prov.setdefault("task_count", task_count.total)
+        return Bundle.create(
+            weights if weights is not None else self.weights,
+            policy=policy or self.policy,
+            importance=importance,
+            provenance=prov,
+            tasks=[*copy.deepcopy(self.tasks), *new_tasks],
+            task_count=task_count,
+            operation=operation,
+            parents=[self],
+            weights_ref=self._data["weights"]["ref"] if weights is None else None,
+        )
+
+    # ------------------------------------------------------------------ saving
+    def save(self, path: str | Path, *, overwrite: bool = False, max_shard_bytes: int = DEFAULT_MAX_SHARD_BYTES) -> Path:
+        """Write the bundle to ``path`` atomically and return the path.
+
+        Tensors are streamed one at a time; files are written to a temporary sibling directory,
+        fsynced and renamed into place, so an interrupted save never leaves a half bundle where a
+        good one was. Shards above ``max_shard_bytes`` (Hugging Face naming and index).
+
+        Raises:
+            SambarError: ``path`` exists and ``overwrite`` is false.
+        """
+        path = Path(path)
+        data = copy.deepcopy(self._data)
+        # Saving over the directory this bundle was read from is fine: the lazy sources keep
+        # reading the old files (open handles keep the old inodes) until the swap.
+        with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
+            files: list[dict[str, Any]] = []
+            if not data["weights"]["ref"]:
+                w = self.weights
+                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes)
+                for e in entries:
+                    e["role"] = "weights-index" if e["path"] == index else "weights"
+                files += entries
+                data["weights"]["files"] = [e["path"] for e in entries if e["path"] != index]
+                data["weights"]["index"] = index
+            if self._importance is not None:
+                imp = self._importance
+                meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
+                entries, index = write_sharded(
+                    tmp, "importance", imp.infos(), lambda k: imp[k].to(torch.float32), max_shard_bytes, meta
+                )
+                for e in entries:
+                    e["role"] = "importance-index" if e["path"] == index else "importance"
+                files += entries
+                data["importance"]["files"] = [e["path"] for e in entries if e["path"] != index]
+                data["importance"]["index"] = index
+            data["files"] = files
+            data["content_id"] = compute_content_id(data)
+            _write_card_and_manifest(tmp, data, atomic=False)
+        self._data = data
+        self.path = path
+        return path
+
+    def record_evaluation(self, record: Mapping[str, Any]) -> None:
+        """Append an evaluation record and rewrite the card and manifest in place (atomically).
+
+        Evaluations do not enter the content id, so the bundle keeps its identity.
+        """
+        if self.path is None:
+            raise BundleError("record_evaluation: save the bundle first")
+        data = copy.deepcopy(self._data)
+        data["evaluations"].append(json.loads(json.dumps(record)))
+        _write_card_and_manifest(self.path, data, atomic=True)
+        self._data = data
+
+    # ------------------------------------------------------------------ verification
+    def _ledger_problems(self) -> list[str]:
+        data = self._data
+        problems = []
+        names = [t["name"] for t in data["tasks"]]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            problems.append(f"task ledger: task names repeat: {dupes}")
+        for role in ROLES:
+            listed = sum(t["role"] == role for t in data["tasks"])
+            if data["task_count"][role] < listed:
+                problems.append(f"task_count: {role} is {data['task_count'][role]} but the ledger lists {listed} {role} tasks")
+        if data["importance"]:
+            tc = data["task_count"]["pretrain"] + data["task_count"]["finetune"]
+            pc = data["importance"]["provenance"]["task_count"]
+            if pc != tc:
+                problems.append(f"importance: provenance says Ω̄ averages {pc} tasks, task_count says {tc}")
+        return problems
+
+    def verify(self) -> list[str]:
+        """Check everything and return every problem found (an empty list means the bundle is good).
+
+        Covers the schema, file paths, sizes and sha256, unlisted or pickle files, safetensors
+        headers and indexes, weights/importance agreement, importance values, counts and the
+        content id.
+        """
+        if self.path is None:
+            return ["bundle is not saved; nothing to verify on disk"]
+        root = self.path
+        data = self._data
+        problems = [f"{MANIFEST_NAME}: schema {p}" for p in schema_errors(data)]
+        if problems:
+            return problems
+        files_ok = True
+        for entry in data["files"]:
+            try:
+                p = _safe_relpath(root, entry["path"])
+            except BundleError as exc:
+                problems.append(str(exc))
+                files_ok = False
+                continue
+            if not p.is_file():
+                problems.append(f"{entry['path']}: listed in the manifest but missing")
+                files_ok = False
+                continue
+            size = p.stat().st_size
+            if size != entry["size"]:
+                problems.append(f"{entry['path']}: size is {size} bytes, the manifest says {entry['size']}")
+                files_ok = False
+                continue
+            digest = sha256_file(p)
+            if digest != entry["sha256"]:
+                problems.append(f"{entry['path']}: sha256 is {digest}, the manifest says {entry['sha256']}")
+                files_ok = False
+        listed = {f["path"] for f in data["files"]} | {MANIFEST_NAME}
+        for p in sorted(root.rglob("*")):
+            rel = str(p.relative_to(root))
+            if p.is_dir() and not p.is_symlink():
+                continue
+            if p.suffix.lower() in PICKLE_SUFFIXES:
+                problems.append(f"{rel}: pickle file in the bundle (never loaded; remove it)")
+            elif rel not in listed:
+                problems.append(f"{rel}: file is not listed in the manifest")
+        winfo: dict[str, TensorInfo] | None = None
+        tensor_groups = [("weights", data["weights"])] + ([("importance", data["importance"])] if data["importance"] else [])
+        for group, section in tensor_groups:
+            if not section["files"]:
+                continue
+            try:
+                lazy = LazyTensors(_tensor_files(root, section["files"], section["index"]))
+            except BundleError as exc:
+                problems.append(str(exc))
+                continue
+            if section["index"]:
+                problems += check_index(root / section["index"], lazy)
+            if group == "weights":
+                winfo = lazy.infos()
+                n = sum(i.numel for i in winfo.values())
+                if n != data["policy"]["num_parameters"]:
+                    problems.append(f"policy: num_parameters is {data['policy']['num_parameters']}, the weights hold {n}")
+                if _count_dtypes(winfo) != data["policy"]["dtypes"]:
+                    problems.append(f"policy: dtypes {data['policy']['dtypes']} differ from the weights' {_count_dtypes(winfo)}")
+            else:
+                problems += check_importance_values(lazy)
+                if winfo is not None:
+                    problems += agreement_problems(winfo, lazy.infos())
+        if not data["weights"]["files"] and not data["weights"]["ref"]:
+            problems.append(f"{MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
+        problems += self._ledger_problems()
+        if files_ok:
+            cid = compute_content_id(data)
+            if cid != data["content_id"]:
+                problems.append(f"{MANIFEST_NAME}: content_id is {data['content_id']}, the content hashes to {cid}")
+        return problems
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-able summary for ``sambar inspect --json``."""
+        data = self._data
+        sizes = {f["path"]: f["size"] for f in data["files"]}
+        imp = data["importance"]
+        return {
+            "path": str(self.path) if self.path else None,
+            "content_id": data["content_id"],
+            "spec_version": data["spec_version"],
+            "tool": data["tool"],
+            "created_at": data["created_at"],
+            "policy": {k: data["policy"][k] for k in ("family", "num_parameters", "dtypes")},
+            "task_count": data["task_count"],
+            "tasks": [{k: t.get(k) for k in ("name", "role", "instruction", "method")} for t in data["tasks"]],
+            "weights": {"files": data["weights"]["files"], "ref": data["weights"]["ref"], "bytes": sum(sizes.get(f, 0) for f in data["weights"]["files"])},
+            "importance": None if not imp else {"files": imp["files"], "bytes": sum(sizes.get(f, 0) for f in imp["files"]), "provenance": imp["provenance"]},
+            "lineage": data["lineage"],
+            "evaluations": len(data["evaluations"]),
+            "total_bytes": sum(sizes.values()),
+        }
+
+
+def _write_card_and_manifest(directory: Path, data: dict[str, Any], atomic: bool) -> None:
+    """Render the card, list it in ``files``, then write the manifest last."""
+    write = atomic_write_bytes if atomic else write_bytes
+    card = render_card(data).encode("utf-8")
+    data["files"] = [f for f in data["files"] if f["path"] != CARD_NAME]
+    write(directory / CARD_NAME, card)
+    data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
+    write(directory / MANIFEST_NAME, Manifest(data).to_json().encode("utf-8"))
+

@@ -1,0 +1,398 @@
+"""Streaming safetensors I/O: validated header reads, lazy tensor sets, hashed sharded writes.
+
+The bundle, merge and hub modules all go through here so that a file is parsed, checked and
+written the same way everywhere. Writing is our own (the format is an 8-byte length, a JSON
+header and raw little-endian bytes) so that tensors can be streamed one at a time from a lazy
+source and hashed while they are written, without holding a shard in memory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import struct
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+
+from .constants import SAFETENSORS_MAX_HEADER_BYTES
+from .errors import BundleError
+
+DTYPES: dict[str, torch.dtype] = {
+    "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
+    "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8,
+    "U8": torch.uint8, "BOOL": torch.bool,
+    "F8_E4M3": torch.float8_e4m3fn, "F8_E5M2": torch.float8_e5m2,
+}
+DTYPE_NAMES: dict[torch.dtype, str] = {v: k for k, v in DTYPES.items()}
+_ITEMSIZE = {k: torch.empty(0, dtype=v).element_size() for k, v in DTYPES.items()}
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    """What a header says about one tensor, without reading its data."""
+
+    dtype: str  # safetensors dtype name, e.g. "F32"
+    shape: tuple[int, ...]
+
+    @property
+    def numel(self) -> int:
+        n = 1
+        for s in self.shape:
+            n *= s
+        return n
+
+    @property
+    def nbytes(self) -> int:
+        return self.numel * _ITEMSIZE[self.dtype]
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return DTYPES[self.dtype]
+
+
+def info_of(t: torch.Tensor) -> TensorInfo:
+    """The :class:`TensorInfo` of an in-memory tensor."""
+    try:
+        name = DTYPE_NAMES[t.dtype]
+    except KeyError:
+        raise BundleError(f"tensor dtype {t.dtype} cannot be stored in safetensors") from None
+    return TensorInfo(name, tuple(t.shape))
+
+
+def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]]:
+    """Parse and check a safetensors header without reading tensor data.
+
+    Checks what ``safe_open`` would otherwise report as an opaque error or a crash: the header
+    size limit, truncation, offsets that overlap or leave holes, and sizes that disagree with
+    dtype and shape.
+
+    Returns:
+        The tensors by name, and the ``__metadata__`` dict (empty when absent).
+
+    Raises:
+        BundleError: With the file name and what is wrong.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+            if len(head) < 8:
+                raise BundleError(f"{path}: truncated safetensors file ({size} bytes, no header length)")
+            (n,) = struct.unpack("<Q", head)
+            if n > SAFETENSORS_MAX_HEADER_BYTES:
+                raise BundleError(f"{path}: safetensors header of {n} bytes is over the limit of {SAFETENSORS_MAX_HEADER_BYTES}")
+            if 8 + n > size:
+                raise BundleError(f"{path}: truncated safetensors file (header says {n} bytes, file has {size - 8})")
+            raw = fh.read(n)
+    except FileNotFoundError:
+        raise BundleError(f"{path}: file is missing") from None
+    except IsADirectoryError:
+        raise BundleError(f"{path}: is a directory, expected a safetensors file") from None
+    try:
+        header = json.loads(raw.decode("utf-8"))
+        if not isinstance(header, dict):
+            raise ValueError("not an object")
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise BundleError(f"{path}: corrupted safetensors header ({exc})") from None
+    meta = header.pop("__metadata__", None) or {}
+    if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
+        raise BundleError(f"{path}: corrupted safetensors header (__metadata__ must map strings to strings)")
+    infos: dict[str, TensorInfo] = {}
+    spans = []
+    for name, entry in header.items():
+        try:
+            dtype, shape, (begin, end) = entry["dtype"], entry["shape"], entry["data_offsets"]
+            if dtype not in DTYPES or not all(isinstance(s, int) and s >= 0 for s in shape):
+                raise ValueError
+        except (KeyError, TypeError, ValueError):
+            raise BundleError(f"{path}: corrupted safetensors header (bad entry for tensor {name!r})") from None
+        info = TensorInfo(dtype, tuple(shape))
+        if end - begin != info.nbytes or begin < 0:
+            raise BundleError(f"{path}: corrupted safetensors header (tensor {name!r} spans {end - begin} bytes, dtype and shape need {info.nbytes})")
+        infos[name] = info
+        spans.append((begin, end, name))
+    spans.sort()
+    pos = 0
+    for begin, end, name in spans:
+        if begin != pos:
+            raise BundleError(f"{path}: corrupted safetensors header (tensor {name!r} starts at {begin}, expected {pos})")
+        pos = end
+    if 8 + n + pos != size:
+        if 8 + n + pos > size:
+            raise BundleError(f"{path}: truncated safetensors file (tensors need {pos} data bytes, file has {size - 8 - n})")
+        raise BundleError(f"{path}: corrupted safetensors file ({size - 8 - n - pos} trailing bytes after the tensors)")
+    return infos, meta
+
+
+class TensorSet(Mapping[str, torch.Tensor]):
+    """A read-only mapping of tensor names to tensors that can describe a tensor without loading it."""
+
+    def info(self, name: str) -> TensorInfo:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def infos(self) -> dict[str, TensorInfo]:
+        """Every tensor's dtype and shape, in sorted name order."""
+        return {k: self.info(k) for k in sorted(self)}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self.info(k).nbytes for k in self)
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        """Load every tensor into memory."""
+        return {k: self[k] for k in self}
+
+
+class MemoryTensors(TensorSet):
+    """A :class:`TensorSet` over tensors already in memory (a state dict)."""
+
+    def __init__(self, tensors: Mapping[str, torch.Tensor]):
+        self._t = {}
+        for k, v in tensors.items():
+            if not isinstance(v, torch.Tensor):
+                raise BundleError(f"tensor {k!r}: expected a torch.Tensor, got {type(v).__name__}")
+            self._t[k] = v.detach()
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        return self._t[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._t)
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def info(self, name: str) -> TensorInfo:
+        return info_of(self._t[name])
+
+
+class LazyTensors(TensorSet):
+    """Tensors in one or more safetensors files, read on access through ``safe_open`` (mmap)."""
+
+    def __init__(self, files: Iterable[str | Path]):
+        self._files = [Path(f) for f in files]
+        self._where: dict[str, Path] = {}
+        self._info: dict[str, TensorInfo] = {}
+        self.metadata: dict[Path, dict[str, str]] = {}
+        for f in self._files:
+            infos, meta = read_header(f)
+            self.metadata[f] = meta
+            for name, info in infos.items():
+                if name in self._where:
+                    raise BundleError(f"{f}: tensor {name!r} is also in {self._where[name]}")
+                self._where[name] = f
+                self._info[name] = info
+        self._handles: dict[Path, Any] = {}
+
+    @property
+    def files(self) -> list[Path]:
+        return list(self._files)
+
+    def _handle(self, f: Path) -> Any:
+        h = self._handles.get(f)
+        if h is None:
+            h = self._handles[f] = safe_open(str(f), framework="pt", device="cpu")
+        return h
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        f = self._where[name]
+        return self._handle(f).get_tensor(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._where)
+
+    def __len__(self) -> int:
+        return len(self._where)
+
+    def info(self, name: str) -> TensorInfo:
+        return self._info[name]
+
+    def file_of(self, name: str) -> Path:
+        return self._where[name]
+
+
+def files_from_index(index_path: Path) -> list[Path]:
+    """The shard files named by a Hugging Face ``*.safetensors.index.json``."""
+    try:
+        index = json.loads(index_path.read_text())
+        shards = sorted(set(index["weight_map"].values()))
+    except FileNotFoundError:
+        raise BundleError(f"{index_path}: file is missing") from None
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise BundleError(f"{index_path}: not a valid safetensors index (needs a 'weight_map' object)") from None
+    for s in shards:
+        if not isinstance(s, str) or "/" in s or s.startswith("."):
+            raise BundleError(f"{index_path}: shard name {s!r} points outside the directory")
+    return [index_path.parent / s for s in shards]
+
+
+def check_index(index_path: Path, tensors: LazyTensors) -> list[str]:
+    """Problems with an index whose weight map disagrees with the shards' headers."""
+    try:
+        wmap = json.loads(index_path.read_text())["weight_map"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return [f"{index_path.name}: not a valid safetensors index"]
+    problems = []
+    for name in sorted(set(wmap) ^ set(tensors)):
+        side = "index" if name in wmap else "shards"
+        problems.append(f"{index_path.name}: tensor {name!r} is only in the {side}")
+    for name in sorted(set(wmap) & set(tensors)):
+        if tensors.file_of(name).name != wmap[name]:
+            problems.append(f"{index_path.name}: tensor {name!r} is in {tensors.file_of(name).name}, index says {wmap[name]}")
+    return problems
+
+
+def _tensor_bytes(t: torch.Tensor) -> memoryview:
+    t = t.detach().to("cpu").contiguous()
+    if t.numel() == 0:
+        return memoryview(b"")
+    return memoryview(t.reshape(-1).view(torch.uint8).numpy())
+
+
+class _HashingSink:
+    """Writes to a file while a second thread hashes the same bytes (hashlib releases the GIL)."""
+
+    def __init__(self, fh: Any):
+        self._fh = fh
+        self._sha = hashlib.sha256()
+        self._q: queue.Queue = queue.Queue(maxsize=8)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        self.size = 0
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            self._sha.update(item)
+
+    def write(self, data: bytes | memoryview) -> None:
+        self._q.put(data)
+        self._fh.write(data)
+        self.size += len(data)
+
+    def finish(self) -> str:
+        self._q.put(None)
+        self._thread.join()
+        return self._sha.hexdigest()
+
+
+_CHUNK = 64 << 20
+
+
+def write_safetensors(
+    path: str | Path,
+    infos: Mapping[str, TensorInfo],
+    get: Callable[[str], torch.Tensor],
+    metadata: Mapping[str, str] | None = None,
+) -> tuple[int, str]:
+    """Write tensors to ``path`` one at a time, fsync it, and return its size and sha256.
+
+    Args:
+        path: Destination file (the caller makes the whole save atomic).
+        infos: Name -> dtype/shape of every tensor to write, known before any data is read.
+        get: Loads one tensor by name; called once per tensor, in sorted name order.
+        metadata: The ``__metadata__`` strings; ``{"format": "pt"}`` is always set.
+    """
+    names = sorted(infos)
+    header: dict[str, Any] = {"__metadata__": {"format": "pt", **dict(metadata or {})}}
+    offset = 0
+    for name in names:
+        info = infos[name]
+        header[name] = {"dtype": info.dtype, "shape": list(info.shape), "data_offsets": [offset, offset + info.nbytes]}
+        offset += info.nbytes
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
+    with open(path, "wb") as fh:
+        sink = _HashingSink(fh)
+        try:
+            sink.write(struct.pack("<Q", len(raw)) + raw)
+            for name in names:
+                t = get(name)
+                if info_of(t) != infos[name]:
+                    raise BundleError(f"tensor {name!r}: got {info_of(t)}, expected {infos[name]}")
+                buf = _tensor_bytes(t)
+                for i in range(0, len(buf), _CHUNK):
+                    sink.write(buf[i : i + _CHUNK])
+        finally:
+            digest = sink.finish()
+        fh.flush()
+        os.fsync(fh.fileno())
+    return sink.size, digest
+
+
+def plan_shards(infos: Mapping[str, TensorInfo], max_shard_bytes: int) -> list[list[str]]:
+    """Greedy split of sorted tensor names into shards of at most ``max_shard_bytes`` (one tensor may exceed it alone)."""
+    shards: list[list[str]] = [[]]
+    size = 0
+    for name in sorted(infos):
+        n = infos[name].nbytes
+        if shards[-1] and size + n > max_shard_bytes:
+            shards.append([])
+            size = 0
+        shards[-1].append(name)
+        size += n
+    return shards
+
+
+def write_sharded(
+    directory: Path,
+    stem: str,
+    infos: Mapping[str, TensorInfo],
+    get: Callable[[str], torch.Tensor],
+    max_shard_bytes: int,
+    metadata: Mapping[str, str] | None = None,
+) -> tuple[list[dict[str, Any]], str | None]:
+    """Write ``stem.safetensors`` or Hugging Face shards ``stem-0000i-of-0000N.safetensors`` plus an index.
+
+    Returns:
+        File entries ``{"path", "size", "sha256"}`` for every file written (index last), and the
+        index file name (``None`` when unsharded).
+    """
+    shards = plan_shards(infos, max_shard_bytes)
+    entries = []
+    if len(shards) == 1:
+        name = f"{stem}.safetensors"
+        size, sha = write_safetensors(directory / name, infos, get, metadata)
+        return [{"path": name, "size": size, "sha256": sha}], None
+    weight_map = {}
+    total = 0
+    for i, names in enumerate(shards, 1):
+        name = f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
+        size, sha = write_safetensors(directory / name, {k: infos[k] for k in names}, get, metadata)
+        entries.append({"path": name, "size": size, "sha256": sha})
+        weight_map.update({k: name for k in names})
+        total += sum(infos[k].nbytes for k in names)
+    index_name = f"{stem}.safetensors.index.json"
+    body = json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2, sort_keys=True).encode()
+    size, sha = write_bytes(directory / index_name, body)
+    entries.append({"path": index_name, "size": size, "sha256": sha})
+    return entries, index_name
+
+
+def write_bytes(path: Path, data: bytes) -> tuple[int, str]:
+    """Write and fsync a small file; return its size and sha256."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return len(data), hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: Path, chunk: int = 16 << 20) -> str:
+    """The sha256 hex digest of a file, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
