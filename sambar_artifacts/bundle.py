@@ -83,7 +83,7 @@ def task_entry(
     }
 
 
-def default_provenance(task_count: int, **fields: Any) -> dict[str, Any]:
+def default_provenance(task_count: int, fields: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Importance provenance with the fields a caller did not know left as null."""
     prov = {
         "estimator": IMPORTANCE_ESTIMATOR,
@@ -97,7 +97,7 @@ def default_provenance(task_count: int, **fields: Any) -> dict[str, Any]:
         "model_mode": None,
         "task_count": task_count,
     }
-    prov.update(fields)
+    prov.update({k: v for k, v in (fields or {}).items() if v is not None or k not in prov})
     return prov
 
 
@@ -250,7 +250,7 @@ class Bundle:
             "weights": {"files": [], "index": None, "ref": copy.deepcopy(dict(weights_ref)) if weights_ref else None},
             "importance": None
             if iset is None
-            else {"files": [], "index": None, "provenance": default_provenance(task_count.total, **dict(provenance or {}))},
+            else {"files": [], "index": None, "provenance": default_provenance(task_count.total, dict(provenance or {}))},
             "task_count": {"pretrain": task_count.pretrain, "finetune": task_count.finetune},
             "tasks": tasks,
             "lineage": {
@@ -424,10 +424,12 @@ class Bundle:
         new_tasks: Iterable[Mapping[str, Any]] = (),
         task_count: TaskCount | None = None,
         policy: Mapping[str, Any] | None = None,
+        drop_importance: bool = False,
     ) -> "Bundle":
         """A new unsaved bundle made from this one: lineage points here, the ledger grows.
 
-        Unchanged parts (weights, importance, provenance) are carried over when not given.
+        Unchanged parts (weights, importance, provenance) are carried over when not given. The
+        provenance's ``task_count`` is always the new total m+n.
         """
         if self.content_id is None:
             raise BundleError("derive: save the parent bundle first (it has no content id yet)")
@@ -438,13 +440,20 @@ class Bundle:
                 tc.pretrain + sum(t["role"] == "pretrain" for t in new_tasks),
                 tc.finetune + sum(t["role"] == "finetune" for t in new_tasks),
             )
-        if importance is None and self._importance is not None:
+        if importance is None and self._importance is not None and not drop_importance:
+            if task_count != self.task_count:
+                raise BundleError(
+                    "derive: the task count changes but no new importance was given; Ω̄ would average "
+                    "fewer tasks than the ledger (pass importance= updated with eq. 11, or drop_importance=True)"
+                )
             importance = self._importance
+        if drop_importance:
+            importance = None
         prov = None
         if importance is not None:
             base = self.manifest.importance_provenance or {}
             prov = {**base, **dict(provenance or {})}
-            prov.setdefault("task_count", task_count.total)
+            prov["task_count"] = task_count.total
         return Bundle.create(
             weights if weights is not None else self.weights,
             policy=policy or self.policy,
@@ -495,6 +504,9 @@ class Bundle:
                 data["importance"]["index"] = index
             data["files"] = files
             data["content_id"] = compute_content_id(data)
+            problems = schema_errors(data)
+            if problems:  # never publish a manifest our own reader would refuse
+                raise BundleError(f"{path}: refusing to write an invalid manifest ({problems[0]})")
             _write_card_and_manifest(tmp, data, atomic=False)
         self._data = data
         self.path = path
@@ -638,3 +650,43 @@ def _write_card_and_manifest(directory: Path, data: dict[str, Any], atomic: bool
     data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
     write(directory / MANIFEST_NAME, Manifest(data).to_json().encode("utf-8"))
 
+
+
+def read_task_list(path: str | Path, default_role: str = "pretrain") -> list[dict[str, Any]]:
+    """Read a task list for ``sambar init``: JSON or YAML, a list of ``{name, instruction, role?}``
+    (or of plain names), or a mapping name -> instruction.
+
+    Raises:
+        BundleError: The file cannot be read or an entry is malformed.
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+        raw = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except FileNotFoundError:
+        raise BundleError(f"{path}: no such task list") from None
+    except (ValueError, yaml.YAMLError) as exc:
+        raise BundleError(f"{path}: task list is not valid JSON/YAML ({str(exc).splitlines()[0]})") from None
+    if isinstance(raw, dict):
+        raw = [{"name": k, "instruction": v} for k, v in raw.items()]
+    if not isinstance(raw, list):
+        raise BundleError(f"{path}: task list must be a list of tasks or a mapping name -> instruction")
+    out = []
+    for i, item in enumerate(raw):
+        if isinstance(item, str):
+            item = {"name": item, "instruction": item}
+        if not isinstance(item, dict) or not isinstance(item.get("name"), str) or not item["name"]:
+            raise BundleError(f"{path}: task #{i + 1} needs a 'name'")
+        out.append(
+            task_entry(
+                item["name"],
+                str(item.get("instruction", item["name"])),
+                item.get("role", default_role),
+                demos=item.get("demos"),
+                method=item.get("method"),
+                hyperparameters=item.get("hyperparameters"),
+            )
+        )
+    return out

@@ -23,3 +23,6 @@ IMPORTANCE_ESTIMATOR = "diagonal-empirical-fisher"
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt")
 
 POLICY_ENTRY_POINT_GROUP = "sambar_artifacts.policies"
+
+# safetensors __metadata__ key under which `sambar fisher` stores the importance provenance (JSON).
+PROVENANCE_METADATA_KEY = "sambar_provenance"

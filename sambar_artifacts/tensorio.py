@@ -396,3 +396,32 @@ def sha256_file(path: Path, chunk: int = 16 << 20) -> str:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def open_checkpoint(path: str | Path) -> LazyTensors:
+    """Open a safetensors checkpoint lazily: a ``.safetensors`` file, or a directory holding
+    ``model.safetensors`` or a sharded ``model.safetensors.index.json`` (a Hugging Face or
+    LeRobot checkpoint). Pickle formats are refused without being opened.
+
+    Raises:
+        BundleError: Nothing loadable, or a pickle checkpoint.
+    """
+    from .constants import PICKLE_SUFFIXES, WEIGHTS_INDEX_NAME, WEIGHTS_NAME
+
+    path = Path(path)
+    if path.suffix.lower() in PICKLE_SUFFIXES:
+        raise BundleError(f"{path}: is a pickle file, which is never loaded; convert it to safetensors first")
+    if path.is_dir():
+        if (path / WEIGHTS_INDEX_NAME).is_file():
+            return LazyTensors(files_from_index(path / WEIGHTS_INDEX_NAME))
+        if (path / WEIGHTS_NAME).is_file():
+            return LazyTensors([path / WEIGHTS_NAME])
+        pickles = sorted(p.name for p in path.iterdir() if p.suffix.lower() in PICKLE_SUFFIXES)
+        if pickles:
+            raise BundleError(f"{path}: holds only pickle checkpoints {pickles}, which are never loaded; convert to safetensors first")
+        raise BundleError(f"{path}: no {WEIGHTS_NAME} or {WEIGHTS_INDEX_NAME} in this directory")
+    if not path.exists():
+        raise BundleError(f"{path}: no such file")
+    if path.suffix != ".safetensors":
+        raise BundleError(f"{path}: expected a .safetensors file")
+    return LazyTensors([path])

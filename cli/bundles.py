@@ -1,0 +1,151 @@
+"""`sambar init`, `sambar inspect`, `sambar verify`: make, read and check bundles."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.panel import Panel
+from rich.table import Table
+
+from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
+from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES, PROVENANCE_METADATA_KEY
+from sambar_artifacts.errors import BundleError
+from sambar_artifacts.tensorio import LazyTensors, open_checkpoint
+
+from ._common import console, handle_errors, human_bytes, parse_size
+
+app = typer.Typer()
+
+
+def _read_json_arg(text: str | None, option: str) -> dict:
+    if text is None:
+        return {}
+    p = Path(text)
+    try:
+        raw = p.read_text() if p.is_file() else text
+        value = json.loads(raw)
+    except ValueError as exc:
+        raise BundleError(f"{option}: not a JSON object or a JSON file ({exc})") from None
+    if not isinstance(value, dict):
+        raise BundleError(f"{option}: expected a JSON object")
+    return value
+
+
+@app.command("init")
+@handle_errors
+def init(
+    checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, or a directory with model.safetensors or a sharded index.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The bundle directory to write.")],
+    importance: Annotated[Optional[Path], typer.Option(help="Ω̄ as a safetensors file keyed like the weights (float32).")] = None,
+    tasks: Annotated[Optional[Path], typer.Option(help="Task list (JSON/YAML): [{name, instruction, role}] or {name: instruction}.")] = None,
+    family: Annotated[str, typer.Option(help="Policy family: a built-in name or 'package.module:factory'.")] = "generic",
+    config: Annotated[Optional[str], typer.Option(help="Policy config as JSON text or a JSON file (default: the checkpoint's config.json).")] = None,
+    pretrain_tasks: Annotated[Optional[int], typer.Option(help="m, when more pretraining tasks were learned than the task list names.")] = None,
+    provenance: Annotated[Optional[str], typer.Option(help="Importance provenance as JSON (default: from the importance file's metadata).")] = None,
+    max_shard_size: Annotated[str, typer.Option(help="Shard weights above this size (e.g. 5GB).")] = str(DEFAULT_MAX_SHARD_BYTES),
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
+) -> None:
+    """Turn a safetensors checkpoint (+ importance, + task list) into a bundle."""
+    weights = open_checkpoint(checkpoint)
+    cfg = _read_json_arg(config, "--config")
+    if config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
+        cfg = _read_json_arg(str(checkpoint / "config.json"), "config.json")
+    ledger = read_task_list(tasks) if tasks else []
+    imp = None
+    prov = _read_json_arg(provenance, "--provenance")
+    if importance is not None:
+        imp = open_checkpoint(importance) if importance.is_dir() else LazyTensors([importance])
+        if provenance is None:
+            meta = next(iter(imp.metadata.values()), {})
+            if PROVENANCE_METADATA_KEY in meta:
+                prov = json.loads(meta[PROVENANCE_METADATA_KEY])
+    m = sum(t["role"] == "pretrain" for t in ledger)
+    n = sum(t["role"] == "finetune" for t in ledger)
+    if pretrain_tasks is not None:
+        if pretrain_tasks < m:
+            raise BundleError(f"--pretrain-tasks: {pretrain_tasks} is fewer than the {m} pretraining tasks in {tasks}")
+        m = pretrain_tasks
+    # Ω̄ averages over every task the bundle has learned; a stale count would skew eq. (11).
+    prov["task_count"] = m + n
+    bundle = Bundle.create(
+        weights,
+        policy={"family": family, "config": cfg},
+        importance=imp,
+        provenance=prov,
+        tasks=ledger,
+        task_count=TaskCount(m, n),
+        operation={"kind": "init", "params": {"checkpoint": str(checkpoint), "importance": str(importance) if importance else None}},
+    )
+    bundle.save(out, overwrite=overwrite, max_shard_bytes=parse_size(max_shard_size))
+    console.print(f"[green]wrote[/] {out} ({bundle.content_id})", soft_wrap=True, highlight=False)
+
+
+@app.command("inspect")
+@handle_errors
+def inspect(
+    bundle: Annotated[Path, typer.Argument(help="Bundle directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Summarize a bundle: policy, tasks and counts, importance, sizes, lineage."""
+    b = Bundle.load(bundle)
+    s = b.summary()
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+        return
+    tc = s["task_count"]
+    head = Table.grid(padding=(0, 2))
+    head.add_row("content id", s["content_id"])
+    head.add_row("format", f"{s['spec_version']} (written by {s['tool']['name']} {s['tool']['version']}, {s['created_at']})")
+    head.add_row("policy", f"{s['policy']['family']}, {s['policy']['num_parameters']:,} parameters {s['policy']['dtypes']}")
+    head.add_row("tasks", f"m = {tc['pretrain']} pretraining, n = {tc['finetune']} finetuned")
+    w = s["weights"]
+    if w["ref"]:
+        head.add_row("weights", f"pinned to {w['ref']['repo_id']}@{w['ref']['revision']} ({len(w['ref']['files'])} files)")
+    else:
+        head.add_row("weights", f"{len(w['files'])} file(s), {human_bytes(w['bytes'])}")
+    imp = s["importance"]
+    if imp:
+        p = imp["provenance"]
+        head.add_row(
+            "importance",
+            f"{human_bytes(imp['bytes'])}, {p['estimator']} per {p['granularity']}, over {p['task_count']} tasks"
+            + (f", {p['num_batches']}×{p['batch_size']}" if p.get("num_batches") else ""),
+        )
+    else:
+        head.add_row("importance", "none (finetune --method sambar needs one: sambar fisher / sambar pretrain)")
+    op = s["lineage"]["operation"]
+    parents = ", ".join(p["content_id"][:19] for p in s["lineage"]["parents"]) or "none"
+    head.add_row("lineage", f"{op['kind']}{':' + op['method'] if op.get('method') else ''} from {parents}")
+    if s["lineage"].get("source"):
+        src = s["lineage"]["source"]
+        head.add_row("source", f"{src['repo_id']}@{src.get('commit') or src.get('revision')}")
+    head.add_row("evaluations", str(s["evaluations"]))
+    console.print(Panel(head, title=str(bundle), expand=False))
+    if s["tasks"]:
+        t = Table(title="task ledger")
+        for col in ("#", "name", "role", "method", "instruction"):
+            t.add_column(col)
+        for i, task in enumerate(s["tasks"], 1):
+            t.add_row(str(i), task["name"], task["role"], task.get("method") or "", task["instruction"])
+        console.print(t)
+
+
+@app.command("verify")
+@handle_errors
+def verify(bundle: Annotated[Path, typer.Argument(help="Bundle directory.")]) -> None:
+    """Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."""
+    try:
+        b = Bundle.load(bundle)
+    except BundleError as exc:
+        console.print(f"[red]FAIL[/] {bundle}\n  - {exc}", highlight=False)
+        raise typer.Exit(1) from None
+    problems = b.verify()
+    if problems:
+        console.print(f"[red]FAIL[/] {bundle}: {len(problems)} problem(s)", highlight=False)
+        for p in problems:
+            console.print(f"  - {p}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
+    console.print(f"[green]OK[/] {bundle}: {len(b.manifest.files)} files verified, {b.content_id}", highlight=False, soft_wrap=True)

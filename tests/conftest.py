@@ -1,0 +1,34 @@
+"""Shared fixtures: tiny random models and bundles built for real (no mocks)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch  # noqa: F401
+
+from .factories import tiny_importance, tiny_state_dict
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+@pytest.fixture
+def state_dict() -> dict[str, torch.Tensor]:
+    return tiny_state_dict()
+
+
+@pytest.fixture
+def saved_bundle(tmp_path: Path, state_dict):
+    from sambar_artifacts.bundle import Bundle, TaskCount, task_entry
+
+    b = Bundle.create(
+        state_dict,
+        policy={"family": "generic", "config": {"hidden": 8}},
+        importance=tiny_importance(state_dict),
+        provenance={"granularity": "batch", "batch_size": 4, "num_batches": 2, "loss": "nll", "seed": 0},
+        tasks=[task_entry("reach", "reach the goal", "pretrain"), task_entry("push", "push the puck", "pretrain")],
+        task_count=TaskCount(3, 0),
+    )
+    b.save(tmp_path / "bundle")
+    return b

@@ -1,0 +1,73 @@
+"""The written spec's artifacts: schema, example manifests, versioning rules."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from sambar_artifacts.constants import SPEC_VERSION
+from sambar_artifacts.errors import BundleError, SpecVersionError
+from sambar_artifacts.spec import compute_content_id, parse_manifest, schema, schema_errors
+
+SPEC = Path(__file__).resolve().parent.parent / "spec"
+EXAMPLES = sorted((SPEC / "examples").glob("*.json"))
+
+
+def test_examples_exist_and_cover_the_main_shapes():
+    names = {p.stem for p in EXAMPLES}
+    assert {"pretrained", "finetuned", "importance-only"} <= names
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_example_manifests_validate(path):
+    data = json.loads(path.read_text())
+    assert schema_errors(data) == []
+    m = parse_manifest(data, where=path.name)
+    assert m.spec_version == SPEC_VERSION
+    assert compute_content_id(data) == data["content_id"]
+
+
+def test_shipped_schema_is_the_spec_folder_schema():
+    assert schema() == json.loads((SPEC / "manifest.schema.json").read_text())
+
+
+def test_schema_rejects_bad_manifests():
+    data = json.loads((SPEC / "examples" / "finetuned.json").read_text())
+    for mutate, where in [
+        (lambda d: d["tasks"][0].update(role="mystery"), "tasks/0/role"),
+        (lambda d: d["files"].append({"path": "../escape", "size": 1, "sha256": "0" * 64}), "files/"),
+        (lambda d: d["importance"]["provenance"].update(dtype="float16"), "importance"),
+        (lambda d: d.pop("task_count"), "(top level)"),
+        (lambda d: d["lineage"]["operation"].update(kind="teleport"), "lineage/operation/kind"),
+    ]:
+        d = copy.deepcopy(data)
+        mutate(d)
+        errors = schema_errors(d)
+        assert errors and any(where in e for e in errors), errors
+        with pytest.raises(BundleError, match="fails the schema"):
+            parse_manifest(d)
+
+
+def test_versions():
+    data = json.loads((SPEC / "examples" / "pretrained.json").read_text())
+    with pytest.raises(SpecVersionError, match="3.1 is newer"):
+        parse_manifest({**data, "spec_version": "3.1"})
+    with pytest.raises(BundleError, match="not MAJOR.MINOR"):
+        parse_manifest({**data, "spec_version": "one"})
+    with pytest.raises(BundleError, match="not a SAMBAR bundle manifest"):
+        parse_manifest({**data, "format": "other"})
+    with pytest.warns(UserWarning, match="unknown manifest keys"):
+        m = parse_manifest({**data, "spec_version": "1.3", "x_new": 1})
+    assert m.data["x_new"] == 1
+
+
+def test_content_id_ignores_evaluations_but_not_the_ledger():
+    data = json.loads((SPEC / "examples" / "finetuned.json").read_text())
+    d = copy.deepcopy(data)
+    d["evaluations"] = []
+    assert compute_content_id(d) == data["content_id"]
+    d["tasks"][0]["instruction"] = "something else"
+    assert compute_content_id(d) != data["content_id"]
