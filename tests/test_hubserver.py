@@ -13,16 +13,22 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-import huggingface_hub
 import pytest
-from huggingface_hub import (
+
+# Fallback for a conftest.py that does not list the plugin yet: importing it here, before the
+# client, still sets HF_ENDPOINT in time unless another module imported huggingface_hub first
+# (then the hub_server fixture fails with an explanation). With the plugin listed this is a no-op.
+from tests.hub_fixtures import hub, hub_repo_id, hub_server, hub_token  # noqa: F401  (fixtures)
+
+import huggingface_hub  # noqa: E402  (after the fixtures import on purpose)
+from huggingface_hub import (  # noqa: E402
     CommitOperationAdd,
     CommitOperationDelete,
     HfApi,
     hf_hub_download,
     snapshot_download,
 )
-from huggingface_hub.errors import (
+from huggingface_hub.errors import (  # noqa: E402
     EntryNotFoundError,
     HfHubHTTPError,
     RepositoryNotFoundError,
