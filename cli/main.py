@@ -8,7 +8,7 @@ import typer
 
 from sambar_artifacts import __version__
 
-from . import bundles
+from . import bundles, merge
 
 app = typer.Typer(
     name="sambar",
@@ -18,7 +18,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (bundles,):
+for _module in (bundles, merge):
     for _cmd in _module.app.registered_commands:
         app.registered_commands.append(_cmd)
 

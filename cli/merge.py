@@ -1,0 +1,119 @@
+"""`sambar merge`: combine bundles' weights and statistics into a new bundle (streaming)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
+from sambar_artifacts.errors import SambarError
+from sambar_artifacts.merge import METHODS, MergeConfig, merge as run_merge, read_config
+
+from ._common import console, handle_errors, parse_size
+
+app = typer.Typer()
+
+
+def _numbers(text: str | None, option: str) -> float | list[float] | None:
+    """``0.5`` -> 0.5; ``0.7,0.3`` -> [0.7, 0.3] (one per input)."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise SambarError(f"{option}: expected a number or comma-separated numbers (one per input), got {text!r}") from None
+    return values[0] if len(values) == 1 else values
+
+
+@app.command("merge")
+@handle_errors
+def merge(
+    inputs: Annotated[Optional[list[Path]], typer.Argument(help="Bundles to merge, in order (or give them in --config).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="The merged bundle directory to write.")] = None,
+    method: Annotated[Optional[str], typer.Option("--method", "-m", help=f"One of: {', '.join(METHODS)}.")] = None,
+    base: Annotated[Optional[Path], typer.Option(help="The bundle the inputs were finetuned from (task-arithmetic, ties, retain).")] = None,
+    ancestor: Annotated[Optional[list[Path]], typer.Option(help="A shared ancestor's bundle, to count its tasks once (repeatable).")] = None,
+    weights: Annotated[Optional[str], typer.Option(help="linear: weight per input, e.g. 0.7,0.3.")] = None,
+    alpha: Annotated[Optional[float], typer.Option(help="retain: weight of the finetuned input (default 0.9).")] = None,
+    lambda_: Annotated[Optional[str], typer.Option("--lambda", help="task-arithmetic: scale per task vector (one number or one per input); ties: scale of the merged vector.")] = None,
+    density: Annotated[Optional[float], typer.Option(help="ties: fraction of each task vector kept (default 0.2).")] = None,
+    epsilon: Annotated[Optional[float], typer.Option(help="fisher: regularizer relative to the largest importance (default 1e-8).")] = None,
+    include: Annotated[Optional[list[str]], typer.Option(help="Merge only tensors whose name starts with this prefix (repeatable); others come from --base or the first input.")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="A YAML merge config (see docs/merge.md); options given here override it.")] = None,
+    force: Annotated[bool, typer.Option(help="Merge importances of differing provenance and conflicting ledger entries anyway.")] = False,
+    drop_importance: Annotated[bool, typer.Option(help="Write the merge without Ω̄ (when some input has none).")] = False,
+    max_shard_size: Annotated[Optional[str], typer.Option(help="Shard tensor files above this size (e.g. 5GB).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
+) -> None:
+    """Merge bundles: weights by METHOD, Ω̄ and task counts exactly (a shared ancestor's tasks counted once).
+
+    Methods: linear (weighted mean), retain ((1−α)·base + α·input), fisher (Ω̄-weighted mean),
+    task-arithmetic (base + Σ λ·(input − base)) and ties (trimmed, sign-elected task vectors).
+    See docs/merge.md for the formulas, parameters and the YAML config.
+    """
+    data: dict[str, Any] = {}
+    options: dict[str, Any] = {}
+    if config is not None:
+        cfg, options = read_config(config)
+        data = cfg.to_dict()  # bundle paths resolved against the file's directory
+    if inputs:
+        data["inputs"] = [str(p) for p in inputs]
+    if method is not None:
+        if config is not None and method != data.get("method"):
+            data["parameters"] = {}  # the file's parameters belong to its method
+        data["method"] = method
+    if not data.get("method"):
+        raise SambarError("--method: choose a merge method (" + ", ".join(METHODS) + ") or pass --config")
+    if not data.get("inputs"):
+        raise SambarError("INPUTS: give the bundles to merge (or 'inputs' in --config)")
+    if base is not None:
+        data["base"] = str(base)
+    if ancestor:
+        data["ancestors"] = [str(p) for p in ancestor]
+    if include:
+        data["include"] = list(include)
+    data["force"] = force or bool(data.get("force"))
+    data["drop_importance"] = drop_importance or bool(data.get("drop_importance"))
+    params = dict(data.get("parameters") or {})
+    for name, value in (
+        ("weights", _numbers(weights, "--weights")),
+        ("alpha", alpha),
+        ("lambda", _numbers(lambda_, "--lambda")),
+        ("density", density),
+        ("epsilon", epsilon),
+    ):
+        if value is None:
+            continue
+        if name not in METHODS[data["method"]].params:
+            takes = ", ".join(f"--{p}" for p in METHODS[data["method"]].params) or "no parameters"
+            raise SambarError(f"--{name}: not a parameter of method {data['method']} (it takes {takes})")
+        params[name] = value
+    data["parameters"] = params
+    merge_config = MergeConfig.from_dict(data, where=str(config) if config else "sambar merge")
+
+    if out is None:
+        out = Path(options["out"]) if "out" in options else None
+    if out is None:
+        raise SambarError("--out: give the merged bundle's directory (or 'out' in --config)")
+    shard = max_shard_size if max_shard_size is not None else options.get("max_shard_size")
+    max_shard_bytes = parse_size(str(shard)) if shard is not None else DEFAULT_MAX_SHARD_BYTES
+    result = run_merge(
+        merge_config,
+        out,
+        overwrite=overwrite or bool(options.get("overwrite")),
+        max_shard_bytes=max_shard_bytes,
+        config_file=config.name if config else None,
+    )
+    b = result.bundle
+    tc = b.task_count
+    console.print(f"[green]wrote[/] {out} ({b.content_id})", soft_wrap=True, highlight=False)
+    console.print(
+        f"  {merge_config.method} of {len(merge_config.inputs)} bundle(s); tasks m = {tc.pretrain} pretraining, n = {tc.finetune} finetuned",
+        highlight=False,
+    )
+    stats = b.lineage["operation"]["params"].get("statistics")
+    if stats:
+        terms = " ".join(f"{'+' if t['sign'] > 0 else '−'}{t['task_count']}·Ω̄[{t['content_id'][7:19]}]" for t in stats["terms"])
+        console.print(f"  Ω̄ = ({terms}) / {tc.total}" + (f"; {result.clamped} value(s) clamped to 0" if result.clamped else ""), highlight=False)

@@ -1,0 +1,465 @@
+"""Merging bundles: every method against a hand computation, the shared-ancestor statistics rule,
+refusals (one line, nothing written), the YAML config and the CLI."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+import sambar_artifacts.merge as merge_mod
+from sambar_artifacts.bundle import Bundle, TaskCount, task_entry
+from sambar_artifacts.errors import SambarError
+from sambar_artifacts.merge import METHODS, MergeConfig, PrefixRule, merge, plan_merge, read_config, resolve
+from sambar_cli.main import app
+
+from .factories import tiny_importance, tiny_state_dict
+
+runner = CliRunner()
+POLICY = {"family": "generic", "config": {"hidden": 8}}
+PROV = {"granularity": "batch", "batch_size": 4, "num_batches": 2, "loss": "nll", "seed": 0}
+
+
+def _shifted(sd: dict[str, torch.Tensor], seed: int, scale: float = 0.1) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {k: v + scale * torch.randn(v.shape, generator=g) for k, v in sd.items()}
+
+
+def _eq11(prior: dict[str, torch.Tensor], count: int, new: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Eq. (11): Ω̄ᵢ = ((m+i−1) Ω̄ᵢ₋₁ + Ωᵢ) / (m+i)."""
+    return {k: (count * prior[k] + new[k]) / (count + 1) for k in prior}
+
+
+@pytest.fixture
+def lineage(tmp_path: Path):
+    """P pretrained on 2 tasks; A, B (and C) each finetuned from P on one new task, Ω̄ by eq. 11."""
+    sd = tiny_state_dict(0)
+    omega_p = tiny_importance(sd, seed=1)
+    p = Bundle.create(
+        sd, policy=POLICY, importance=omega_p, provenance=PROV,
+        tasks=[task_entry("reach", "reach the goal", "pretrain"), task_entry("push", "push the puck", "pretrain")],
+    )
+    p.save(tmp_path / "P")
+    out = {"P": p, "omega": {"P": omega_p}, "sd": {"P": sd}, "root": tmp_path}
+    for i, name in enumerate(("A", "B", "C"), start=2):
+        sd_x = _shifted(sd, seed=10 * i)
+        omega_x = tiny_importance(sd, seed=10 * i + 1)  # the new task's Ω
+        b = p.derive(
+            operation={"kind": "finetune", "method": "sambar"},
+            weights=sd_x,
+            importance=_eq11(omega_p, 2, omega_x),
+            new_tasks=[task_entry(f"task-{name}", f"do {name}", "finetune", demos={"ref": name, "sha256": f"{i:064x}"})],
+        )
+        b.save(tmp_path / name)
+        out[name] = b
+        out["omega"][name] = omega_x
+        out["sd"][name] = sd_x
+    return out
+
+
+def _path(lineage, name: str) -> str:
+    return str(lineage["root"] / name)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, tol: float = 1e-6) -> bool:
+    return torch.allclose(a.float(), b.float(), atol=tol, rtol=tol)
+
+
+# ============================================================================ weight methods
+def test_linear_is_the_weighted_mean(lineage, tmp_path):
+    cfg = MergeConfig("linear", (_path(lineage, "A"), _path(lineage, "B")), ancestors=(_path(lineage, "P"),), parameters={"weights": [1, 3]})
+    res = merge(cfg, tmp_path / "M")
+    a, b = lineage["sd"]["A"], lineage["sd"]["B"]
+    for k in a:
+        assert _close(res.bundle.weights[k], (a[k] + 3 * b[k]) / 4)
+    assert res.bundle.verify() == []
+    op = res.bundle.lineage["operation"]
+    assert op["kind"] == "merge" and op["method"] == "linear" and op["params"]["weights"] == [1.0, 3.0]
+    assert [p["content_id"] for p in res.bundle.lineage["parents"]] == [lineage["A"].content_id, lineage["B"].content_id]
+    assert lineage["P"].content_id in res.bundle.lineage["ancestors"]
+
+
+def test_retain_interpolates_from_the_base(lineage, tmp_path):
+    cfg = MergeConfig("retain", (_path(lineage, "A"),), base=_path(lineage, "P"), parameters={"alpha": 0.25})
+    res = merge(cfg, tmp_path / "M")
+    p, a = lineage["sd"]["P"], lineage["sd"]["A"]
+    for k in a:
+        assert _close(res.bundle.weights[k], 0.75 * p[k] + 0.25 * a[k])
+    # one input: the statistics are A's own
+    assert res.bundle.task_count == TaskCount(2, 1)
+    assert _close(res.bundle.importance["net.0.weight"], lineage["A"].importance["net.0.weight"])
+    assert MergeConfig("retain", ("x",), base="p").value("alpha", "any") == 0.9  # the paper's default
+
+
+def _two_tensor_bundles(tmp_path: Path, values: dict[str, dict[str, list[float]]], importance: dict[str, dict[str, list[float]]] | None = None):
+    """Bundles named by ``values`` (first one is the base; the others derive from it)."""
+    names = list(values)
+    base_sd = {k: torch.tensor(v) for k, v in values[names[0]].items()}
+    imp0 = {k: torch.tensor(v) for k, v in importance[names[0]].items()} if importance else None
+    base = Bundle.create(base_sd, policy=POLICY, importance=imp0, provenance=PROV if imp0 else None, tasks=[task_entry("t0", "t0", "pretrain")])
+    base.save(tmp_path / names[0])
+    for name in names[1:]:
+        sd = {k: torch.tensor(v) for k, v in values[name].items()}
+        imp = {k: torch.tensor(v) for k, v in importance[name].items()} if importance else None
+        base.derive(operation={"kind": "finetune"}, weights=sd, importance=imp, new_tasks=[task_entry(f"t-{name}", name)]).save(tmp_path / name)
+    return [str(tmp_path / n) for n in names]
+
+
+def test_fisher_weights_by_each_inputs_importance(tmp_path):
+    paths = _two_tensor_bundles(
+        tmp_path,
+        {"P": {"w": [0.0, 0.0, 0.0], "frozen": [5.0]}, "A": {"w": [1.0, 2.0, 3.0], "frozen": [1.0]}, "B": {"w": [3.0, 6.0, -1.0], "frozen": [3.0]}},
+        {"P": {"w": [1.0, 0.0, 1.0]}, "A": {"w": [1.0, 0.0, 3.0]}, "B": {"w": [3.0, 0.0, 1.0]}},
+    )
+    res = merge(MergeConfig("fisher", tuple(paths[1:]), ancestors=(paths[0],), parameters={"epsilon": 0}), tmp_path / "M")
+    w = res.bundle.weights["w"]
+    # element 0: (1·1 + 3·3)/4; element 1: no input finds it important -> plain mean; element 2: (3·3 + 1·(−1))/4
+    assert _close(w, torch.tensor([2.5, 4.0, 2.0]))
+    assert _close(res.bundle.weights["frozen"], torch.tensor([2.0]))  # no importance entry -> plain mean
+    # epsilon is relative to the largest importance (3): 0.3 pulls toward the mean by 0.3·θ̄
+    res2 = merge(MergeConfig("fisher", tuple(paths[1:]), ancestors=(paths[0],), parameters={"epsilon": 0.1}), tmp_path / "M2")
+    e = 0.1
+    expect0 = ((1 / 3) * 1 + 1 * 3 + e * 2) / (1 / 3 + 1 + e)
+    assert _close(res2.bundle.weights["w"][0], torch.tensor(expect0))
+    assert _close(res2.bundle.weights["w"][1], torch.tensor(4.0))
+
+
+def test_fisher_needs_importance_in_every_input(lineage, tmp_path):
+    plain = Bundle.create(lineage["sd"]["B"], policy=POLICY)
+    plain.save(tmp_path / "plain")
+    with pytest.raises(SambarError, match=r"plain: has no importance; method fisher"):
+        plan_merge(MergeConfig("fisher", (_path(lineage, "A"), str(tmp_path / "plain"))))
+
+
+def test_task_arithmetic_adds_scaled_task_vectors(lineage, tmp_path):
+    cfg = MergeConfig("task-arithmetic", (_path(lineage, "A"), _path(lineage, "B")), base=_path(lineage, "P"), parameters={"lambda": [0.5, 2.0]})
+    res = merge(cfg, tmp_path / "M")
+    p, a, b = (lineage["sd"][n] for n in "PAB")
+    for k in p:
+        assert _close(res.bundle.weights[k], p[k] + 0.5 * (a[k] - p[k]) + 2.0 * (b[k] - p[k]), 1e-5)
+    # the base is the shared ancestor: its Ω̄ is found without --ancestor
+    assert res.bundle.task_count == TaskCount(2, 2)
+
+
+TIES_VALUES = {
+    "P": {"w": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]},
+    # task vectors τ_A = [3, −1, 0.5, −4, 2, 0.2], τ_B = [−2.5, −3, 1.5, −2, 0.1, 0.3]
+    "A": {"w": [4.0, 1.0, 3.5, 0.0, 7.0, 6.2]},
+    "B": {"w": [-1.5, -1.0, 4.5, 2.0, 5.1, 6.3]},
+}
+
+
+def test_ties_trims_elects_and_takes_the_disjoint_mean(tmp_path):
+    paths = _two_tensor_bundles(tmp_path, TIES_VALUES)
+    cfg = MergeConfig("ties", tuple(paths[1:]), base=paths[0], parameters={"density": 0.5, "lambda": 0.5})
+    res = merge(cfg, tmp_path / "M")
+    # top 3 of |τ|: τ̂_A = [3, 0, 0, −4, 2, 0], τ̂_B = [−2.5, −3, 0, −2, 0, 0]
+    # elected sign of Σ τ̂ = [+, −, 0, −, +, 0]; disjoint mean = [3, −3, 0, (−4−2)/2, 2, 0]
+    tau = torch.tensor([3.0, -3.0, 0.0, -3.0, 2.0, 0.0])
+    assert _close(res.bundle.weights["w"], torch.tensor(TIES_VALUES["P"]["w"]) + 0.5 * tau)
+
+
+def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
+    g = torch.Generator().manual_seed(3)
+    base = {"w": torch.randn(37, 11, generator=g), "v": torch.randn(101, generator=g)}
+    b0 = Bundle.create(base, policy=POLICY, tasks=[task_entry("t0", "t0", "pretrain")])
+    b0.save(tmp_path / "P")
+    sd = {k: v + torch.randn(v.shape, generator=g) for k, v in base.items()}
+    sd["w"][3, 4] = sd["w"][5, 6] = 100.0  # duplicated top values
+    b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry("a", "a")]).save(tmp_path / "A")
+    monkeypatch.setattr(merge_mod, "CHUNK_ELEMS", 40)
+    cfg = MergeConfig("ties", (str(tmp_path / "A"),), base=str(tmp_path / "P"))
+    plan = plan_merge(cfg)
+    for name in ("w", "v"):
+        tau = (sd[name] - base[name]).abs().reshape(-1)
+        job = merge_mod.TensorJob(name, plan.weights.info(name), cfg, plan.weights._inputs, plan.weights._base, None)
+        assert len(job.chunks()) > 1
+        for k in (1, 2, 7, tau.numel()):
+            assert merge_mod._kth_largest(job, 0, k) == float(tau.topk(k).values[-1])
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_chunked_streaming_gives_the_same_result(method, lineage, monkeypatch, tmp_path):
+    inputs = (_path(lineage, "A"),) if method == "retain" else (_path(lineage, "A"), _path(lineage, "B"))
+    base = _path(lineage, "P") if METHODS[method].needs_base else None
+    cfg = MergeConfig(method, inputs, base=base, ancestors=(_path(lineage, "P"),))
+    whole = merge(cfg, tmp_path / "whole").bundle
+    monkeypatch.setattr(merge_mod, "CHUNK_ELEMS", 7)  # 8x5 weight -> 1 row per chunk
+    chunked = merge(cfg, tmp_path / "chunked").bundle
+    for k in whole.weights:
+        assert torch.equal(whole.weights[k], chunked.weights[k]), k
+    for k in whole.importance:
+        assert torch.allclose(whole.importance[k], chunked.importance[k], rtol=1e-6, atol=0), k
+    assert chunked.verify() == []
+
+
+def test_low_precision_weights_merge_in_float32_and_keep_their_dtype(tmp_path):
+    sd = {"w": torch.tensor([1.0, 2.0, 3.0], dtype=torch.bfloat16), "steps": torch.tensor([7], dtype=torch.int64)}
+    p = Bundle.create(sd, policy=POLICY, importance={"w": torch.ones(3)}, tasks=[task_entry("t0", "t0", "pretrain")])
+    p.save(tmp_path / "P")
+    for name, w, steps in (("A", [1.0078125, 2.0, 3.0], 9), ("B", [1.0078125, 2.015625, 3.0], 11)):
+        p.derive(
+            operation={"kind": "finetune"},
+            weights={"w": torch.tensor(w, dtype=torch.bfloat16), "steps": torch.tensor([steps])},
+            importance={"w": torch.ones(3)},
+            new_tasks=[task_entry(name, name)],
+        ).save(tmp_path / name)
+    res = merge(MergeConfig("linear", (str(tmp_path / "A"), str(tmp_path / "B")), ancestors=(str(tmp_path / "P"),)), tmp_path / "M")
+    w = res.bundle.weights["w"]
+    assert w.dtype == torch.bfloat16
+    # float32 mean of the bf16 values, rounded once
+    expect = ((torch.tensor([1.0078125, 2.0, 3.0]) + torch.tensor([1.0078125, 2.015625, 3.0])) / 2).to(torch.bfloat16)
+    assert torch.equal(w, expect)
+    assert res.bundle.importance["w"].dtype == torch.float32
+    assert torch.equal(res.bundle.weights["steps"], torch.tensor([9]))  # integers are not averaged: first input's
+
+
+def test_include_prefixes_and_prefix_rules(lineage, tmp_path):
+    cfg = MergeConfig(
+        "task-arithmetic",
+        (_path(lineage, "A"), _path(lineage, "B")),
+        base=_path(lineage, "P"),
+        parameters={"lambda": [{"prefix": "net.0.", "value": [1.0, 0.0]}, {"value": 0.5}]},
+        include=("net.",),
+    )
+    res = merge(cfg, tmp_path / "M")
+    p, a, b = (lineage["sd"][n] for n in "PAB")
+    w = res.bundle.weights
+    assert _close(w["net.0.weight"], a["net.0.weight"])  # λ = (1, 0) there
+    assert _close(w["net.2.bias"], p["net.2.bias"] + 0.5 * (a["net.2.bias"] - p["net.2.bias"]) + 0.5 * (b["net.2.bias"] - p["net.2.bias"]))
+    assert torch.equal(w["norm.running_mean"], p["norm.running_mean"])  # outside include: from the base
+    rules = (PrefixRule("", 1.0), PrefixRule("net.", 2.0), PrefixRule("net.0.", 3.0))
+    assert [resolve(rules, n, 0) for n in ("x", "net.2.w", "net.0.w")] == [1.0, 2.0, 3.0]
+
+
+# ============================================================================ statistics
+def test_shared_ancestor_tasks_are_counted_once(lineage, tmp_path):
+    om = lineage["omega"]
+    res = merge(MergeConfig("linear", (_path(lineage, "A"), _path(lineage, "B")), ancestors=(_path(lineage, "P"),)), tmp_path / "M")
+    b = res.bundle
+    assert b.task_count == TaskCount(2, 2)
+    assert b.manifest.importance_provenance["task_count"] == 4
+    for k in om["P"]:
+        # the Ω̄ of all four tasks, as eq. (11) would have built it: (2 Ω̄_P + Ω_A + Ω_B) / 4
+        assert _close(b.importance[k], (2 * om["P"][k] + om["A"][k] + om["B"][k]) / 4)
+    assert [t["name"] for t in b.tasks] == ["reach", "push", "task-A", "task-B"]
+    stats = b.lineage["operation"]["params"]["statistics"]
+    assert [(t["content_id"], t["sign"], t["task_count"]) for t in stats["terms"]] == [
+        (lineage["A"].content_id, 1, 3), (lineage["B"].content_id, 1, 3), (lineage["P"].content_id, -1, 2)
+    ]
+
+
+def test_three_branches_and_an_ancestor_given_as_input(lineage, tmp_path):
+    om = lineage["omega"]
+    res = merge(MergeConfig("linear", tuple(_path(lineage, n) for n in "ABC"), ancestors=(_path(lineage, "P"),)), tmp_path / "M3")
+    assert res.bundle.task_count == TaskCount(2, 3)
+    for k in om["P"]:
+        assert _close(res.bundle.importance[k], (2 * om["P"][k] + om["A"][k] + om["B"][k] + om["C"][k]) / 5)
+    # P itself as an input: it adds no tasks, and supplies its own Ω̄
+    res = merge(MergeConfig("linear", (_path(lineage, "P"), _path(lineage, "A"))), tmp_path / "MP")
+    assert res.bundle.task_count == TaskCount(2, 1)
+    assert _close(res.bundle.importance["net.0.weight"], lineage["A"].importance["net.0.weight"])
+
+
+def test_shared_ancestor_must_be_supplied(lineage, tmp_path):
+    r = runner.invoke(app, ["merge", _path(lineage, "A"), _path(lineage, "B"), "--method", "linear", "--out", str(tmp_path / "M")])
+    assert r.exit_code == 1
+    assert lineage["P"].content_id in r.output and "--ancestor" in r.output
+    assert not (tmp_path / "M").exists()
+
+
+def test_without_importance_the_counts_come_from_the_lineage(lineage, tmp_path):
+    """A weights-only merge still counts P's tasks once, with P's counts read from the parents' lineage."""
+    with pytest.warns(UserWarning, match="without Ω̄"):
+        res = merge(MergeConfig("linear", (_path(lineage, "A"), _path(lineage, "B")), drop_importance=True), tmp_path / "M")
+    assert res.bundle.importance is None and res.bundle.task_count == TaskCount(2, 2)
+
+
+def test_cancellation_is_clamped_and_large_negatives_warn(lineage, tmp_path):
+    p = lineage["P"]
+    omega_p = lineage["omega"]["P"]
+    # The new tasks are unimportant everywhere: the exact merged Ω̄ is 2 Ω̄_P / 4, but rounding of
+    # (3 Ω̄_A + 3 Ω̄_B − 2 Ω̄_P) makes no value negative beyond float32 epsilon.
+    zero = {k: torch.zeros_like(v) for k, v in omega_p.items()}
+    for name in ("A0", "B0"):
+        p.derive(operation={"kind": "finetune"}, importance=_eq11(omega_p, 2, zero), weights=lineage["sd"]["A"],
+                 new_tasks=[task_entry(name, name)]).save(tmp_path / name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = merge(MergeConfig("linear", (str(tmp_path / "A0"), str(tmp_path / "B0")), ancestors=(_path(lineage, "P"),)), tmp_path / "M")
+    for k in omega_p:
+        assert _close(res.bundle.importance[k], omega_p[k] / 2)
+    # Branches whose Ω̄ was not built from P's (re-estimated from scratch on the new task only,
+    # here 0): 3·0 + 3·0 − 2 Ω̄_P is truly negative.
+    for name in ("Z1", "Z2"):
+        p.derive(operation={"kind": "finetune"}, importance=zero, weights=lineage["sd"]["A"], new_tasks=[task_entry(name, name)]).save(tmp_path / name)
+    with pytest.warns(UserWarning, match="below 0 by up to .* clamped to 0"):
+        res = merge(MergeConfig("linear", (str(tmp_path / "Z1"), str(tmp_path / "Z2")), ancestors=(_path(lineage, "P"),)), tmp_path / "MZ")
+    assert res.clamped > 0
+    assert all(float(res.bundle.importance[k].min()) >= 0 for k in res.bundle.importance)
+    assert res.bundle.verify() == []
+
+
+def test_provenance_mismatch_is_refused_unless_forced(lineage, tmp_path):
+    p = lineage["P"]
+    omega = _eq11(lineage["omega"]["P"], 2, lineage["omega"]["B"])
+    p.derive(operation={"kind": "finetune"}, weights=lineage["sd"]["B"], importance=omega, provenance={"granularity": "sample"},
+             new_tasks=[task_entry("task-S", "s")]).save(tmp_path / "S")
+    cfg = dict(method="linear", inputs=(_path(lineage, "A"), str(tmp_path / "S")), ancestors=(_path(lineage, "P"),))
+    with pytest.raises(SambarError, match=r"importance provenance differs \(granularity: .*A='batch'.*S='sample'"):
+        plan_merge(MergeConfig(**cfg))
+    assert not (tmp_path / "M").exists()
+    with pytest.warns(UserWarning, match="provenance differs"):
+        res = merge(MergeConfig(**cfg, force=True), tmp_path / "M")
+    assert res.bundle.verify() == []
+    assert res.bundle.manifest.importance_provenance["granularity"] == "batch"  # the first input's
+    assert res.bundle.manifest.importance_provenance["loss"] == "nll"  # agreed
+
+
+def test_conflicting_ledger_entries_are_refused_unless_forced(lineage, tmp_path):
+    p = lineage["P"]
+    omega = _eq11(lineage["omega"]["P"], 2, lineage["omega"]["B"])
+    p.derive(operation={"kind": "finetune"}, weights=lineage["sd"]["B"], importance=omega,
+             new_tasks=[task_entry("task-A", "do A", "finetune", demos={"ref": "other", "sha256": "f" * 64})]).save(tmp_path / "A2")
+    cfg = dict(method="linear", inputs=(_path(lineage, "A"), str(tmp_path / "A2")), ancestors=(_path(lineage, "P"),))
+    with pytest.raises(SambarError, match=r"task 'task-A' has demos sha256 .* \(pass --force"):
+        plan_merge(MergeConfig(**cfg))
+    with pytest.warns(UserWarning, match="keeping"):
+        res = merge(MergeConfig(**cfg, force=True), tmp_path / "M")
+    assert [t["name"] for t in res.bundle.tasks] == ["reach", "push", "task-A"]
+    assert res.bundle.task_count == TaskCount(2, 2)  # two tasks were learned, the ledger names one
+
+
+# ============================================================================ CLI, config, refusals
+def test_cli_merge_then_verify(lineage, tmp_path):
+    out = tmp_path / "M"
+    r = runner.invoke(app, ["merge", _path(lineage, "A"), _path(lineage, "B"), "--method", "ties", "--base", _path(lineage, "P"),
+                            "--density", "0.5", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "wrote" in r.output and "Ω̄ = (+3·Ω̄" in r.output
+    r = runner.invoke(app, ["verify", str(out)])
+    assert r.exit_code == 0 and "OK" in r.output, r.output
+    b = Bundle.load(out)
+    assert b.lineage["operation"]["params"]["density"] == 0.5
+    assert b.lineage["operation"]["params"]["config"]["base"] == _path(lineage, "P")
+
+
+def test_yaml_config_is_read_and_recorded(lineage, tmp_path):
+    root = lineage["root"]
+    conf = {
+        "method": "task-arithmetic",
+        "inputs": ["A", "B"],  # relative to the file
+        "base": "P",
+        "parameters": {"lambda": [{"prefix": "net.0.", "value": 0.25}, {"value": [0.5, 0.5]}]},
+        "include": ["net."],
+        "out": "merged",
+    }
+    (root / "merge.yaml").write_text(yaml.safe_dump(conf))
+    r = runner.invoke(app, ["merge", "--config", str(root / "merge.yaml")])
+    assert r.exit_code == 0, r.output
+    b = Bundle.load(root / "merged")
+    assert b.verify() == []
+    params = b.lineage["operation"]["params"]
+    assert params["config_file"] == "merge.yaml"
+    assert params["config"]["method"] == "task-arithmetic" and params["config"]["include"] == ["net."]
+    assert params["config"]["parameters"]["lambda"] == [{"prefix": "", "value": [0.5, 0.5]}, {"prefix": "net.0.", "value": 0.25}]
+    # the recorded config is itself a config that reproduces the merge
+    again = merge(MergeConfig.from_dict(params["config"]), tmp_path / "again")
+    assert again.bundle.content_id != b.content_id  # (config_file differs) but the tensors agree:
+    assert all(torch.equal(again.bundle.weights[k], b.weights[k]) for k in b.weights)
+    p, a = lineage["sd"]["P"], lineage["sd"]["A"]
+    bb = lineage["sd"]["B"]
+    k = "net.0.bias"
+    assert _close(b.weights[k], p[k] + 0.25 * (a[k] - p[k]) + 0.25 * (bb[k] - p[k]))
+    # a CLI option overrides the file
+    r = runner.invoke(app, ["merge", "--config", str(root / "merge.yaml"), "--lambda", "1,0", "--out", str(tmp_path / "over")])
+    assert r.exit_code == 0, r.output
+    assert Bundle.load(tmp_path / "over").lineage["operation"]["params"]["lambda"] == [1.0, 0.0]
+
+
+def test_config_validation_errors_name_the_file(tmp_path):
+    f = tmp_path / "bad.yaml"
+    for body, match in (
+        ("method: linear\ninputs: [a, b]\nfoo: 1\n", r"bad.yaml: unknown key\(s\) \['foo'\]"),
+        ("method: nope\ninputs: [a, b]\n", r"bad.yaml: .*unknown merge method 'nope'"),
+        ("method: ties\ninputs: [a]\nbase: p\nparameters: {density: 0}\n", r"bad.yaml: ties: parameter 'density' must be in \(0.0"),
+        ("method: linear\ninputs: [a, b]\nparameters: {weights: [1, 2, 3]}\n", r"has 3 values for 2 inputs"),
+        ("method: ties\ninputs: [a, b]\nbase: p\nparameters: {lambda: [1, 2]}\n", r"takes one number, not one per input"),
+        ("method: [\n", r"bad.yaml: merge config is not valid YAML"),
+    ):
+        f.write_text(body)
+        with pytest.raises(SambarError, match=match):
+            read_config(f)
+
+
+def _one_line_error(r, tmp_path: Path, out: Path, needle: str) -> None:
+    assert r.exit_code == 1, r.output
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1 and needle in errors[0], r.output
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]  # no temporary left
+
+
+def test_refusals_are_one_line_and_write_nothing(lineage, tmp_path):
+    a, b, p = (_path(lineage, n) for n in "ABP")
+    out = tmp_path / "out" / "M"
+    out.parent.mkdir()
+    sd = dict(lineage["sd"]["A"])
+    sd["extra.weight"] = torch.zeros(2)
+    Bundle.create(sd, policy=POLICY).save(tmp_path / "extra")
+    sd = dict(lineage["sd"]["A"])
+    sd["net.2.bias"] = torch.zeros(4)
+    Bundle.create(sd, policy=POLICY).save(tmp_path / "shape")
+    Bundle.create(lineage["sd"]["A"], policy={"family": "mlp-gaussian", "config": {}}).save(tmp_path / "family")
+    Bundle.create(lineage["sd"]["A"], policy=POLICY).save(tmp_path / "noimp")
+    cases = [
+        (["merge", a, b, "-m", "task-arithmetic"], "--base: method task-arithmetic needs a base bundle"),
+        (["merge", a, "-m", "retain"], "--base: method retain needs a base"),
+        (["merge", a, b, "-m", "retain", "--base", p], "retain: takes at most 1 input"),
+        (["merge", a, b, "-m", "mean"], "unknown merge method 'mean'"),
+        (["merge", a, b, "-m", "linear", "--density", "0.3"], "--density: not a parameter of method linear"),
+        (["merge", a, str(tmp_path / "extra"), "-m", "linear", "--drop-importance"], "tensor names differ from"),
+        (["merge", a, str(tmp_path / "shape"), "-m", "linear", "--drop-importance"], "tensor 'net.2.bias' has shape [4]"),
+        (["merge", a, str(tmp_path / "family"), "-m", "linear", "--drop-importance"], "policy family 'mlp-gaussian' differs"),
+        (["merge", a, str(tmp_path / "noimp"), "-m", "linear", "--ancestor", p], "noimp: has no importance while"),
+        (["merge", a, str(tmp_path / "missing"), "-m", "linear"], "no such bundle directory"),
+        (["merge", a, b, "-m", "linear", "--weights", "1,x"], "--weights: expected a number"),
+    ]
+    for args, needle in cases:
+        r = runner.invoke(app, [*args, "--out", str(out)])
+        _one_line_error(r, tmp_path, out, needle)
+    # an existing output is kept unless --overwrite
+    out.mkdir()
+    (out / "keep").write_text("x")
+    r = runner.invoke(app, ["merge", a, b, "-m", "linear", "--ancestor", p, "--out", str(out)])
+    assert r.exit_code == 1 and "already exists" in r.output and (out / "keep").exists()
+    r = runner.invoke(app, ["merge", a, b, "-m", "linear", "--ancestor", p, "--out", str(out), "--overwrite"])
+    assert r.exit_code == 0 and not (out / "keep").exists()
+
+
+def test_base_that_is_not_an_ancestor_warns(lineage, tmp_path):
+    other = Bundle.create(tiny_state_dict(5), policy=POLICY, tasks=[task_entry("x", "x", "pretrain")])
+    other.save(tmp_path / "other")
+    cfg = MergeConfig("task-arithmetic", (_path(lineage, "A"), _path(lineage, "B")), base=str(tmp_path / "other"), ancestors=(_path(lineage, "P"),))
+    with pytest.warns(UserWarning, match="is not an ancestor of"):
+        res = merge(cfg, tmp_path / "M")
+    assert res.bundle.verify() == []
+    assert other.content_id in [q["content_id"] for q in res.bundle.lineage["parents"]]
+    r = runner.invoke(app, ["merge", _path(lineage, "A"), _path(lineage, "B"), "-m", "task-arithmetic", "--base", str(tmp_path / "other"),
+                            "--ancestor", _path(lineage, "P"), "--out", str(tmp_path / "M2")])
+    assert r.exit_code == 0 and "warning:" in r.output and "is not an ancestor" in r.output
+
+
+def test_config_round_trips(lineage):
+    cfg = MergeConfig("ties", ("a", "b"), base="p", parameters={"density": 0.3, "lambda": [{"prefix": "x.", "value": 2}]}, include=("x.",))
+    again = MergeConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
+    assert cfg.value("lambda", "x.w") == 2.0 and cfg.value("lambda", "y") == 1.0 and cfg.value("density", "y") == 0.3
+    with pytest.raises(Exception):
+        cfg.method = "linear"  # frozen
