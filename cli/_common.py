@@ -72,3 +72,40 @@ def human_bytes(n: int) -> str:
 
 def stdout_is_tty() -> bool:
     return sys.stdout.isatty()
+
+
+class StepProgress:
+    """A rich progress bar for training: loss, constraint violation, ‖u‖, steps/s and ETA."""
+
+    def __init__(self, description: str, total: int, enabled: bool = True):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.enabled = enabled
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[stats]}"),
+            TimeRemainingColumn(),
+            console=err_console,
+            disable=not enabled,
+            transient=False,
+        )
+        self._task = self._progress.add_task(description, total=total, stats="")
+
+    def __enter__(self) -> "StepProgress":
+        self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._progress.__exit__(*exc)
+
+    def __call__(self, step: int, total: int, metrics: dict[str, float]) -> None:
+        parts = []
+        for key, label in (("loss", "loss"), ("violation", "‖θ−z‖"), ("u_norm", "‖u‖"), ("drift", "‖θ−θ*‖"), ("steps_per_s", "it/s")):
+            if key in metrics:
+                parts.append(f"{label} {metrics[key]:.3g}")
+        self._progress.update(self._task, completed=step, total=total, stats="  ".join(parts))
+
+    def advance_to(self, done: int, total: int) -> None:
+        self._progress.update(self._task, completed=done, total=total)

@@ -1,0 +1,246 @@
+"""Finetuning methods: SAMBAR and the paper's baselines, each data + hooks in a registry.
+
+A method sees the model, the anchor θ*ᵢ₋₁ (the weights at the start of the stage), the prior
+importance Ω̄ᵢ₋₁ and the task importance Ωᵢ, and contributes up to three hooks to the one
+training loop in :mod:`sambar_artifacts.finetune`: ``augment_gradients`` (after backward),
+``after_step`` (after the optimizer step) and ``finish`` (a post-hoc transform, RETAIN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from .errors import TrainingError
+from .sambar import Sambar
+
+Tensors = Mapping[str, torch.Tensor]
+
+
+@dataclass
+class Method:
+    """Base class: plain SFT (no hooks). Subclasses add hyperparameters as dataclass fields."""
+
+    name: ClassVar[str] = "sft"
+    needs_importance: ClassVar[bool] = False
+    needs_replay: ClassVar[bool] = False
+    description: ClassVar[str] = "supervised finetuning on the new task, no protection against forgetting"
+
+    def __post_init__(self) -> None:
+        self._params: dict[str, nn.Parameter] = {}
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """The method's hyperparameters, recorded in the bundle."""
+        return dataclasses.asdict(self)
+
+    def start(self, model: nn.Module, anchor: Tensors, prior_importance: Tensors | None, task_importance: Tensors | None) -> None:
+        """Set up for a stage starting at θ = ``anchor``."""
+        self._params = {k: p for k, p in model.named_parameters() if p.requires_grad}
+
+    def augment_gradients(self) -> None:
+        """Modify gradients after backward, before the optimizer step."""
+
+    def after_step(self) -> None:
+        """Called after every optimizer step."""
+
+    def finish(self, model: nn.Module) -> None:
+        """Transform the weights once training ends."""
+
+    def metrics(self) -> dict[str, float]:
+        return {}
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        """Tensors to checkpoint (besides model and optimizer)."""
+        return {}
+
+    def state_scalars(self) -> dict[str, Any]:
+        return {}
+
+    def load_state(self, tensors: Tensors, scalars: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_tensors` / :meth:`state_scalars`."""
+
+
+@dataclass
+class SFT(Method):
+    pass
+
+
+@dataclass
+class _FixedPenalty(Method):
+    """λ Σ F (θ − θ*)²; gradient 2λ F (θ − θ*) added after backward."""
+
+    lam: float = 0.02
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.lam > 0:
+            raise TrainingError(f"--lam must be > 0, got {self.lam}")
+        self._anchor: dict[str, torch.Tensor] = {}
+        self._f: dict[str, torch.Tensor] | None = None
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        super().start(model, anchor, prior_importance, task_importance)
+        self._anchor = {k: anchor[k].detach().float().clone() for k in self._params}
+
+    @torch.no_grad()
+    def augment_gradients(self) -> None:
+        for k, p in self._params.items():
+            d = p.detach().float() - self._anchor[k]
+            if self._f is not None:
+                d.mul_(self._f[k])
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            p.grad.add_(d.to(p.grad.dtype), alpha=2 * self.lam)
+
+    @torch.no_grad()
+    def metrics(self) -> dict[str, float]:
+        drift = sum(float((p.detach().float() - self._anchor[k]).square().sum()) for k, p in self._params.items())
+        return {"drift": drift**0.5}
+
+
+@dataclass
+class L2(_FixedPenalty):
+    name: ClassVar[str] = "l2"
+    description: ClassVar[str] = "fixed penalty λ‖θ − θ*ᵢ₋₁‖²"
+
+
+@dataclass
+class EWC(_FixedPenalty):
+    """EWC's penalty with F = Ω̄ᵢ₋₁ by default: the Fisher of the tasks to protect, which the
+    bundle carries. ``fisher="task"`` uses the stage-start Fisher of the current data instead
+    (what the paper's wording, "estimated at the start of each stage", suggests)."""
+
+    name: ClassVar[str] = "ewc"
+    needs_importance: ClassVar[bool] = True
+    description: ClassVar[str] = "fixed penalty λ Σ F (θ − θ*ᵢ₋₁)², F = Ω̄ (or the stage-start Fisher)"
+    fisher: str = "prior"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.fisher not in ("prior", "task"):
+            raise TrainingError(f"--ewc-fisher must be 'prior' or 'task', got {self.fisher!r}")
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        super().start(model, anchor, prior_importance, task_importance)
+        source = prior_importance if self.fisher == "prior" else task_importance
+        if source is None:
+            raise TrainingError("ewc needs importance (make one with `sambar fisher` or `sambar pretrain`)")
+        self._f = {k: source[k].detach().float() for k in self._params}
+
+
+@dataclass
+class SambarMethod(Method):
+    """SAMBAR, Algorithm 1 exactly (importance-weighted anchor, method of multipliers)."""
+
+    name: ClassVar[str] = "sambar"
+    needs_importance: ClassVar[bool] = True
+    description: ClassVar[str] = "Algorithm 1: importance-weighted anchor enforced by the method of multipliers"
+    rho: float = 0.02
+    eps: float = 1e-8
+    use_importance: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.rho > 0:
+            raise TrainingError(f"--rho must be > 0, got {self.rho}")
+        if not self.eps > 0:
+            raise TrainingError(f"--eps must be > 0, got {self.eps}")
+        self._sambar: Sambar | None = None
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        super().start(model, anchor, prior_importance, task_importance)
+        self._sambar = Sambar(model, anchor, prior_importance, task_importance, rho=self.rho, eps=self.eps, use_importance=self.use_importance)
+
+    def augment_gradients(self) -> None:
+        self._sambar.augment_gradients()
+
+    def after_step(self) -> None:
+        self._sambar.dual_update()
+
+    def metrics(self) -> dict[str, float]:
+        return self._sambar.metrics()
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return self._sambar.state_dict()["tensors"]
+
+    def state_scalars(self) -> dict[str, Any]:
+        s = self._sambar.state_dict()
+        return {k: v for k, v in s.items() if k != "tensors"}
+
+    def load_state(self, tensors, scalars) -> None:
+        self._sambar.load_state_dict({**scalars, "tensors": tensors})
+
+
+@dataclass
+class SambarUniform(SambarMethod):
+    """SAMBAR w/o importance (eqs. 8–9): the anchor is θ*ᵢ₋₁ itself."""
+
+    name: ClassVar[str] = "sambar-uniform"
+    needs_importance: ClassVar[bool] = False
+    description: ClassVar[str] = "SAMBAR w/o importance: method of multipliers with z = θ*ᵢ₋₁"
+    use_importance: ClassVar[bool] = False
+
+
+@dataclass
+class Retain(Method):
+    """RETAIN: SFT, then θ = (1 − α) θ_start + α θ_ft."""
+
+    name: ClassVar[str] = "retain"
+    description: ClassVar[str] = "SFT, then interpolate θ = (1 − α) θ* + α θ_ft"
+    alpha: float = 0.9
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0 <= self.alpha <= 1:
+            raise TrainingError(f"--alpha must be in [0, 1], got {self.alpha}")
+        self._start: dict[str, torch.Tensor] = {}
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        super().start(model, anchor, prior_importance, task_importance)
+        self._start = {k: anchor[k].detach().clone() for k in self._params}
+
+    @torch.no_grad()
+    def finish(self, model: nn.Module) -> None:
+        for k, p in self._params.items():
+            p.mul_(self.alpha).add_(self._start[k].to(p.dtype), alpha=1 - self.alpha)
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return {f"start.{k}": v for k, v in self._start.items()}
+
+    def load_state(self, tensors, scalars) -> None:
+        for k in self._start:
+            self._start[k].copy_(tensors[f"start.{k}"])
+
+
+@dataclass
+class CoTrain(Method):
+    """Co-training (replay): batches drawn equally from the new demos and earlier tasks' demos.
+
+    An upper bound that needs the old data (``--replay DEMOS``), for benchmarks."""
+
+    name: ClassVar[str] = "cotrain"
+    needs_replay: ClassVar[bool] = True
+    description: ClassVar[str] = "replay: half of every batch from earlier tasks' demos (needs old data)"
+
+
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, Retain, CoTrain)}
+
+
+def get_method(name: str, **hyperparameters: Any) -> Method:
+    """Instantiate a registered method with the hyperparameters it accepts (others are ignored).
+
+    Raises:
+        TrainingError: Unknown method name or an invalid hyperparameter.
+    """
+    try:
+        cls = METHODS[name]
+    except KeyError:
+        raise TrainingError(f"--method: unknown method {name!r}; choose one of {', '.join(METHODS)}") from None
+    accepted = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in hyperparameters.items() if k in accepted and v is not None})
+

@@ -1,0 +1,120 @@
+"""The built-in policy of the embedded default: a task-conditioned Gaussian MLP on state.
+
+The task enters as a fixed-size embedding of its language instruction (signed feature hashing
+of words and word pairs), so learning a new task never changes the architecture: a new
+instruction is just a new input. No tokenizer or model is downloaded.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import re
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import SambarError
+from . import PolicyFamily
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@functools.lru_cache(maxsize=4096)
+def _embed(text: str, dim: int) -> tuple[float, ...]:
+    words = re.findall(r"[a-z0-9]+", text.lower())
+    feats = words + [f"{a} {b}" for a, b in zip(words, words[1:])]
+    vec = [0.0] * dim
+    for f in feats:
+        h = int.from_bytes(hashlib.blake2b(f.encode(), digest_size=8).digest(), "little")
+        vec[h % dim] += 1.0 if (h >> 32) & 1 else -1.0
+    norm = math.sqrt(sum(v * v for v in vec)) or 1.0
+    return tuple(v / norm for v in vec)
+
+
+def embed_instruction(text: str, dim: int = 64) -> np.ndarray:
+    """A deterministic unit-norm embedding of an instruction (signed hashing of words and bigrams)."""
+    return np.asarray(_embed(text, dim), dtype=np.float32)
+
+
+class MLPGaussian(nn.Module):
+    """MLP over [normalized state, instruction embedding] with a diagonal Gaussian action head."""
+
+    def __init__(self, obs_dim: int, act_dim: int, text_dim: int = 64, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim + text_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.trunk = nn.Sequential(*layers)
+        self.mean = nn.Linear(width, act_dim)
+        self.log_std = nn.Linear(width, act_dim)
+        # Normalization statistics are buffers: stored in the bundle's weights without importance,
+        # i.e. frozen during finetuning (see SPEC.md).
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def forward(self, obs: torch.Tensor, text: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([(obs - self.obs_mean) / self.obs_std, text], dim=-1)
+        h = self.trunk(x)
+        return self.mean(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+class MLPGaussianFamily(PolicyFamily):
+    """``mlp-gaussian``: the embedded default's policy (Meta-World state, 4-D actions)."""
+
+    name = "mlp-gaussian"
+    loss_name = "gaussian-nll"
+
+    def default_config(self, obs_dim: int, act_dim: int, **overrides: Any) -> dict[str, Any]:
+        cfg = {"obs_dim": obs_dim, "act_dim": act_dim, "text_dim": 64, "text_scale": 4.0, "hidden": [256, 256]}
+        cfg.update(overrides)
+        return cfg
+
+    def build(self, config: dict[str, Any]) -> nn.Module:
+        try:
+            model = MLPGaussian(int(config["obs_dim"]), int(config["act_dim"]), int(config.get("text_dim", 64)), tuple(int(h) for h in config.get("hidden", (256, 256))))
+            model.text_dim = int(config.get("text_dim", 64))
+            model.text_scale = float(config.get("text_scale", 4.0))
+            return model
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SambarError(f"policy config for mlp-gaussian is invalid ({exc!r}); it needs obs_dim, act_dim, text_dim, hidden") from None
+
+    def io_dims(self, config: dict[str, Any]) -> tuple[int, int]:
+        return int(config["obs_dim"]), int(config["act_dim"])
+
+    def _text(self, model: MLPGaussian, instructions: list[str]) -> torch.Tensor:
+        dim = model.text_dim
+        cache: dict[str, np.ndarray] = {}
+        rows = [cache.setdefault(s, embed_instruction(s, dim)) for s in instructions]
+        # Unit-norm embeddings are small next to standardized state; scale to a comparable range.
+        return torch.from_numpy(np.stack(rows)) * model.text_scale if rows else torch.zeros(0, dim)
+
+    def dataset(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray, instructions: list[str]) -> dict[str, torch.Tensor]:
+        return {
+            "obs": torch.as_tensor(observations, dtype=torch.float32),
+            "text": self._text(model, instructions),
+            "action": torch.as_tensor(actions, dtype=torch.float32),
+        }
+
+    def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        mean, log_std = model(batch["obs"], batch["text"])
+        z = (batch["action"] - mean) * torch.exp(-log_std)
+        nll = 0.5 * z.square() + log_std + 0.5 * math.log(2 * math.pi)
+        return nll.sum(-1).mean()
+
+    def fit_normalization(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray) -> None:
+        obs = torch.as_tensor(observations, dtype=torch.float32)
+        with torch.no_grad():
+            model.obs_mean.copy_(obs.mean(0))
+            model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
+
+    @torch.no_grad()
+    def act(self, model: nn.Module, observations: np.ndarray, instructions: list[str]) -> np.ndarray:
+        obs = torch.as_tensor(np.asarray(observations), dtype=torch.float32)
+        mean, _ = model(obs, self._text(model, list(instructions)))
+        return mean.clamp(-1.0, 1.0).numpy()

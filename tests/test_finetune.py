@@ -1,0 +1,173 @@
+"""One training stage end to end: `sambar fisher` / `sambar finetune`, methods, Ω̄ update, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.demos import write_demos
+from sambar_artifacts.errors import DemoError, SambarError, TrainingError
+from sambar_artifacts.finetune import TrainConfig, finetune, fisher, pretrain
+from sambar_cli.main import app
+
+from .factories import synthetic_demos
+
+runner = CliRunner()
+FAST = dict(fisher_batches=4, batch_size=32)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A pretrained 2-task bundle and a new task's demos on disk (real LeRobot v3 files)."""
+    root = tmp_path_factory.mktemp("world")
+    pre = synthetic_demos({"a-v3": "do task a", "b-v3": "do task b"}, episodes=3)
+    new = synthetic_demos({"c-v3": "do task c"}, episodes=3, seed=7)
+    write_demos(root / "new-demos", list(new.episodes()))
+    write_demos(root / "old-demos", list(pre.episodes()))
+    pretrain(pre, out=root / "pre", config=TrainConfig(steps=150, lr=1e-3, **FAST), policy_config={"hidden": [32, 32]})
+    return root
+
+
+def test_pretrain_records_m_tasks_and_mean_importance(world):
+    b = Bundle.load(world / "pre")
+    assert b.verify() == []
+    assert b.task_count.pretrain == 2 and b.task_count.finetune == 0
+    prov = b.manifest.importance_provenance
+    assert prov["task_count"] == 2 and prov["loss"] == "gaussian-nll" and prov["num_batches"] == 4
+    assert set(b.importance) == {k for k in b.weights if not k.startswith("obs_")}  # buffers are frozen
+
+
+def test_cli_finetune_end_to_end_updates_importance_with_eq_11(world, tmp_path):
+    out = tmp_path / "ft"
+    r = runner.invoke(app, ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3",
+                            "--method", "sambar", "--steps", "60", "--fisher-batches", "4", "--batch-size", "32",
+                            "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(app, ["verify", str(out)]).exit_code == 0
+    child, parent = Bundle.load(out), Bundle.load(world / "pre")
+    assert child.task_count.pretrain == 2 and child.task_count.finetune == 1
+    entry = child.tasks[-1]
+    assert entry["name"] == "c-v3" and entry["instruction"] == "do task c" and entry["role"] == "finetune"
+    assert entry["demos"]["sha256"] and entry["demos"]["episodes"] == 3
+    assert entry["hyperparameters"]["method"]["rho"] == 0.02 and entry["hyperparameters"]["steps"] == 60
+    assert child.lineage["parents"][0]["content_id"] == parent.content_id
+    assert child.lineage["operation"] == {"kind": "finetune", "method": "sambar", "params": child.lineage["operation"]["params"]}
+    # Ω̄₁ = (m Ω̄₀ + Ω₁) / (m + 1), Ω₁ estimated at θ*₀ on the new demos with the same draw
+    omega, _ = fisher(parent, world / "new-demos", TrainConfig(**FAST))
+    for k, v in omega.items():
+        expected = (2 * parent.importance[k] + v) / 3
+        torch.testing.assert_close(child.importance[k], expected, rtol=1e-5, atol=1e-12)
+    assert child.manifest.importance_provenance["task_count"] == 3
+    assert (tmp_path / "ft.metrics.jsonl").read_text().count("\n") >= 1
+    # weights moved, frozen buffers did not
+    assert not torch.equal(child.weights["mean.weight"], parent.weights["mean.weight"])
+    assert torch.equal(child.weights["obs_mean"], parent.weights["obs_mean"])
+
+
+def test_cli_fisher_writes_importance_with_provenance(world, tmp_path):
+    out = tmp_path / "omega.safetensors"
+    r = runner.invoke(app, ["fisher", str(world / "pre"), "--data", str(world / "new-demos"), "--out", str(out), "--batches", "3"])
+    assert r.exit_code == 0, r.output
+    from safetensors import safe_open
+
+    with safe_open(str(out), "pt") as f:
+        meta = json.loads(f.metadata()["sambar_provenance"])
+        assert meta["num_batches"] == 3 and meta["granularity"] == "batch"
+        assert all(f.get_tensor(k).dtype == torch.float32 for k in f.keys())
+
+
+@pytest.mark.parametrize("method", ["sft", "l2", "ewc", "sambar-uniform", "retain"])
+def test_every_method_produces_a_valid_bundle(world, tmp_path, method):
+    child = finetune(world / "pre", world / "new-demos", task="c-v3", method=method, out=tmp_path / method, config=TrainConfig(steps=20, **FAST))
+    assert Bundle.load(tmp_path / method).verify() == []
+    assert child.tasks[-1]["method"] == method
+
+
+def test_retain_interpolates_between_start_and_sft(world, tmp_path):
+    cfg = TrainConfig(steps=30, **FAST)
+    parent = Bundle.load(world / "pre")
+    sft = finetune(parent, world / "new-demos", task="c-v3", method="sft", out=tmp_path / "sft", config=cfg)
+    ret = finetune(parent, world / "new-demos", task="c-v3", method="retain", method_params={"alpha": 0.25}, out=tmp_path / "ret", config=cfg)
+    k = "mean.weight"
+    expected = 0.75 * parent.weights[k] + 0.25 * sft.weights[k]
+    torch.testing.assert_close(ret.weights[k], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_cotrain_uses_replay(world, tmp_path):
+    with pytest.raises(TrainingError, match="needs --replay"):
+        finetune(world / "pre", world / "new-demos", task="c-v3", method="cotrain", out=tmp_path / "x", config=TrainConfig(steps=5, **FAST))
+    child = finetune(world / "pre", world / "new-demos", task="c-v3", method="cotrain", replay=world / "old-demos", out=tmp_path / "co", config=TrainConfig(steps=10, **FAST))
+    assert child.task_count.finetune == 1
+
+
+def test_bad_inputs_write_nothing(world, tmp_path):
+    out = tmp_path / "never"
+    cfg = TrainConfig(steps=5, **FAST)
+    with pytest.raises(SambarError, match="already in the task ledger"):
+        finetune(world / "pre", world / "new-demos", task="a-v3", out=out, config=cfg)
+    with pytest.raises(TrainingError, match="--rho must be > 0"):
+        finetune(world / "pre", world / "new-demos", task="c-v3", method_params={"rho": 0}, out=out, config=cfg)
+    with pytest.raises(TrainingError, match="--eps must be > 0"):
+        finetune(world / "pre", world / "new-demos", task="c-v3", method_params={"eps": -1.0}, out=out, config=cfg)
+    wrong = synthetic_demos({"d-v3": "do d"}, obs_dim=12)
+    with pytest.raises(DemoError, match="observation size 12 does not match the policy's 39"):
+        finetune(world / "pre", wrong, task="d-v3", out=out, config=cfg)
+    with pytest.raises(TrainingError, match="loss is nan"):
+        finetune(world / "pre", world / "new-demos", task="c-v3", method="sft", out=out, config=TrainConfig(steps=50, lr=1e30, **FAST))
+    assert not out.exists()
+    # a bundle without importance cannot run sambar, and the message says what makes one
+    no_imp = Bundle.load(world / "pre")
+    stripped = Bundle.create(no_imp.weights, policy=no_imp.policy, tasks=no_imp.tasks, task_count=no_imp.task_count)
+    stripped.save(tmp_path / "noimp")
+    with pytest.raises(TrainingError, match="sambar fisher"):
+        finetune(tmp_path / "noimp", world / "new-demos", task="c-v3", out=out, config=cfg)
+    r = runner.invoke(app, ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--out", str(out), "--rho", "-1", "--no-progress"])
+    assert r.exit_code == 1 and "--rho must be > 0" in r.output and not out.exists()
+
+
+def test_deterministic_under_seed(world, tmp_path):
+    cfg = TrainConfig(steps=25, **FAST)
+    a = finetune(world / "pre", world / "new-demos", task="c-v3", out=tmp_path / "a", config=cfg)
+    b = finetune(world / "pre", world / "new-demos", task="c-v3", out=tmp_path / "b", config=cfg)
+    assert all(torch.equal(a.weights[k], b.weights[k]) for k in a.weights)
+
+
+def test_killed_run_resumes_bit_identical(world, tmp_path):
+    common = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--method", "sambar",
+              "--steps", "1500", "--fisher-batches", "4", "--batch-size", "32", "--checkpoint-every", "100", "--no-progress"]
+    exe = [sys.executable, "-m", "sambar_cli.main"]
+    # uninterrupted reference
+    assert subprocess.run([*exe, *common, "--out", str(tmp_path / "ref")], capture_output=True).returncode == 0
+    # a run killed after its first checkpoints
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*exe, *common, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = tmp_path / "killed.ckpt" / "state.json"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (ckpt.exists() and json.loads(ckpt.read_text())["step"] >= 200):
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists() and not out.exists(), "the run should have been killed mid-way"
+    step = json.loads(ckpt.read_text())["step"]
+    assert 200 <= step < 1500
+    r = subprocess.run([*exe, *common, "--out", str(out), "--resume"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ref, res = Bundle.load(tmp_path / "ref"), Bundle.load(out)
+    for k in ref.weights:
+        assert torch.equal(ref.weights[k], res.weights[k]), k
+    for k in ref.importance:
+        assert torch.equal(ref.importance[k], res.importance[k]), k
+    lines_ref = (tmp_path / "ref.metrics.jsonl").read_text().splitlines()
+    lines_res = (tmp_path / "killed.metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["loss"] for x in lines_ref] == [json.loads(x)["loss"] for x in lines_res]
+    assert not (tmp_path / "killed.ckpt").exists()  # cleaned up after success
