@@ -8,11 +8,13 @@ source and hashed while they are written, without holding a shard in memory.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
 import queue
 import struct
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -258,8 +260,35 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
     return memoryview(t.reshape(-1).view(torch.uint8).numpy())
 
 
+_CHUNK = 16 << 20  # bytes per write and per hash update
+_WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes
+_SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, do not wait
+
+
+def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
+    """libc's ``sync_file_range`` on Linux (``os`` does not expose it), else ``None``."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).sync_file_range  # CDLL calls release the GIL
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_sync_file_range = _load_sync_file_range()
+
+
 class _HashingSink:
-    """Writes to a file while a second thread hashes the same bytes (hashlib releases the GIL)."""
+    """Writes to a file while a second thread hashes the same bytes (hashlib releases the GIL).
+
+    After every chunk it asks the kernel to start writing the new pages to disk
+    (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only), so that the disk works while the
+    rest is written and hashed, instead of all at once in the final ``fsync``. That is only a
+    hint: durability still comes from the caller's ``fsync``.
+    """
 
     def __init__(self, fh: Any):
         self._fh = fh
@@ -268,6 +297,7 @@ class _HashingSink:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
         self.size = 0
+        self._kicked = 0  # bytes up to which writeback was started
 
     def _run(self) -> None:
         while True:
@@ -280,14 +310,15 @@ class _HashingSink:
         self._q.put(data)
         self._fh.write(data)
         self.size += len(data)
+        if _sync_file_range is not None and self.size - self._kicked >= _WRITEBACK_BYTES:
+            self._fh.flush()  # a no-op after a large write, which bypasses the buffer
+            _sync_file_range(self._fh.fileno(), self._kicked, self.size - self._kicked, _SYNC_FILE_RANGE_WRITE)
+            self._kicked = self.size
 
     def finish(self) -> str:
         self._q.put(None)
         self._thread.join()
         return self._sha.hexdigest()
-
-
-_CHUNK = 64 << 20
 
 
 def write_safetensors(
@@ -324,10 +355,10 @@ def write_safetensors(
                 buf = _tensor_bytes(t)
                 for i in range(0, len(buf), _CHUNK):
                     sink.write(buf[i : i + _CHUNK])
+            fh.flush()
+            os.fsync(fh.fileno())  # while the hashing thread finishes the last chunks
         finally:
             digest = sink.finish()
-        fh.flush()
-        os.fsync(fh.fileno())
     return sink.size, digest
 
 
