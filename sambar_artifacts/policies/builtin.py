@@ -96,9 +96,9 @@ class MLPGaussianFamily(PolicyFamily):
 
     def dataset(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray, instructions: list[str]) -> dict[str, torch.Tensor]:
         return {
-            "obs": torch.as_tensor(observations, dtype=torch.float32),
+            "obs": torch.tensor(np.asarray(observations), dtype=torch.float32),  # copies: demo arrays may be read-only
             "text": self._text(model, instructions),
-            "action": torch.as_tensor(actions, dtype=torch.float32),
+            "action": torch.tensor(np.asarray(actions), dtype=torch.float32),
         }
 
     def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -108,13 +108,13 @@ class MLPGaussianFamily(PolicyFamily):
         return nll.sum(-1).mean()
 
     def fit_normalization(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray) -> None:
-        obs = torch.as_tensor(observations, dtype=torch.float32)
+        obs = torch.tensor(np.asarray(observations), dtype=torch.float32)
         with torch.no_grad():
             model.obs_mean.copy_(obs.mean(0))
             model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
 
     @torch.no_grad()
     def act(self, model: nn.Module, observations: np.ndarray, instructions: list[str]) -> np.ndarray:
-        obs = torch.as_tensor(np.asarray(observations), dtype=torch.float32)
+        obs = torch.from_numpy(np.array(observations, dtype=np.float32))  # a copy: rollout buffers may be read-only
         mean, _ = model(obs, self._text(model, list(instructions)))
         return mean.clamp(-1.0, 1.0).numpy()

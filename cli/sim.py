@@ -1,0 +1,234 @@
+"""`sambar demos generate`, `sambar pretrain`, `sambar eval`, `sambar quickstart`: the simulator side."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.demos import concat_demos, load_demos, write_demos
+from sambar_artifacts.errors import SambarError
+from sambar_artifacts.evaluate import plot_task_success
+from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
+from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
+from sambar_artifacts.sim import get_suite
+
+from ._common import StepProgress, console, err_console, handle_errors
+
+app = typer.Typer()
+demos_app = typer.Typer(help="Make demonstration sets.", no_args_is_help=True)
+
+
+def _stage_bars(enabled: bool):
+    """A factory of one progress bar per stage, each closed when the next one starts."""
+    state: dict = {"bar": None}
+
+    def stage(description: str, total: int):
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
+        bar = StepProgress(description, total, enabled=enabled).__enter__()
+        state["bar"] = bar
+        return lambda done, total_=total: bar.advance_to(done, total_)
+
+    def close() -> None:
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
+            state["bar"] = None
+
+    return stage, close
+
+
+@demos_app.command("generate")
+@handle_errors
+def demos_generate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (LeRobotDataset v3).")],
+    task: Annotated[list[str], typer.Option("--task", help="Task name (repeat or comma-separate for several).")],
+    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 50,
+    seed: Annotated[int, typer.Option(help="Demo seed (demo goals never overlap evaluation goals).")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Record scripted-expert demonstrations (successful episodes only) with each task's instruction."""
+    s = get_suite(suite)
+    tasks = s.resolve_tasks([t for item in task for t in item.split(",") if t])
+    if out.exists() and not overwrite:
+        raise SambarError(f"{out}: dataset directory already exists (pass --overwrite to replace it)")
+    all_eps, stats = [], []
+    stage, close = _stage_bars(progress)
+    try:
+        for t in tasks:
+            eps, st = s.generate_demos(t, episodes, seed, progress=stage(f"demos {t}", episodes))
+            all_eps += eps
+            stats.append({k: v for k, v in st.items() if k != "goals"})
+    finally:
+        close()
+    write_demos(out, all_eps, overwrite=overwrite, extra_info={"generation": stats})
+    for st in stats:
+        console.print(f"{st['task']}: kept {st['kept']} of {st['attempted']} expert episodes ({st['failed']} failed), {st['frames']} frames", highlight=False)
+    console.print(f"[green]wrote[/] {out}", highlight=False)
+
+
+@app.command("pretrain")
+@handle_errors
+def pretrain(
+    out: Annotated[Path, typer.Option("--out", "-o", help="The pretrained bundle's directory.")],
+    tasks: Annotated[str, typer.Option(help="mt10, all, or comma-separated task names.")] = "mt10",
+    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    data: Annotated[Optional[Path], typer.Option(help="Use this demo set instead of generating demos.")] = None,
+    episodes: Annotated[int, typer.Option(help="Demo episodes per task to generate.")] = 50,
+    demo_seed: Annotated[int, typer.Option(help="Demo seed.")] = 0,
+    steps: Annotated[int, typer.Option(help="BC optimizer steps.")] = 6000,
+    batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 128,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-3,
+    hidden: Annotated[str, typer.Option(help="Hidden layer widths of the built-in policy.")] = "256,256",
+    fisher_batches: Annotated[int, typer.Option(help="N_B per task for Ω̄₀.")] = 50,
+    seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."""
+    if out.exists() and not overwrite:
+        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    s = get_suite(suite)
+    stage, close = _stage_bars(progress)
+    try:
+        if data is not None:
+            demos = load_demos(data)
+        else:
+            names = s.resolve_tasks(tasks)
+            sets = []
+            cache = out.parent / f"{out.name}.demos"
+            for t in names:
+                path = cache / t
+                if not path.exists():
+                    eps, _ = s.generate_demos(t, episodes, demo_seed, progress=stage(f"demos {t}", episodes))
+                    write_demos(path, eps)
+                sets.append(load_demos(path))
+            demos = concat_demos(sets)
+        bar = stage("pretrain (multi-task BC)", steps)
+        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
+        bundle = run_pretrain(
+            demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]},
+            progress=lambda st, n, m: bar(st, n),
+        )
+    finally:
+        close()
+    console.print(f"[green]wrote[/] {out}: {bundle.task_count.pretrain} pretraining tasks with Ω̄₀ ({bundle.content_id})", highlight=False, soft_wrap=True)
+
+
+def _pct(m: dict | None) -> str:
+    if not m:
+        return "–"
+    return f"{100 * m['mean']:.1f}" + (f" ± {100 * m['ci']:.1f}" if m.get("ci") is not None else "")
+
+
+@app.command("eval")
+@handle_errors
+def eval_(
+    bundle: Annotated[Path, typer.Argument(help="Bundle to evaluate.")],
+    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    tasks: Annotated[str, typer.Option(help="all | pretrain | finetune | comma-separated names.")] = "all",
+    episodes: Annotated[int, typer.Option(help="Episodes per task and seed.")] = 10,
+    seeds: Annotated[int, typer.Option(help="Evaluation seeds (0..N-1).")] = 5,
+    against: Annotated[Optional[Path], typer.Option(help="Parent bundle: report per-task drops against its recorded (or a fresh) evaluation.")] = None,
+    max_drop: Annotated[Optional[float], typer.Option(help="Fail (exit 1) if any parent task drops more than this many points.")] = None,
+    min_pretrain_sr: Annotated[Optional[float], typer.Option(help="Fail if Pretrain SR is below this fraction.")] = None,
+    min_finetune_sr: Annotated[Optional[float], typer.Option(help="Fail if Finetune SR is below this fraction.")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="Rollout worker processes (default: all cores).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the evaluation record (and gate) as JSON.")] = False,
+    plot: Annotated[Optional[Path], typer.Option(help="Write a PNG bar chart of per-task SR.")] = None,
+    record: Annotated[bool, typer.Option(help="Record the evaluation in the bundle's manifest.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."""
+    b = Bundle.load(bundle)
+    stage, close = _stage_bars(progress and not as_json)
+    parent_rec = None
+    try:
+        rec = evaluate_bundle(b, suite=suite, tasks=tasks, episodes=episodes, seeds=seeds, workers=workers, record=record,
+                              progress=stage(f"evaluate {bundle.name}", 1))
+        if against is not None:
+            parent = Bundle.load(against)
+            parent_tasks = [t["name"] for t in parent.tasks if t["name"] in rec["per_task"]] or None
+            parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes)
+            if parent_rec is None:
+                parent_rec = evaluate_bundle(parent, suite=suite, tasks=parent_tasks or tasks, episodes=episodes, seeds=seeds,
+                                             workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1))
+                try:
+                    parent.record_evaluation(parent_rec)
+                except OSError:
+                    pass  # a read-only parent is fine: the fresh result is used either way
+    finally:
+        close()
+    if (max_drop is not None) and against is None:
+        raise SambarError("--max-drop needs --against PARENT")
+    broken = check_retention(rec, parent_rec, max_drop=max_drop, min_pretrain_sr=min_pretrain_sr, min_finetune_sr=min_finetune_sr)
+    if plot is not None:
+        plot_task_success(rec, plot, title=f"{bundle.name} ({suite}, {episodes} episodes × {len(rec['seeds'])} seeds)")
+    if as_json:
+        typer.echo(json.dumps({"evaluation": rec, "parent": parent_rec, "gate": {"passed": not broken, "violations": broken}}, indent=2))
+    else:
+        t = Table(title=f"{bundle} on {suite}: {episodes} episodes × {len(rec['seeds'])} seeds, SR % (mean ± 95% CI)")
+        for col in ("task", "role", "SR"):
+            t.add_column(col)
+        if parent_rec:
+            t.add_column("parent")
+            t.add_column("drop")
+        pre_set = set(rec["pretrain_tasks"])
+        for name, v in rec["per_task"].items():
+            row = [name, "pretrain" if name in pre_set else "finetune", _pct({"mean": v["sr"], "ci": v["ci"]})]
+            if parent_rec:
+                p = parent_rec["per_task"].get(name)
+                row += [f"{100 * p['sr']:.1f}" if p else "–", f"{100 * (p['sr'] - v['sr']):+.1f}" if p else "–"]
+            t.add_row(*row)
+        console.print(t)
+        m = rec["metrics"]
+        console.print(f"Pretrain SR {_pct(m['pretrain_sr'])}   Finetune SR {_pct(m['finetune_sr'])}   Weighted Avg SR {_pct(m['weighted_avg_sr'])}", highlight=False)
+    if broken:
+        for msg in broken:
+            err_console.print(f"[bold red]gate:[/] {msg}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
+
+
+@app.command("quickstart")
+@handle_errors
+def quickstart(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (bundles, demos, summary table and plot).")] = Path("quickstart-out"),
+    pretrain_tasks: Annotated[Optional[str], typer.Option(help="Comma-separated pretraining tasks.")] = None,
+    new_task: Annotated[Optional[str], typer.Option(help="The new task to learn.")] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="Evaluation episodes per task and seed.")] = None,
+    seeds: Annotated[Optional[int], typer.Option(help="Evaluation seeds.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Retrain bundles that already exist in OUT (demos are reused).")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft and sambar → evaluate → compare."""
+    from dataclasses import replace
+
+    from sambar_artifacts import quickstart as qs
+
+    cfg = qs.QuickstartConfig()
+    if pretrain_tasks:
+        cfg = replace(cfg, pretrain_tasks=qs.task_list(pretrain_tasks))
+    if new_task:
+        cfg = replace(cfg, new_task=new_task)
+    if episodes:
+        cfg = replace(cfg, eval_episodes=episodes)
+    if seeds:
+        cfg = replace(cfg, eval_seeds=seeds)
+    stage, close = _stage_bars(progress)
+    try:
+        summary = qs.run(out, cfg, stage=stage, overwrite=overwrite)
+    finally:
+        close()
+    t = Table(title=f"after learning {cfg.new_task}: SR % (mean ± 95% CI over {cfg.eval_seeds} seeds × {cfg.eval_episodes} episodes)")
+    for col in ("bundle", "Pretrain SR", f"Finetune SR ({cfg.new_task})", "Weighted Avg SR"):
+        t.add_column(col)
+    for name, r in summary["results"].items():
+        t.add_row(name, _pct(r["pretrain_sr"]), _pct(r["finetune_sr"]), _pct(r["weighted_avg_sr"]))
+    console.print(t)
+    console.print(f"bundles, summary.md and summary.png in {out}", highlight=False)

@@ -1,0 +1,73 @@
+"""The simulator side end to end on real MuJoCo: demos → pretrain → eval, and the retention gate."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.demos import load_demos
+from sambar_cli.main import app
+
+pytest.importorskip("metaworld")
+
+runner = CliRunner()
+TASKS = "reach-v3,button-press-topdown-v3"
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A 2-task pretrained bundle (real scripted-expert demos, real BC) and a forgetful child."""
+    root = tmp_path_factory.mktemp("toy")
+    r = runner.invoke(app, ["demos", "generate", "--task", TASKS, "--episodes", "15", "--out", str(root / "demos"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["pretrain", "--data", str(root / "demos"), "--steps", "2500", "--fisher-batches", "5",
+                            "--hidden", "128,128", "--out", str(root / "pre"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["demos", "generate", "--task", "drawer-close-v3", "--episodes", "10", "--out", str(root / "new"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    # plain SFT at a high learning rate: the classic way to forget
+    r = runner.invoke(app, ["finetune", str(root / "pre"), "--data", str(root / "new"), "--task", "drawer-close-v3", "--method", "sft",
+                            "--lr", "3e-3", "--steps", "1500", "--fisher-batches", "5", "--out", str(root / "forgot"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    return root
+
+
+def test_demos_are_a_readable_dataset_with_instructions(toy):
+    d = load_demos(toy / "demos")
+    assert d.num_episodes == 30 and set(d.task_names) == set(TASKS.split(","))
+    assert "reach" in d.instructions[d.task_names.index("reach-v3")]
+    info = json.loads((toy / "demos" / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 30
+
+
+def test_pretrained_policy_reaches_expert_behaviour_on_a_task(toy):
+    r = runner.invoke(app, ["eval", str(toy / "pre"), "--episodes", "5", "--seeds", "2", "--json", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    per_task = out["evaluation"]["per_task"]
+    assert set(per_task) == set(TASKS.split(","))
+    assert max(v["sr"] for v in per_task.values()) >= 0.8, per_task
+    # the evaluation was recorded in the manifest, and the bundle still verifies
+    b = Bundle.load(toy / "pre")
+    assert b.manifest.evaluations[-1]["episodes"] == 5 and b.verify() == []
+
+
+def test_gate_fails_a_bundle_that_forgot_and_passes_its_parent(toy, tmp_path):
+    r = runner.invoke(app, ["eval", str(toy / "forgot"), "--tasks", "pretrain", "--episodes", "5", "--seeds", "2",
+                            "--against", str(toy / "pre"), "--max-drop", "20", "--no-progress"])
+    assert r.exit_code == 1, r.output
+    assert "dropped" in r.output and ("reach-v3" in r.output or "button-press-topdown-v3" in r.output)
+    r = runner.invoke(app, ["eval", str(toy / "pre"), "--episodes", "5", "--seeds", "2",
+                            "--against", str(toy / "pre"), "--max-drop", "20", "--plot", str(tmp_path / "sr.png"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "sr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unknown_tasks_and_mismatched_policies_are_refused(toy, tmp_path):
+    r = runner.invoke(app, ["eval", str(toy / "pre"), "--tasks", "fly-to-moon-v3", "--no-progress"])
+    assert r.exit_code == 1 and "fly-to-moon-v3" in r.output and "reach-v3" in r.output
+    r = runner.invoke(app, ["demos", "generate", "--task", "nope-v3", "--out", str(tmp_path / "x"), "--no-progress"])
+    assert r.exit_code == 1 and not (tmp_path / "x").exists()
