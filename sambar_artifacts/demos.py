@@ -923,11 +923,7 @@ def load_demos(path: str | Path) -> DemoSet:
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise DemoError(f"{where}: {name} has NaN/inf in {int(bad.sum())} frames (first: frame {row}, episode {int(ep[row])})")
-    try:
-        return DemoSet(obs, act, ep, ti, instructions, task_names, fps=fps, path=root)
-    except DemoError as exc:
-        msg = str(exc)
-        raise DemoError(msg.replace("demo set:", f"{where}:", 1)) from None
+    return DemoSet(obs, act, ep, ti, instructions, task_names, fps=fps, path=root)
 
 
 def concat_demos(sets: Sequence[DemoSet]) -> DemoSet:

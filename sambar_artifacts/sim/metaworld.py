@@ -26,6 +26,7 @@ How goals are drawn (and why demo and evaluation goals never coincide):
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import copy
 import math
@@ -438,6 +439,7 @@ class Rollouts(dict):
     workers: int = 0
     envs_per_worker: int = 0
     policy_seconds: float = 0.0
+    worker_seconds: dict | None = None
 
     def summary(self) -> dict:
         """The rollout facts as a JSON-able dict."""
@@ -447,26 +449,47 @@ class Rollouts(dict):
             "wall_seconds": round(self.wall_seconds, 3),
             "steps_per_second": round(self.steps_per_second, 1),
             "policy_seconds": round(self.policy_seconds, 3),
+            "worker_seconds": self.worker_seconds,
             "workers": self.workers,
             "envs_per_worker": self.envs_per_worker,
         }
 
 
-def _claim(counter, n_jobs: int) -> int:
-    with counter.get_lock():
-        j = counter.value
-        if j < n_jobs:
-            counter.value = j + 1
-            return j
+def _segments(n_jobs: int, n_workers: int) -> list[tuple[int, int]]:
+    """Split the (task-major) job list into one contiguous segment per worker."""
+    edges = [round(i * n_jobs / n_workers) for i in range(n_workers + 1)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _claim(cursors, segments: list[tuple[int, int]], worker: int) -> int:
+    """Next job for ``worker``: from its own segment, else taken from the others (work stealing).
+
+    Own segments keep each task's episodes on few workers, so each worker compiles few task
+    models; stealing keeps all workers busy to the end.
+    """
+    n = len(segments)
+    with cursors.get_lock():
+        for k in range(n):
+            seg = (worker + k) % n
+            j = cursors[seg]
+            if j < segments[seg][1]:
+                cursors[seg] = j + 1
+                return j
     return -1
 
 
-def _worker_main(conn, base, n_slots, jobs, tasks, counter, obs_raw, act_raw, stream, stop_on_success) -> None:
-    """Worker loop: own ``n_slots`` env slots; claim jobs from the shared counter; step on command.
+def _worker_main(
+    conn, worker, base, n_slots, jobs, tasks, cursors, segments, obs_raw, act_raw, stream, stop_on_success
+) -> None:
+    """Worker loop: own ``n_slots`` env slots; claim jobs (see :func:`_claim`); step on command.
 
-    Protocol: the worker sends ``("obs", active_slots, task_ids, finished)`` with observations
-    written into shared memory rows ``base + slot``; the main process answers ``("act",)`` once
-    actions are in shared memory, or ``("close",)``.
+    Protocol, per slot group: the worker sends ``("obs", active_slots, task_ids, finished)``
+    with the observations in shared-memory rows ``base + slot``, and the main process answers
+    ``("act",)`` once those rows' actions are in shared memory (replies come in FIFO order).
+    ``finished`` lists ``(job, success, length, goal)`` of episodes that just ended; a group
+    that ran out of jobs reports its last ones with ``("idle", finished)``. At the end the
+    worker sends ``("done", finished, clock)`` and waits for ``("close",)``. Errors are sent as
+    ``("error", traceback)``.
     """
     try:
         _quiet_experts()
@@ -478,9 +501,11 @@ def _worker_main(conn, base, n_slots, jobs, tasks, counter, obs_raw, act_raw, st
         steps: list[int] = [0] * n_slots
         succeeded: list[bool] = [False] * n_slots
         goal_of: list[list[float]] = [[] for _ in range(n_slots)]
+        # Where a worker's time goes: building envs, resetting them, stepping, waiting for actions.
+        clock = {"build": 0.0, "reset": 0.0, "step": 0.0, "wait": 0.0}
 
         def start(slot: int) -> bool:
-            j = _claim(counter, len(jobs))
+            j = _claim(cursors, segments, worker)
             if j < 0:
                 job_of[slot] = -1
                 if envs[slot] is not None:
@@ -491,25 +516,46 @@ def _worker_main(conn, base, n_slots, jobs, tasks, counter, obs_raw, act_raw, st
             if env_task[slot] != t:
                 if envs[slot] is not None:
                     envs[slot].close()
+                t0 = time.perf_counter()
                 envs[slot] = make_env(tasks[t])  # jobs are task-major, so slots rarely switch
+                clock["build"] += time.perf_counter() - t0
                 env_task[slot] = t
+            t0 = time.perf_counter()
             obs, goal = reset_env(envs[slot], tasks[t], stream, seed, ep)
+            clock["reset"] += time.perf_counter() - t0
             obs_buf[base + slot] = obs
             job_of[slot], steps[slot], goal_of[slot], succeeded[slot] = j, 0, goal.tolist(), False
             return True
 
         for s in range(n_slots):
             start(s)
+        # Two groups of slots, double-buffered: while the main process computes one group's
+        # actions, this worker steps the other group, so neither side waits for the other.
+        half = (n_slots + 1) // 2
+        groups = [g for g in (list(range(half)), list(range(half, n_slots))) if g]
         finished: list[tuple[int, bool, int, list[float]]] = []
-        while True:
-            active = [s for s in range(n_slots) if job_of[s] >= 0]
-            conn.send(("obs", active, [jobs[job_of[s]][0] for s in active], finished))
-            finished = []
-            if not active:
-                break
+        queue: collections.deque = collections.deque()
+
+        def send_group(g: int) -> None:
+            active = [s for s in groups[g] if job_of[s] >= 0]
+            if active:
+                conn.send(("obs", active, [jobs[job_of[s]][0] for s in active], finished[:]))
+                queue.append(active)
+            elif finished:
+                conn.send(("idle", finished[:]))
+            finished.clear()
+
+        for g in range(len(groups)):
+            send_group(g)
+        group_of = {s: g for g, slots in enumerate(groups) for s in slots}
+        while queue:
+            active = queue.popleft()
+            t0 = time.perf_counter()
             msg = conn.recv()
+            clock["wait"] += time.perf_counter() - t0
             if msg[0] != "act":
                 return  # closed early (the main process failed or was interrupted)
+            t0, other0 = time.perf_counter(), clock["build"] + clock["reset"]
             for s in active:
                 obs, _r, _term, trunc, info = envs[s].step(act_buf[base + s])
                 steps[s] += 1
@@ -518,6 +564,9 @@ def _worker_main(conn, base, n_slots, jobs, tasks, counter, obs_raw, act_raw, st
                 if (succeeded[s] and stop_on_success) or trunc or steps[s] >= MAX_EPISODE_STEPS:
                     finished.append((job_of[s], succeeded[s], steps[s], goal_of[s]))
                     start(s)
+            clock["step"] += time.perf_counter() - t0 - (clock["build"] + clock["reset"] - other0)
+            send_group(group_of[active[0]])
+        conn.send(("done", finished[:], clock))
         conn.recv()  # all jobs done: wait for the main process to close
     except (EOFError, KeyboardInterrupt, BrokenPipeError):
         pass
@@ -587,15 +636,17 @@ def evaluate(
     workers: int = 2,
     progress: Progress | None = None,
     *,
-    envs_per_worker: int = 4,
+    envs_per_worker: int = 8,
     torch_threads: int | None = 1,
     stop_on_success: bool = True,
 ) -> Rollouts:
     """Evaluate a batched policy on Meta-World v3.
 
-    Envs step in ``workers`` processes, ``envs_per_worker`` episodes at a time each; this
-    process calls ``act_fn`` once per worker step with that worker's batch, so the policy of one
-    worker's batch overlaps the other workers' physics. Episode ``e`` of ``seed`` uses the
+    Envs step in ``workers`` processes, ``envs_per_worker`` episodes at a time each, in two
+    half-batches per worker; this process calls ``act_fn`` once per half-batch step, and while it
+    computes one half's actions the worker steps the other half, so the policy never stalls the
+    physics (each worker claims the episodes of a contiguous task range first, so it compiles
+    few task models, and steals from the others when done). Episode ``e`` of ``seed`` uses the
     layout of (``EVAL_STREAM``, task, seed, e), so results do not depend on ``workers`` or
     ``envs_per_worker``.
 
@@ -607,7 +658,8 @@ def evaluate(
         seeds: Evaluation seeds, or an int ``n`` for seeds ``0..n-1``.
         workers: Worker processes (capped at the number of episodes).
         progress: Called as ``progress(done_episodes, total_episodes)``.
-        envs_per_worker: Env slots per worker (the act_fn batch size).
+        envs_per_worker: Env slots per worker. They step in two halves, double-buffered
+            against the policy, so ``act_fn`` sees batches of up to ``envs_per_worker / 2``.
         torch_threads: If torch is imported, its intra-op threads during the rollout (restored
             after); 1 keeps the policy from competing with the env workers for the cores.
             ``None`` leaves it alone.
@@ -646,13 +698,15 @@ def evaluate(
     act_raw = ctx.RawArray("f", total_slots * ACT_DIM)
     obs_buf = np.frombuffer(obs_raw, dtype=np.float32).reshape(total_slots, OBS_DIM)
     act_buf = np.frombuffer(act_raw, dtype=np.float32).reshape(total_slots, ACT_DIM)
-    counter = ctx.Value("q", 0)
+    segments = _segments(len(jobs), n_workers)
+    cursors = ctx.Array("q", [a for a, _ in segments])
 
     success = np.zeros(len(jobs), dtype=bool)
     lengths = np.zeros(len(jobs), dtype=np.int64)
     goals: list[list[float]] = [[] for _ in jobs]
     done = 0
     policy_s = 0.0
+    worker_clock: dict[str, float] = {}
 
     torch_mod = sys.modules.get("torch")
     prev_threads = None
@@ -669,7 +723,7 @@ def evaluate(
                 p = ctx.Process(
                     target=_worker_main,
                     args=(
-                        child, w * n_slots, n_slots, jobs, task_list, counter, obs_raw, act_raw,
+                        child, w, w * n_slots, n_slots, jobs, task_list, cursors, segments, obs_raw, act_raw,
                         EVAL_STREAM, stop_on_success,
                     ),
                     daemon=True,
@@ -691,17 +745,22 @@ def evaluate(
                 if msg[0] == "error":
                     last = msg[1].strip().splitlines()[-1]
                     raise SambarError(f"Meta-World worker failed: {last}")
-                _, active, task_ids, finished = msg
+                kind, finished = msg[0], msg[-2] if msg[0] == "done" else msg[-1]
                 for j, ok, length, goal in finished:
                     success[j], lengths[j], goals[j] = ok, length, goal
                 if finished:
                     done += len(finished)
                     if progress is not None:
                         progress(done, len(jobs))
-                if not active:
+                if kind == "done":
+                    for k, v in msg[2].items():
+                        worker_clock[k] = worker_clock.get(k, 0.0) + v
                     conn.send(("close",))
                     pending.remove(conn)
                     continue
+                if kind == "idle":
+                    continue
+                _, active, task_ids, _ = msg
                 rows = [base_of[id(conn)] + s for s in active]
                 t0 = time.perf_counter()
                 raw = act_fn(obs_buf[rows].copy(), [instructions[t] for t in task_ids])
@@ -738,6 +797,7 @@ def evaluate(
     out.steps_per_second = out.steps / out.seconds if out.seconds > 0 else 0.0
     out.workers, out.envs_per_worker = n_workers, n_slots
     out.policy_seconds = policy_s
+    out.worker_seconds = {k: round(v, 3) for k, v in worker_clock.items()}  # summed over workers
     return out
 
 
