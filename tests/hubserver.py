@@ -209,11 +209,12 @@ class HubServer:
         self.stop()
 
     def reset_faults(self) -> None:
-        """Turn every fault-injection knob off."""
+        """Turn every fault-injection knob off and zero the count of cut uploads."""
         self.corrupt_downloads = False
         self.drop_upload_after_bytes = None
         self.drop_upload_limit = None
         self.upload_links_single_use = False
+        self.uploads_dropped = 0  # drop_upload_limit counts from here
 
     # ------------------------------------------------------------------------------- test helpers
 

@@ -218,8 +218,8 @@ def test_private_repo_right_wrong_and_missing_token(hub, api, hub_repo_id, tmp_p
         HfApi(endpoint=hub.url, token=False).repo_info(hub_repo_id)
     with pytest.raises(RepositoryNotFoundError):
         snapshot_download(hub_repo_id, token=False, endpoint=hub.url, cache_dir=tmp_path / "fresh")
-    # Observed: with the repo already in the cache, a tokenless snapshot_download falls back to the
-    # cached snapshot instead of raising (the client treats the error like being offline).
+    # Observed: with the repo already in the cache, a tokenless snapshot_download returns the
+    # cached snapshot instead of raising.
     assert Path(snapshot_download(hub_repo_id, token=False, **kw), "model.safetensors").exists()
     # Wrong token: 401 "Invalid credentials", which the client does not disguise as not-found.
     wrong = HfApi(endpoint=hub.url, token="hf_wrong_token")
@@ -271,7 +271,7 @@ def test_dropped_upload_is_retried_by_the_client(hub, api, hub_repo_id, tmp_path
     hub.drop_upload_after_bytes = 100_000
     hub.drop_upload_limit = 1
     info = api.upload_folder(folder_path=src, repo_id=hub_repo_id)
-    assert hub.uploads_dropped >= 1
+    assert hub.uploads_dropped == 1
     assert [r["status"] for r in hub.requests if r["method"] == "PUT"][-2:] == [-1, 200]
     assert hub.head(hub_repo_id) == info.oid
     got = hf_hub_download(hub_repo_id, "model.safetensors", endpoint=hub.url, cache_dir=tmp_path / "cache")

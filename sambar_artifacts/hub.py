@@ -1,0 +1,484 @@
+"""Bundles on the Hugging Face Hub: push, pull, importance-only bundles, integrity.
+
+A bundle directory is pushed as one commit of a model repo (``ORG/NAME``) and pulled back into a
+directory. Integrity is checked here, not left to the client: ``huggingface_hub`` checks only the
+size of a download, never its sha256 (tests/test_hubserver.py shows a flipped byte going
+straight into the cache), so :func:`pull` checks every file against the manifest's size and
+sha256 and refuses the bundle, naming the file, before anything appears in the target directory.
+
+Re-pushing unchanged files costs no upload: the Hub's preupload answer carries the remote oid of
+each file and the client drops files whose sha256 (LFS) or git sha1 (small files) match, and the
+LFS batch answer has no upload action for content the repo already stores.
+
+Tokens are never handled here beyond passing ``token`` through: ``None`` lets the client use
+``HF_TOKEN`` or its login cache (``hf auth login``). ``HF_HUB_OFFLINE=1`` makes pulls use the
+Hub cache only.
+
+``huggingface_hub`` is imported lazily, inside the functions, so that importing this module (or
+the CLI) does not freeze the client's environment-derived settings early.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import logging
+import os
+import re
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .atomic import atomic_dir
+from .bundle import Bundle, _write_card_and_manifest, agreement_problems
+from .constants import MANIFEST_NAME
+from .errors import BundleError, SambarError
+from .spec import compute_content_id, parse_manifest
+from .tensorio import LazyTensors, sha256_file
+
+if TYPE_CHECKING:
+    from huggingface_hub import CommitInfo, HfApi
+
+logger = logging.getLogger(__name__)
+
+# The Hub's rules for a repo id: ORG/NAME, each part starting with a letter or digit, made of
+# letters, digits, '-', '_', '.', at most 96 characters, without '--' or '..'.
+_PART = r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}"
+_REPO_ID = re.compile(rf"^{_PART}/{_PART}$")
+_HEX40 = re.compile(r"^[0-9a-f]{40}$")
+
+# Files a bundle may contain; stale ones of these are deleted from the repo on push.
+_BUNDLE_FILE = re.compile(
+    r"^(sambar\.json|README\.md|(model|importance)(-\d{5}-of-\d{5})?\.safetensors|(model|importance)\.safetensors\.index\.json)$"
+)
+
+
+class HubError(SambarError):
+    """Talking to the Hub failed: bad repo id, missing repo or revision, refused token, network."""
+
+
+# --------------------------------------------------------------------------------------------
+# arguments
+
+
+def check_repo_id(repo_id: str) -> str:
+    """Return ``repo_id`` if it is a valid ``ORG/NAME``; raise a one-line :class:`HubError` if not."""
+    if not isinstance(repo_id, str) or not _REPO_ID.match(repo_id) or "--" in repo_id or ".." in repo_id:
+        raise HubError(
+            f"repo id {repo_id!r}: expected ORG/NAME (letters, digits, '-', '_', '.'; "
+            "each part at most 96 characters, no '--' or '..')"
+        )
+    if repo_id.endswith(".git"):
+        raise HubError(f"repo id {repo_id!r}: must not end in '.git'")
+    return repo_id
+
+
+def parse_repo_ref(ref: str) -> tuple[str, str | None]:
+    """Split ``ORG/NAME[@REVISION]`` into the repo id and the revision (None when absent)."""
+    repo_id, sep, revision = ref.partition("@")
+    if sep and not revision:
+        raise HubError(f"{ref!r}: empty revision after '@' (expected ORG/NAME@REVISION)")
+    return check_repo_id(repo_id), (revision or None)
+
+
+def _check_rel(path: str, where: str) -> str:
+    # A manifest from the Hub is untrusted: never let a path name something outside the bundle.
+    if not path or path.startswith("/") or "\\" in path or ".." in path.split("/") or os.path.isabs(path):
+        raise BundleError(f"{where}: file entry {path!r} points outside the bundle")
+    return path
+
+
+def _one_line(text: object, limit: int = 300) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+# --------------------------------------------------------------------------------------------
+# errors from the client, as one line
+
+
+@contextlib.contextmanager
+def _hub_errors(repo_id: str, revision: str | None, action: str) -> Iterator[None]:
+    """Turn the client's exceptions (which differ a little between majors) into :class:`HubError`."""
+    from huggingface_hub import errors as hf_errors
+
+    at = f"{repo_id}@{revision}" if revision else repo_id
+    try:
+        yield
+    except SambarError:
+        raise
+    except hf_errors.RevisionNotFoundError:
+        raise HubError(f"{repo_id}: revision {revision!r} does not exist") from None
+    except hf_errors.RepositoryNotFoundError:
+        raise HubError(
+            f"{repo_id}: repository not found (if it is private, set HF_TOKEN or run 'hf auth login')"
+        ) from None
+    except hf_errors.LocalEntryNotFoundError as exc:
+        raise HubError(
+            f"{at}: {action} needs the Hub, and the files are not in the local cache "
+            f"(HF_HUB_OFFLINE is set or the Hub is unreachable: {_one_line(exc, 160)})"
+        ) from None
+    except hf_errors.HfHubHTTPError as exc:
+        status = exc.response.status_code if exc.response is not None else None
+        if status == 401 and "Invalid credentials" in str(exc):
+            raise HubError(f"{repo_id}: the Hub refused the token (401 invalid credentials); check HF_TOKEN or 'hf auth login'") from None
+        if status == 401:
+            raise HubError(f"{repo_id}: {action} needs a token (401); set HF_TOKEN or run 'hf auth login'") from None
+        if status == 403:
+            raise HubError(f"{repo_id}: the token may not {action} here (403 forbidden; a write token is needed to push)") from None
+        if status == 412:
+            raise HubError(f"{at}: the branch moved while pushing (another push landed first); push again") from None
+        raise HubError(f"{at}: {action} failed: {_one_line(exc)}") from None
+    except (OSError, RuntimeError, ValueError) as exc:
+        # Network errors (httpx in 1.x, httpx2 in 2.x) and the client's "Error while uploading".
+        cause = exc.__cause__ or exc.__context__
+        extra = f" ({type(cause).__name__}: {_one_line(cause, 160)})" if cause is not None else ""
+        raise HubError(f"{at}: {action} failed: {type(exc).__name__}: {_one_line(exc, 200)}{extra}") from None
+    except Exception as exc:
+        if type(exc).__module__.split(".")[0] in ("httpx", "httpx2", "httpcore", "httpcore2"):
+            raise HubError(f"{at}: {action} failed: {type(exc).__name__}: {_one_line(exc, 200)}") from None
+        raise
+
+
+def _api(token: str | bool | None, endpoint: str | None) -> HfApi:
+    from huggingface_hub import HfApi
+
+    return HfApi(endpoint=endpoint, token=token)
+
+
+# --------------------------------------------------------------------------------------------
+# push
+
+
+def _check_pin(api: HfApi, ref: dict[str, Any]) -> None:
+    """Refuse to push an importance-only bundle whose pinned weights the Hub does not have."""
+    from huggingface_hub.hf_api import RepoFile
+
+    repo, rev = ref["repo_id"], ref["revision"]
+    with _hub_errors(repo, rev, "check the pinned weights"):
+        infos = api.get_paths_info(
+            repo, [f["path"] for f in ref["files"]], revision=rev, repo_type=ref.get("repo_type") or "model"
+        )
+    found = {i.path: i for i in infos if isinstance(i, RepoFile)}
+    for entry in ref["files"]:
+        info = found.get(entry["path"])
+        if info is None:
+            raise BundleError(f"weights.ref: {repo}@{rev} has no file {entry['path']!r}")
+        if info.size != entry["size"]:
+            raise BundleError(f"weights.ref: {repo}@{rev}: {entry['path']} is {info.size} bytes, the pin says {entry['size']}")
+        lfs = getattr(info, "lfs", None)
+        if lfs is not None and getattr(lfs, "sha256", None) not in (None, entry["sha256"]):
+            raise BundleError(f"weights.ref: {repo}@{rev}: {entry['path']} has sha256 {lfs.sha256}, the pin says {entry['sha256']}")
+
+
+def push_to_hub(
+    bundle_or_path: Bundle | str | os.PathLike[str],
+    repo_id: str,
+    revision: str | None = None,
+    private: bool = False,
+    message: str | None = None,
+    tag: str | None = None,
+    token: str | None = None,
+    *,
+    endpoint: str | None = None,
+) -> CommitInfo:
+    """Push a saved bundle to a Hub model repo as one commit.
+
+    The bundle is verified first (a bundle that fails :meth:`Bundle.verify` is refused). The repo
+    is created if needed; a ``revision`` other than ``main`` is a branch, created from ``main`` if
+    it does not exist. The commit adds every file the manifest lists plus ``sambar.json``, deletes
+    bundle files of an earlier push that this bundle no longer has (e.g. old shards), and is
+    made on top of the head it was computed from, so a concurrent push makes it fail rather than
+    mix two bundles. Unchanged files are not uploaded again; when nothing changed, no commit is
+    made and the current head is returned.
+
+    Args:
+        bundle_or_path: A saved :class:`Bundle` or a bundle directory.
+        repo_id: ``ORG/NAME``.
+        revision: Branch to push to (default ``main``).
+        private: Create the repo private. An existing public repo is refused rather than
+            published to (change its visibility on the Hub first).
+        message: Commit message (default: names the content id and the task count).
+        tag: Also tag the commit (a tag that exists at another commit is refused).
+        token: A Hub token; ``None`` uses ``HF_TOKEN`` or the login cache.
+        endpoint: Hub URL (default: the client's, ``HF_ENDPOINT``).
+
+    Returns:
+        The client's ``CommitInfo`` (``.oid`` is the commit id, ``.commit_url`` its page).
+
+    Raises:
+        HubError: Bad repo id, refused token, missing branch, network failure.
+        BundleError: The bundle fails verification or its pinned weights are not on the Hub.
+    """
+    from huggingface_hub import CommitOperationAdd, CommitOperationDelete
+    from huggingface_hub.hf_api import RepoFile
+
+    check_repo_id(repo_id)
+    bundle = bundle_or_path if isinstance(bundle_or_path, Bundle) else Bundle.load(bundle_or_path)
+    if bundle.path is None:
+        raise BundleError("push_to_hub: the bundle is not saved; save it to a directory first")
+    root = Path(bundle.path)
+    problems = bundle.verify()
+    if problems:
+        more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise BundleError(f"{root}: refusing to push a bundle that fails verify: {problems[0]}{more}")
+    data = bundle.manifest.data
+    branch = revision or "main"
+    api = _api(token, endpoint)
+    ref = data["weights"]["ref"]
+    if ref:
+        _check_pin(api, ref)
+
+    with _hub_errors(repo_id, branch, "push"):
+        api.create_repo(repo_id, private=private, exist_ok=True)
+        if private and not api.repo_info(repo_id).private:
+            raise HubError(f"{repo_id}: exists and is public; refusing --private push (make the repo private on the Hub first)")
+        if branch != "main":
+            api.create_branch(repo_id, branch=branch, exist_ok=True)
+        head = api.repo_info(repo_id, revision=branch).sha
+        remote = [f.path for f in api.list_repo_tree(repo_id, revision=head, recursive=True) if isinstance(f, RepoFile)]
+        local = [e["path"] for e in data["files"]] + [MANIFEST_NAME]
+        keep = set(local)
+        ops: list[Any] = [CommitOperationAdd(path_in_repo=p, path_or_fileobj=str(root / p)) for p in local]
+        ops += [CommitOperationDelete(path_in_repo=p) for p in remote if p not in keep and _BUNDLE_FILE.match(p)]
+        tc = data["task_count"]
+        default = f"SAMBAR bundle {str(data['content_id'])[:19]} ({tc['pretrain']}+{tc['finetune']} tasks)"
+        info = api.create_commit(
+            repo_id,
+            operations=ops,
+            commit_message=message or default,
+            revision=branch,
+            parent_commit=head,
+        )
+        if info.oid == head:
+            logger.info("%s@%s already holds this bundle (commit %s); nothing uploaded", repo_id, branch, head)
+        if tag:
+            tags = {t.name: t.target_commit for t in api.list_repo_refs(repo_id).tags}
+            if tag not in tags:
+                api.create_tag(repo_id, tag=tag, revision=info.oid)
+            elif tags[tag] != info.oid:
+                raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag")
+    return info
+
+
+# --------------------------------------------------------------------------------------------
+# pull
+
+
+def _purge_cached(path: str) -> None:
+    """Remove a bad download from the Hub cache (the symlink and the blob it points to)."""
+    real = os.path.realpath(path)
+    for p in {path, real}:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(p)
+
+
+def _verify_download(path: str, entry: dict[str, Any], where: str) -> None:
+    """Check a downloaded file's size and sha256 against ``entry``; purge it from the cache if bad."""
+    size = os.path.getsize(path)
+    if size != entry["size"]:
+        _purge_cached(path)
+        raise BundleError(f"{where}: downloaded {size} bytes, the manifest says {entry['size']}; refusing the bundle")
+    digest = sha256_file(Path(path))
+    if digest != entry["sha256"]:
+        _purge_cached(path)
+        raise BundleError(
+            f"{where}: sha256 of the download is {digest}, the manifest says {entry['sha256']}; "
+            "refusing the bundle (the bad copy was removed from the cache)"
+        )
+
+
+def _download(repo_id: str, filename: str, revision: str | None, *, token: str | bool | None, endpoint: str | None,
+              cache_dir: str | os.PathLike[str] | None, repo_type: str = "model") -> str:
+    from huggingface_hub import hf_hub_download
+
+    return hf_hub_download(
+        repo_id, filename, revision=revision, repo_type=repo_type, token=token, endpoint=endpoint, cache_dir=cache_dir
+    )
+
+
+def default_pull_dir(repo_id: str, commit: str) -> Path:
+    """Where :func:`pull` puts a bundle when no directory is given: under ``HF_HOME``, per commit."""
+    from huggingface_hub import constants
+
+    org, name = repo_id.split("/")
+    return Path(constants.HF_HOME) / "sambar" / "bundles" / f"{org}--{name}" / commit
+
+
+def attach_pinned_weights(
+    bundle: Bundle,
+    token: str | bool | None = None,
+    *,
+    endpoint: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Bundle:
+    """Fetch the weights an importance-only bundle pins, through the Hub cache, and attach them.
+
+    Each pinned file is downloaded with ``hf_hub_download`` at the pinned revision (so a later
+    call, or ``HF_HUB_OFFLINE=1``, is served from the cache) and checked against the pinned size
+    and sha256; a bad copy is removed from the cache and refused, naming the file.
+
+    Returns:
+        ``bundle``, with its weights attached.
+
+    Raises:
+        BundleError: A pinned file does not match its pin, or disagrees with the importance.
+        HubError: The pinned repo, revision or file cannot be fetched.
+    """
+    ref = bundle.manifest.weights_ref
+    if not ref:
+        return bundle
+    repo, rev = ref["repo_id"], ref["revision"]
+    files: list[Path] = []
+    for entry in ref["files"]:
+        rel = _check_rel(entry["path"], f"weights.ref {repo}@{rev}")
+        with _hub_errors(repo, rev, "fetch the pinned weights"):
+            path = _download(repo, rel, rev, token=token, endpoint=endpoint, cache_dir=cache_dir,
+                             repo_type=ref.get("repo_type") or "model")
+        _verify_download(path, entry, f"weights.ref {repo}@{rev}: {rel}")
+        if rel.endswith(".safetensors"):
+            files.append(Path(path))
+    weights = LazyTensors(files)
+    if bundle.importance is not None:
+        problems = agreement_problems(weights.infos(), bundle.importance.infos())
+        if problems:
+            raise BundleError(f"weights.ref {repo}@{rev}: {problems[0]}")
+    # Bundle.attach_weights(directory) refuses the cache's snapshot symlinks (they point into
+    # blobs/, outside the directory), so the verified cache files are attached directly.
+    bundle._weights = weights
+    return bundle
+
+
+def pull(
+    repo_id: str,
+    revision: str | None = None,
+    local_dir: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+    token: str | None = None,
+    *,
+    endpoint: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Bundle:
+    """Download a bundle from the Hub, verify every file, and write it atomically to a directory.
+
+    The revision is resolved to one commit and every file is fetched at that commit through the
+    Hub cache, then checked against the manifest's size and sha256. Only when all files match is
+    the bundle copied into a temporary directory next to the target and renamed into place, with
+    ``lineage.source`` set to ``{repo_id, revision, commit}``; on any failure the target is left
+    as it was (absent or empty) and a bad download is removed from the cache. An importance-only
+    bundle's pinned weights are fetched and verified too (see :func:`attach_pinned_weights`).
+
+    Args:
+        repo_id: ``ORG/NAME``, or ``ORG/NAME@REVISION`` when ``revision`` is not given.
+        revision: Branch, tag or commit (default ``main``).
+        local_dir: Target directory; it must be absent or empty unless ``overwrite``. Default:
+            :func:`default_pull_dir` (reused if that commit was pulled before).
+        overwrite: Replace a non-empty ``local_dir`` (atomically).
+        token: A Hub token; ``None`` uses ``HF_TOKEN`` or the login cache.
+        endpoint: Hub URL (default: the client's, ``HF_ENDPOINT``).
+        cache_dir: Hub cache directory (default: the client's).
+
+    Returns:
+        The pulled :class:`Bundle`, loaded from the target directory.
+
+    Raises:
+        HubError: Bad repo id, missing repo or revision, refused token, non-empty target, network.
+        BundleError: A file does not match the manifest, or the bundle fails verification.
+    """
+    if revision is None:
+        repo_id, revision = parse_repo_ref(repo_id)
+    check_repo_id(repo_id)
+    target = Path(local_dir) if local_dir is not None else None
+    if target is not None and (target.exists() or target.is_symlink()):
+        if not target.is_dir():
+            raise HubError(f"{target}: exists and is not a directory")
+        if any(target.iterdir()) and not overwrite:
+            raise HubError(f"{target}: directory is not empty (pass --overwrite to replace it)")
+    kw: dict[str, Any] = {"token": token, "endpoint": endpoint, "cache_dir": cache_dir}
+
+    with _hub_errors(repo_id, revision, "pull"):
+        manifest_path = _download(repo_id, MANIFEST_NAME, revision, **kw)
+    # The cache keeps files under snapshots/<commit>/, so the manifest's folder names the commit
+    # the revision resolved to, online and offline alike; everything else is fetched at it.
+    commit = Path(manifest_path).parent.name
+    if not _HEX40.match(commit):
+        with _hub_errors(repo_id, revision, "pull"):
+            commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
+    where = f"{repo_id}@{commit[:12]}"
+    raw = Path(manifest_path).read_bytes()
+    try:
+        manifest = parse_manifest(json.loads(raw), where=f"{where}/{MANIFEST_NAME}")
+    except ValueError as exc:
+        raise BundleError(f"{where}/{MANIFEST_NAME}: not valid JSON ({_one_line(exc, 120)})") from None
+    if target is None:
+        target = default_pull_dir(repo_id, commit)
+        if (target / MANIFEST_NAME).is_file():
+            bundle = Bundle.load(target)  # written atomically after a full check: only sizes again
+            return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
+
+    cached: dict[str, str] = {}
+    for entry in manifest.files:
+        rel = _check_rel(entry["path"], f"{where}/{MANIFEST_NAME}")
+        with _hub_errors(repo_id, revision, "pull"):
+            try:
+                cached[rel] = _download(repo_id, rel, commit, **kw)
+            except Exception as exc:
+                from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+                if isinstance(exc, EntryNotFoundError) and not isinstance(exc, LocalEntryNotFoundError):
+                    raise BundleError(f"{where}: {rel} is listed in the manifest but missing from the repo") from None
+                raise
+        _verify_download(cached[rel], entry, f"{where}: {rel}")
+
+    with atomic_dir(target, overwrite=target.exists(), what="pull target") as tmp:
+        for rel, src in cached.items():
+            dest = tmp / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dest)
+        (tmp / MANIFEST_NAME).write_bytes(raw)
+        problems = Bundle.load(tmp).verify()
+        if problems:
+            more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+            raise BundleError(f"{where}: the pulled bundle fails verify: {problems[0]}{more}")
+        data = copy.deepcopy(manifest.data)
+        data["lineage"]["source"] = {"repo_id": repo_id, "revision": revision or "main", "commit": commit}
+        # The content id covers the lineage, so recording the source is re-hashed here (a no-op
+        # for the id if spec.compute_content_id leaves lineage.source out).
+        data["content_id"] = compute_content_id(data)
+        _write_card_and_manifest(tmp, data, atomic=False)
+    bundle = Bundle.load(target)
+    return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
+
+
+def from_pretrained(
+    name_or_path: str | os.PathLike[str],
+    revision: str | None = None,
+    token: str | None = None,
+    *,
+    local_dir: str | os.PathLike[str] | None = None,
+    endpoint: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Bundle:
+    """Open a bundle from a local directory or from the Hub (``ORG/NAME[@REVISION]``).
+
+    A local directory is loaded as it is (its pinned weights, if any, are fetched through the
+    Hub cache); anything else must be a repo id and is pulled (see :func:`pull`).
+
+    Raises:
+        HubError: ``name_or_path`` is neither a directory nor a valid repo id, or the pull fails.
+        BundleError: The bundle or its pinned weights fail verification.
+    """
+    path = Path(name_or_path)
+    if path.is_dir():
+        bundle = Bundle.load(path)
+        if not bundle.has_weights:
+            attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
+        return bundle
+    text = str(name_or_path)
+    if path.exists():
+        raise HubError(f"{text}: is a file; expected a bundle directory or a Hub repo id ORG/NAME")
+    if not _REPO_ID.match(text.partition("@")[0]):
+        raise HubError(f"{text}: no such bundle directory, and not a Hub repo id ORG/NAME")
+    return pull(text, revision=revision, local_dir=local_dir, token=token, endpoint=endpoint, cache_dir=cache_dir)
