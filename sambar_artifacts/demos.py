@@ -21,6 +21,7 @@ import ctypes
 import ctypes.util
 import hashlib
 import json
+import numbers
 import os
 import re
 import shutil
@@ -56,7 +57,7 @@ _INDEX_FEATURES = ("frame_index", "episode_index", "index", "task_index")
 _HASH_TAG = b"sambar-demos-sha256-v1\n"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq on arrays is ambiguous; compare fields explicitly
 class Episode:
     """One demonstration.
 
@@ -484,8 +485,9 @@ def write_demos(
     episodes = list(episodes)
     if not episodes:
         raise DemoError(f"{where}: refusing to write an empty demo set (0 episodes)")
-    if not isinstance(fps, int) or isinstance(fps, bool) or fps <= 0:
+    if not isinstance(fps, numbers.Integral) or isinstance(fps, bool) or fps <= 0:
         raise DemoError(f"{where}: fps must be a positive integer, got {fps!r}")
+    fps = int(fps)
     extra = dict(extra_info or {})
     if "task_names" in extra:
         raise DemoError(f"{where}: extra_info may not set 'task_names' (it is derived from the episodes)")

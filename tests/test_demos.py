@@ -401,3 +401,18 @@ def test_copy_is_independent_of_location(tmp_path: Path, ds: Path):
     moved = tmp_path / "moved"
     shutil.copytree(ds, moved)
     assert load_demos(moved).sha256 == load_demos(ds).sha256
+
+
+def test_data_split_over_several_files_is_read_in_order(ds: Path):
+    # LeRobot starts a new data file past data_files_size_in_mb; the reader globs chunk/file order.
+    before = load_demos(ds)
+    t = pq.read_table(ds / DATA_PATH)
+    pq.write_table(t.slice(0, 8), ds / DATA_PATH)  # episodes 0-1
+    pq.write_table(t.slice(8), ds / "data/chunk-000/file-001.parquet")  # episode 2
+
+    def point_episode_2_at_file_1(e: pa.Table) -> pa.Table:
+        i = e.schema.get_field_index("data/file_index")
+        return e.set_column(i, "data/file_index", pa.array([0, 0, 1], pa.int64()))
+
+    _rewrite(ds / EPISODES_PATH, point_episode_2_at_file_1)
+    assert load_demos(ds).sha256 == before.sha256
