@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/python examples/roundtrip.py --out $(DEMO_OUT)
+	$(VENV)/bin/sambar quickstart --out $(DEMO_OUT)
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

@@ -71,3 +71,23 @@ def test_unknown_tasks_and_mismatched_policies_are_refused(toy, tmp_path):
     assert r.exit_code == 1 and "fly-to-moon-v3" in r.output and "reach-v3" in r.output
     r = runner.invoke(app, ["demos", "generate", "--task", "nope-v3", "--out", str(tmp_path / "x"), "--no-progress"])
     assert r.exit_code == 1 and not (tmp_path / "x").exists()
+
+
+def test_example_retention_check_script_runs(toy, tmp_path):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "examples" / "retention_check.sh"
+    sambar = shutil.which("sambar") or str(Path(sys.executable).parent / "sambar")
+    env = {**os.environ, "SAMBAR": sambar, "STEPS": "200", "EPISODES": "3", "SEEDS": "1", "MAX_DROP": "100", "MIN_FINETUNE_SR": "0"}
+    out = tmp_path / "candidate"
+    r = subprocess.run(["bash", str(script), str(toy / "pre"), str(toy / "new"), "drawer-close-v3", str(out)], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert Bundle.load(out).task_count.finetune == 1 and (tmp_path / "candidate.png").exists()
+    # a gate argument out of range fails the job with a one-line message naming it
+    env["MIN_FINETUNE_SR"] = "1.01"
+    r = subprocess.run(["bash", str(script), str(toy / "pre"), str(toy / "new"), "drawer-close-v3", str(out)], env=env, capture_output=True, text=True)
+    assert r.returncode == 1 and "min_finetune_sr" in (r.stdout + r.stderr)
