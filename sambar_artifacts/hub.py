@@ -90,8 +90,12 @@ def _check_rel(path: str, where: str) -> str:
     return path
 
 
+_URL_QUERY = re.compile(r"(https?://[^\s?#]+)\?[^\s]*")
+
+
 def _one_line(text: object, limit: int = 300) -> str:
-    line = " ".join(str(text).split())
+    # Query strings of storage links carry signatures: keep them out of messages and logs.
+    line = _URL_QUERY.sub(r"\1?...", " ".join(str(text).split()))
     return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
