@@ -446,10 +446,11 @@ class Linear(MergeMethod):
 
     def combine(self, job, rows, xs, base, state):
         w = _per_input(job.param("weights"), len(xs))
-        acc = torch.zeros_like(xs[0])
-        for x, wj in zip(xs, w):
-            acc.add_(x, alpha=wj)
-        return acc.div_(sum(w))
+        total = sum(w)
+        acc = xs[0].mul_(w[0] / total)  # chunks are our own copies: work in place
+        for x, wj in zip(xs[1:], w[1:]):
+            acc.add_(x, alpha=wj / total)
+        return acc
 
 
 @register_method
@@ -527,31 +528,43 @@ class TaskArithmetic(MergeMethod):
         return out
 
 
-def _kth_largest(job: TensorJob, j: int, k: int) -> float:
-    """Exact k-th largest |θⱼ − θ_base| of a tensor, in two counting passes over its chunks.
+def _top_bucket(hist: torch.Tensor, k: int) -> tuple[int, int]:
+    """The highest bucket ``h`` with at least ``k`` values at or above it, and how many of the
+    k largest values fall inside it."""
+    at_or_above = hist.numpy()[::-1].cumsum()[::-1]  # [h] = count of values in buckets >= h
+    h = int((at_or_above >= k).nonzero()[0].max())
+    above = int(at_or_above[h + 1]) if h + 1 < len(at_or_above) else 0
+    return h, k - above
+
+
+def _kth_largest(job: TensorJob, k: int) -> list[float]:
+    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, in two counting passes.
 
     Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
     finds the bucket holding the k-th value and a second one over the low 16 bits inside that
-    bucket finds the value itself; memory stays at a chunk whatever the tensor size.
+    bucket finds the value itself; memory stays at a few chunks whatever the tensor size, and
+    the base is read once per chunk for all inputs.
     """
 
-    def bits_of(rows: slice | None) -> torch.Tensor:
-        tau = _read(job.inputs[j], job.name, rows).sub_(job.read_base(rows)).abs_()
-        return tau.reshape(-1).view(torch.int32)
+    def bits(rows: slice | None) -> list[torch.Tensor]:
+        base = job.read_base(rows)
+        return [x.sub_(base).abs_().reshape(-1).view(torch.int32) for x in job.read_inputs(rows)]
 
-    hist = torch.zeros(1 << 15, dtype=torch.int64)
+    n = len(job.inputs)
+    high = [torch.zeros(1 << 15, dtype=torch.int64) for _ in range(n)]
     for rows in job.chunks():
-        hist += torch.bincount(bits_of(rows) >> 16, minlength=1 << 15)[: 1 << 15]
-    above = torch.cumsum(hist.flip(0), 0).flip(0)  # above[h] = count with high bits >= h
-    hi = int(torch.nonzero(above >= k).max())
-    k_in = k - (int(above[hi + 1]) if hi + 1 < len(above) else 0)
-    low = torch.zeros(1 << 16, dtype=torch.int64)
+        for h, b in zip(high, bits(rows)):
+            h += torch.bincount(b >> 16, minlength=1 << 15)[: 1 << 15]
+    buckets = [_top_bucket(h, k) for h in high]
+    low = [torch.zeros(1 << 16, dtype=torch.int64) for _ in range(n)]
     for rows in job.chunks():
-        b = bits_of(rows)
-        low += torch.bincount(b[(b >> 16) == hi] & 0xFFFF, minlength=1 << 16)
-    above_lo = torch.cumsum(low.flip(0), 0).flip(0)
-    lo = int(torch.nonzero(above_lo >= k_in).max())
-    return float(torch.tensor([(hi << 16) | lo], dtype=torch.int32).view(torch.float32))
+        for lo, b, (hi, _) in zip(low, bits(rows), buckets):
+            lo += torch.bincount(b[(b >> 16) == hi] & 0xFFFF, minlength=1 << 16)
+    out = []
+    for lo, (hi, k_in) in zip(low, buckets):
+        lo_bucket, _ = _top_bucket(lo, k_in)
+        out.append(float(torch.tensor([(hi << 16) | lo_bucket], dtype=torch.int32).view(torch.float32)))
+    return out
 
 
 @register_method
@@ -577,7 +590,7 @@ class Ties(MergeMethod):
         if k == 0:
             return [math.inf] * len(job.inputs)
         # Keep |τ| >= the k-th largest value (ties at the threshold are all kept).
-        return [_kth_largest(job, j, k) for j in range(len(job.inputs))]
+        return _kth_largest(job, k)
 
     def combine(self, job, rows, xs, base, state):
         lam = float(job.param("lambda"))  # type: ignore[arg-type]
@@ -591,9 +604,9 @@ class Ties(MergeMethod):
         num = torch.zeros_like(base)
         cnt = torch.zeros_like(base)
         for tau in taus:
-            agree = (torch.sign(tau) == elected) & (tau != 0)
-            num.add_(torch.where(agree, tau, 0.0))
-            cnt.add_(agree.to(torch.float32))
+            agree = (tau * elected > 0).to(torch.float32)  # nonzero and of the elected sign
+            num.addcmul_(tau, agree)
+            cnt.add_(agree)
         return base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
 
 
@@ -688,27 +701,31 @@ class MergedImportance(TensorSet):
         clamped = 0
         worst = 0.0
         for rows in _chunks(info.shape):
-            acc = None
-            mag = None
+            # Positive and subtracted terms are summed apart: their difference is the result and
+            # their sum the scale rounding errors are relative to.
+            pos = neg = None
             for t in self._terms:
-                coef = t.sign * t.task_count.total / self._total
+                coef = t.task_count.total / self._total
                 x = _read(t.bundle.importance, name, rows)  # type: ignore[union-attr]
-                if acc is None:
-                    acc = x.mul(coef)
-                    mag = x.mul_(abs(coef))
+                if t.sign > 0:
+                    pos = x.mul_(coef) if pos is None else pos.add_(x, alpha=coef)
                 else:
-                    acc.add_(x, alpha=coef)
-                    mag.add_(x, alpha=abs(coef))  # type: ignore[union-attr]
-            assert acc is not None and mag is not None
-            neg = acc < 0
-            n_neg = int(neg.sum())
-            if n_neg:
-                clamped += n_neg
-                beyond = acc < -NEG_TOLERANCE * mag
+                    neg = x.mul_(coef) if neg is None else neg.add_(x, alpha=coef)
+            assert pos is not None
+            dst = out if rows is None else out[rows]
+            if neg is None:
+                dst.copy_(pos)
+                continue
+            torch.sub(pos, neg, out=dst)
+            if dst.numel() and float(dst.min()) < 0:
+                below = dst < 0
+                clamped += int(below.sum())
+                # pos − neg < −tol·(pos + neg): more than float32 cancellation can explain
+                beyond = below & (neg * (1 - NEG_TOLERANCE) > pos * (1 + NEG_TOLERANCE))
                 if bool(beyond.any()):
-                    worst = max(worst, float((-acc[beyond] / mag[beyond]).max()))
-                acc.clamp_min_(0.0)
-            (out if rows is None else out[rows]).copy_(acc)
+                    rel = (neg[beyond] - pos[beyond]) / (neg[beyond] + pos[beyond])
+                    worst = max(worst, float(rel.max()))
+                dst.clamp_min_(0.0)
         self.clamped[name] = clamped
         if worst > 0 and name not in self._warned:
             self._warned.add(name)
@@ -823,27 +840,32 @@ def _statistics_terms(
         shared = [a for a in _ancestor_ids(b) if a in seen]
         terms.append(StatTerm(label, cid, +1, b.task_count, b))
         if shared:
-            nearest = shared[0]
-            entry = pool.get(nearest)
-            if entry is None and (need_importance or nearest not in known_counts):
-                raise SambarError(
-                    f"{label} and {seen[nearest]} share the ancestor {nearest}; its tasks must be counted once: "
-                    "pass that bundle with --ancestor PATH"
-                )
-            if entry is not None:
-                anc, anc_label = entry
-                nested = set(_ancestor_ids(anc)) | {nearest}
-                loose = [a for a in shared if a not in nested]
-                if loose:
+            # The deepest shared ancestor: the one whose own ancestors are all the other shared
+            # ones. (``ancestors`` is nearest-first along each parent's chain, so after a merge the
+            # first entry need not be the deepest.)
+            nearest = next(
+                (a for a in shared if a in pool and set(shared) <= {a, *_ancestor_ids(pool[a][0])}),
+                None,
+            )
+            if nearest is None:
+                missing = [a for a in shared if a not in pool]
+                if missing and (need_importance or shared[0] not in known_counts or shared[0] in pool):
                     raise SambarError(
-                        f"{label}: shares ancestors {nearest} and {loose[0]} with earlier inputs that do not descend from "
+                        f"{label} and {seen[missing[0]]} share the ancestor {missing[0]}; its tasks must be counted once: "
+                        "pass that bundle with --ancestor PATH"
+                    )
+                if not missing:
+                    raise SambarError(
+                        f"{label}: shares ancestors {shared[0]} and {shared[1]} with earlier inputs that do not descend from "
                         "one another; their shared tasks cannot be counted exactly (merge in two steps)"
                     )
+                # Counts only (no Ω̄ needed), from the lineage: assume the nearest-first entry.
+                terms.append(StatTerm(shared[0], shared[0], -1, known_counts[shared[0]], None))
+            else:
+                anc, anc_label = pool[nearest]
                 if need_importance and anc.importance is None:
                     raise SambarError(f"{anc_label}: the shared ancestor has no importance; its Ω̄ is needed to count its tasks once")
                 terms.append(StatTerm(anc_label, nearest, -1, anc.task_count, anc))
-            else:
-                terms.append(StatTerm(nearest, nearest, -1, known_counts[nearest], None))
         for a in [cid, *_ancestor_ids(b)]:
             seen.setdefault(a, label)
     return terms

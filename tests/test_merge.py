@@ -180,7 +180,7 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
         job = merge_mod.TensorJob(name, plan.weights.info(name), cfg, plan.weights._inputs, plan.weights._base, None)
         assert len(job.chunks()) > 1
         for k in (1, 2, 7, tau.numel()):
-            assert merge_mod._kth_largest(job, 0, k) == float(tau.topk(k).values[-1])
+            assert merge_mod._kth_largest(job, k) == [float(tau.topk(k).values[-1])]
 
 
 @pytest.mark.parametrize("method", list(METHODS))
@@ -264,6 +264,25 @@ def test_three_branches_and_an_ancestor_given_as_input(lineage, tmp_path):
     res = merge(MergeConfig("linear", (_path(lineage, "P"), _path(lineage, "A"))), tmp_path / "MP")
     assert res.bundle.task_count == TaskCount(2, 1)
     assert _close(res.bundle.importance["net.0.weight"], lineage["A"].importance["net.0.weight"])
+
+
+def test_a_merged_input_shares_its_deepest_ancestor(lineage, tmp_path):
+    """D (finetuned from B) and M = merge(A, B): they share B (and P), so B is subtracted once,
+    although M's ancestors list P (via A) before B."""
+    om = lineage["omega"]
+    m = merge(MergeConfig("linear", (_path(lineage, "A"), _path(lineage, "B")), ancestors=(_path(lineage, "P"),)), tmp_path / "M").bundle
+    b = lineage["B"]
+    omega_d = tiny_importance(lineage["sd"]["P"], seed=99)
+    b.derive(operation={"kind": "finetune"}, weights=lineage["sd"]["B"], importance=_eq11({k: b.importance[k] for k in b.importance}, 3, omega_d),
+             new_tasks=[task_entry("task-D", "d")]).save(tmp_path / "D")
+    assert m.lineage["ancestors"].index(lineage["P"].content_id) < m.lineage["ancestors"].index(b.content_id)
+    with pytest.raises(SambarError, match="--ancestor"):
+        plan_merge(MergeConfig("linear", (str(tmp_path / "D"), str(m.path))))
+    res = merge(MergeConfig("linear", (str(tmp_path / "D"), str(m.path)), ancestors=(_path(lineage, "B"),)), tmp_path / "DM")
+    assert res.bundle.task_count == TaskCount(2, 3)
+    assert [t["name"] for t in res.bundle.tasks] == ["reach", "push", "task-B", "task-D", "task-A"]
+    for k in om["P"]:
+        assert _close(res.bundle.importance[k], (2 * om["P"][k] + om["A"][k] + om["B"][k] + omega_d[k]) / 5)
 
 
 def test_shared_ancestor_must_be_supplied(lineage, tmp_path):
