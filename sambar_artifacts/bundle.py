@@ -384,7 +384,8 @@ class Bundle:
         """Attach the pinned weights of a weights-by-reference bundle from a local directory.
 
         Args:
-            directory: Holds the files named in ``weights.ref.files`` (e.g. a Hub snapshot).
+            directory: Holds the files named in ``weights.ref.files`` (e.g. a Hub snapshot,
+                whose files may be symlinks into the cache: the pin's sha256 is what is trusted).
             verify: Check each file's size and sha256 against the pin.
 
         Raises:
@@ -396,7 +397,10 @@ class Bundle:
         directory = Path(directory)
         files = []
         for entry in ref["files"]:
-            p = _safe_relpath(directory, entry["path"])
+            rel = entry["path"]
+            if rel.startswith("/") or ".." in Path(rel).parts:
+                raise BundleError(f"weights.ref: pinned path {rel!r} points outside the checkpoint")
+            p = directory / rel
             if not p.is_file():
                 raise BundleError(f"{p}: pinned weight file is missing")
             if verify:
@@ -404,14 +408,35 @@ class Bundle:
                     raise BundleError(f"{p}: size {p.stat().st_size} differs from the pinned {entry['size']}")
                 if sha256_file(p) != entry["sha256"]:
                     raise BundleError(f"{p}: sha256 differs from the pinned {entry['sha256']}")
-            if p.name.endswith(".safetensors"):
-                files.append(p)
-        weights = LazyTensors(files)
+            files.append(p)
+        self.attach_weight_files(files, where=str(directory))
+
+    def attach_weight_files(self, files: Sequence[str | Path], where: str = "weights") -> None:
+        """Attach already-verified safetensors weight files (non-safetensors entries are skipped).
+
+        Raises:
+            BundleError: The weights disagree with the importance.
+        """
+        weights = LazyTensors([Path(f) for f in files if str(f).endswith(".safetensors")])
         if self._importance is not None:
             problems = agreement_problems(weights.infos(), self._importance.infos())
             if problems:
-                raise BundleError(f"{directory}: {problems[0]}")
+                raise BundleError(f"{where}: {problems[0]}")
         self._weights = weights
+
+    # ------------------------------------------------------------------ Hub
+    def push_to_hub(self, repo_id: str, **kwargs: Any) -> Any:
+        """Push this (saved) bundle to a Hub repo; see :func:`sambar_artifacts.hub.push_to_hub`."""
+        from .hub import push_to_hub
+
+        return push_to_hub(self, repo_id, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, name_or_path: str | Path, revision: str | None = None, **kwargs: Any) -> "Bundle":
+        """Load a bundle from a local directory or a Hub repo ``ORG/NAME`` (pulled and verified)."""
+        from .hub import from_pretrained
+
+        return from_pretrained(name_or_path, revision=revision, **kwargs)
 
     # ------------------------------------------------------------------ derivation
     def derive(

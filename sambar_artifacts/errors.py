@@ -19,3 +19,7 @@ class DemoError(SambarError):
 
 class TrainingError(SambarError):
     """Training could not proceed (bad hyperparameter, NaN loss, missing importance)."""
+
+
+class HubError(SambarError):
+    """Talking to the Hub failed: bad repo id, missing repo or revision, refused token, network."""

@@ -32,11 +32,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .atomic import atomic_dir
-from .bundle import Bundle, _write_card_and_manifest, agreement_problems
+from .bundle import Bundle, _write_card_and_manifest
 from .constants import MANIFEST_NAME
-from .errors import BundleError, SambarError
-from .spec import compute_content_id, parse_manifest
-from .tensorio import LazyTensors, sha256_file
+from .errors import BundleError, HubError, SambarError
+from .spec import parse_manifest
+from .tensorio import sha256_file
 
 if TYPE_CHECKING:
     from huggingface_hub import CommitInfo, HfApi
@@ -55,8 +55,6 @@ _BUNDLE_FILE = re.compile(
 )
 
 
-class HubError(SambarError):
-    """Talking to the Hub failed: bad repo id, missing repo or revision, refused token, network."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,14 +342,7 @@ def attach_pinned_weights(
         _verify_download(path, entry, f"weights.ref {repo}@{rev}: {rel}")
         if rel.endswith(".safetensors"):
             files.append(Path(path))
-    weights = LazyTensors(files)
-    if bundle.importance is not None:
-        problems = agreement_problems(weights.infos(), bundle.importance.infos())
-        if problems:
-            raise BundleError(f"weights.ref {repo}@{rev}: {problems[0]}")
-    # Bundle.attach_weights(directory) refuses the cache's snapshot symlinks (they point into
-    # blobs/, outside the directory), so the verified cache files are attached directly.
-    bundle._weights = weights
+    bundle.attach_weight_files(files, where=f"weights.ref {repo}@{rev}")
     return bundle
 
 
@@ -448,9 +439,7 @@ def pull(
             raise BundleError(f"{where}: the pulled bundle fails verify: {problems[0]}{more}")
         data = copy.deepcopy(manifest.data)
         data["lineage"]["source"] = {"repo_id": repo_id, "revision": revision or "main", "commit": commit}
-        # The content id covers the lineage, so recording the source is re-hashed here (a no-op
-        # for the id if spec.compute_content_id leaves lineage.source out).
-        data["content_id"] = compute_content_id(data)
+        # lineage.source is not part of the content id: a pulled copy keeps its identity.
         _write_card_and_manifest(tmp, data, atomic=False)
     bundle = Bundle.load(target)
     return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)

@@ -142,11 +142,14 @@ def compute_content_id(data: dict[str, Any]) -> str:
     """The content id: sha256 over the tensor files' digests, the policy and the task ledger.
 
     It covers every key except ``created_at``, ``tool``, ``files`` (only the digests of tensor
-    files enter), ``evaluations`` and the content id itself, so recording an evaluation or
+    files enter), ``evaluations``, ``lineage.source`` and the content id itself, so recording an evaluation or
     regenerating the model card keeps the id, while any change to weights, importance, policy,
     ledger, counts or lineage changes it.
     """
     body = {k: v for k, v in data.items() if k not in _NON_CONTENT_KEYS}
+    # Where a copy was pulled from is not content: a pulled bundle keeps its id, so branches
+    # derived from the original and from a pulled copy still share their ancestors.
+    body["lineage"] = {k: v for k, v in data["lineage"].items() if k != "source"}
     tensor_files = set(data["weights"]["files"])
     if data.get("importance"):
         tensor_files |= set(data["importance"]["files"])

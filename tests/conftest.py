@@ -12,6 +12,9 @@ from .factories import tiny_importance, tiny_state_dict
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# The local Hub server must be configured before anything imports huggingface_hub.
+pytest_plugins = ["tests.hub_fixtures"]
+
 
 @pytest.fixture
 def state_dict() -> dict[str, torch.Tensor]:
