@@ -91,3 +91,26 @@ def test_example_retention_check_script_runs(toy, tmp_path):
     env["MIN_FINETUNE_SR"] = "1.01"
     r = subprocess.run(["bash", str(script), str(toy / "pre"), str(toy / "new"), "drawer-close-v3", str(out)], env=env, capture_output=True, text=True)
     assert r.returncode == 1 and "min_finetune_sr" in (r.stdout + r.stderr)
+
+
+def test_merging_two_branches_and_evaluating_the_result(toy, tmp_path):
+    """Two branches finetuned from the same pretrained bundle, Fisher-merged, then evaluated."""
+    r = runner.invoke(app, ["demos", "generate", "--task", "window-close-v3", "--episodes", "5", "--out", str(tmp_path / "wc"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    for task, demos in (("drawer-close-v3", toy / "new"), ("window-close-v3", tmp_path / "wc")):
+        r = runner.invoke(app, ["finetune", str(toy / "pre"), "--data", str(demos), "--task", task, "--method", "sambar", "--rho", "0.2",
+                                "--steps", "300", "--fisher-batches", "5", "--out", str(tmp_path / task), "--no-progress"])
+        assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["merge", str(tmp_path / "drawer-close-v3"), str(tmp_path / "window-close-v3"), "--method", "fisher",
+                            "--ancestor", str(toy / "pre"), "--out", str(tmp_path / "merged")])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(app, ["verify", str(tmp_path / "merged")]).exit_code == 0
+    merged = Bundle.load(tmp_path / "merged")
+    # the shared pretraining tasks are counted once: 2 pretrain + 2 finetuned
+    assert merged.task_count.pretrain == 2 and merged.task_count.finetune == 2
+    assert merged.manifest.importance_provenance["task_count"] == 4
+    r = runner.invoke(app, ["eval", str(tmp_path / "merged"), "--episodes", "2", "--seeds", "1", "--json", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    rec = json.loads(r.output)["evaluation"]
+    assert set(rec["per_task"]) == {"reach-v3", "button-press-topdown-v3", "drawer-close-v3", "window-close-v3"}
+    assert set(rec["finetune_tasks"]) == {"drawer-close-v3", "window-close-v3"}
