@@ -8,7 +8,7 @@ import typer
 
 from sambar_artifacts import __version__
 
-from . import bundles, merge, sim, training
+from . import bench, bundles, hub, merge, sim, training
 
 app = typer.Typer(
     name="sambar",
@@ -18,10 +18,11 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (bundles, training, sim, merge):
+for _module in (bundles, training, sim, merge, hub):
     for _cmd in _module.app.registered_commands:
         app.registered_commands.append(_cmd)
 app.add_typer(sim.demos_app, name="demos")
+app.add_typer(bench.bench_app, name="bench")
 
 
 def _version(value: bool) -> None:

@@ -393,21 +393,24 @@ def finetune(
     if replay_set is not None:
         check_demos_fit(family, parent.policy["config"], replay_set)
         replay_data = family.dataset(model, replay_set.observations, replay_set.actions, _frame_instructions(replay_set))
-    anchor = {k: p.detach().clone() for k, p in model.named_parameters() if p.requires_grad}
     prior = parent.importance.to_dict() if parent.importance is not None else None
     omega = task_importance(family, model, data, config) if prior is not None else None
-    m.start(model, anchor, prior, omega)
+    # The method may train another module (LoRA: the policy wrapped with adapters).
+    train_model = m.prepare(model)
+    anchor = {k: p.detach().clone() for k, p in train_model.named_parameters() if p.requires_grad}
+    m.start(train_model, anchor, prior, omega)
 
     fingerprint = _fingerprint(parent.content_id, demo_set.sha256, task, instruction, method, m.hyperparameters(), dataclasses.asdict(config), replay_set.sha256 if replay_set else None)
     sampler = Sampler(data, config.batch_size, config.seed, replay_data)
     ckpt = out.parent / f"{out.name}.ckpt"
     out.parent.mkdir(parents=True, exist_ok=True)
     result = train_stage(
-        model, family.loss, sampler, m, config,
+        train_model, family.loss, sampler, m, config,
         fingerprint=fingerprint, checkpoint_dir=ckpt if (config.checkpoint_every or resume) else None, resume=resume,
         metrics_path=out.parent / f"{out.name}.metrics.jsonl", progress=progress,
     )
-    m.finish(model)
+    kept = m.finish(train_model)
+    model = kept if isinstance(kept, nn.Module) else model
 
     tc = parent.task_count
     new_importance = None

@@ -4,6 +4,8 @@ A method sees the model, the anchor θ*ᵢ₋₁ (the weights at the start of th
 importance Ω̄ᵢ₋₁ and the task importance Ωᵢ, and contributes up to three hooks to the one
 training loop in :mod:`sambar_artifacts.finetune`: ``augment_gradients`` (after backward),
 ``after_step`` (after the optimizer step) and ``finish`` (a post-hoc transform, RETAIN).
+``prepare`` may swap in a different module to train (LoRA wraps the policy with adapters), and
+``finish`` then returns the module whose weights the new bundle keeps.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class Method:
         """The method's hyperparameters, recorded in the bundle."""
         return dataclasses.asdict(self)
 
+    def prepare(self, model: nn.Module) -> nn.Module:
+        """The module to train (called before :meth:`start`); by default ``model`` itself."""
+        return model
+
     def start(self, model: nn.Module, anchor: Tensors, prior_importance: Tensors | None, task_importance: Tensors | None) -> None:
         """Set up for a stage starting at θ = ``anchor``."""
         self._params = {k: p for k, p in model.named_parameters() if p.requires_grad}
@@ -48,8 +54,8 @@ class Method:
     def after_step(self) -> None:
         """Called after every optimizer step."""
 
-    def finish(self, model: nn.Module) -> None:
-        """Transform the weights once training ends."""
+    def finish(self, model: nn.Module) -> nn.Module | None:
+        """Transform the weights once training ends; may return the module to keep (else ``model``)."""
 
     def metrics(self) -> dict[str, float]:
         return {}
@@ -186,6 +192,72 @@ class SambarUniform(SambarMethod):
     use_importance: ClassVar[bool] = False
 
 
+def _unit_mean(t: Tensors) -> dict[str, torch.Tensor]:
+    """Scale an importance so that its mean over all entries is 1 (all-zero stays zero)."""
+    total = sum(float(v.double().sum()) for v in t.values())
+    count = sum(v.numel() for v in t.values())
+    scale = count / total if total > 0 else 1.0
+    return {k: v.detach().float() * scale for k, v in t.items()}
+
+
+@dataclass
+class SambarNorm(SambarMethod):
+    """SAMBAR with Ω̄ and Ω each rescaled to unit mean before forming the anchor (a variant).
+
+    Why: at θ*ᵢ₋₁ the learned tasks' gradients are near zero while the new task's are large, so
+    raw Ω ≫ Ω̄ almost everywhere and w = Ω̄/(Ω̄ + Ω + ε) ≈ 0: the anchor follows θ and barely
+    constrains. Equalizing the two scales keeps their relative pattern but lets w be large
+    where the old tasks care more than the new one. Otherwise identical to Algorithm 1.
+    """
+
+    name: ClassVar[str] = "sambar-norm"
+    description: ClassVar[str] = "variant: Algorithm 1 with Ω̄ and Ω each normalized to unit mean"
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        if prior_importance is None or task_importance is None:
+            raise TrainingError("sambar-norm needs prior and task importance")
+        keys = [k for k, p in model.named_parameters() if p.requires_grad]
+        prior = _unit_mean({k: prior_importance[k] for k in keys})
+        task = _unit_mean({k: task_importance[k] for k in keys})
+        super().start(model, anchor, prior, task)
+
+
+@dataclass
+class LoRA(Method):
+    """LoRA through ``peft``: adapters on every Linear layer, only they train, merged at the end.
+
+    The merged bundle keeps the original architecture and tensor names, so a LoRA stage can be
+    followed by any other method (or another LoRA stage, with fresh adapters).
+    """
+
+    name: ClassVar[str] = "lora"
+    description: ClassVar[str] = "low-rank adapters (peft) on every Linear layer, merged back after training"
+    rank: int = 8
+    lora_alpha: float = 16.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rank < 1:
+            raise TrainingError(f"--rank must be >= 1, got {self.rank}")
+        self._peft: nn.Module | None = None
+
+    def prepare(self, model: nn.Module) -> nn.Module:
+        from peft import LoraConfig, get_peft_model  # heavy import; only LoRA stages pay it
+
+        targets = [n for n, mod in model.named_modules() if isinstance(mod, nn.Linear)]
+        if not targets:
+            raise TrainingError("lora: the policy has no Linear layers to adapt")
+        cfg = LoraConfig(r=self.rank, lora_alpha=self.lora_alpha, target_modules=targets, lora_dropout=0.0, bias="none")
+        self._peft = get_peft_model(model, cfg)
+        return self._peft
+
+    def finish(self, model: nn.Module) -> nn.Module:
+        merged = (self._peft or model).merge_and_unload()
+        for p in merged.parameters():
+            p.requires_grad_(True)
+        return merged
+
+
 @dataclass
 class Retain(Method):
     """RETAIN: SFT, then θ = (1 − α) θ_start + α θ_ft."""
@@ -228,7 +300,7 @@ class CoTrain(Method):
     description: ClassVar[str] = "replay: half of every batch from earlier tasks' demos (needs old data)"
 
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, Retain, CoTrain)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, LoRA, Retain, CoTrain)}
 
 
 def get_method(name: str, **hyperparameters: Any) -> Method:

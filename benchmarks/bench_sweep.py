@@ -1,0 +1,80 @@
+"""Small validation sweep for the embedded suite's SAMBAR defaults (docs/results.md, "Sweep").
+
+One finetuning stage (the sequence's first new task) from the bench's pretrained bundle, per
+setting; evaluated on the pretraining tasks and the new task on *validation* evaluation seeds
+(100, 101 by default), which the reported tables (seeds 0-4) never use. Results are appended to
+``OUT/sweep.jsonl`` (a finished setting is skipped on rerun).
+
+Usage: python benchmarks/bench_sweep.py BENCH_DIR [--seeds 100,101] [--episodes 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+from sambar_artifacts.bench import Bench, BenchConfig
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.finetune import finetune
+from sambar_artifacts.retention import evaluate_bundle
+
+# (label, method, params, steps multiplier, lr)
+GRID = [
+    ("sft", "sft", {}, 1, 1e-4),
+    ("sambar rho=0.02", "sambar", {"rho": 0.02}, 1, 1e-4),
+    ("sambar rho=0.2", "sambar", {"rho": 0.2}, 1, 1e-4),
+    ("sambar rho=1", "sambar", {"rho": 1.0}, 1, 1e-4),
+    ("sambar rho=0.2 2x", "sambar", {"rho": 0.2}, 2, 1e-4),
+    ("sambar-uniform rho=0.2", "sambar-uniform", {"rho": 0.2}, 1, 1e-4),
+    ("sambar-norm rho=0.2", "sambar-norm", {"rho": 0.2}, 1, 1e-4),
+    ("sambar-norm rho=0.02", "sambar-norm", {"rho": 0.02}, 1, 1e-4),
+    ("sambar-norm rho=1", "sambar-norm", {"rho": 1.0}, 1, 1e-4),
+    ("sft lr=1e-3", "sft", {}, 1, 1e-3),
+    ("sambar rho=0.2 lr=1e-3", "sambar", {"rho": 0.2}, 1, 1e-3),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--seeds", default="100,101")
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--only", default="", help="comma-separated labels to run")
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    bench = Bench(args.out, BenchConfig())
+    pre = bench.pretrained()
+    task = bench.sequence[0]
+    tasks = [*bench.pretrain_tasks, task]
+    log = args.out / "sweep.jsonl"
+    done = {json.loads(line)["label"] for line in log.read_text().splitlines()} if log.exists() else set()
+    only = {s.strip() for s in args.only.split(",") if s.strip()}
+    for label, method, params, mult, lr in GRID:
+        if label in done or (only and label not in only):
+            continue
+        tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr)
+        out = args.out / "sweep" / label.replace(" ", "_").replace("=", "")
+        t0 = time.perf_counter()
+        if not out.exists():
+            finetune(pre, bench.demos(task), task=task, out=out, method=method, method_params=params, config=tc)
+        t1 = time.perf_counter()
+        rec = evaluate_bundle(Bundle.load(out), tasks=tasks, episodes=args.episodes, seeds=seeds, record=False, finetune_tasks=[task])
+        row = {
+            "label": label, "method": method, "params": params, "steps": tc.steps, "lr": lr, "task": task,
+            "seeds": seeds, "episodes": args.episodes,
+            "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"], "finetune_sr": rec["metrics"]["finetune_sr"]["mean"],
+            "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
+            "per_task": {t: v["sr"] for t, v in rec["per_task"].items()},
+            "train_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1),
+        }
+        with open(log, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {row['finetune_sr']:.2f} wavg {row['weighted_avg_sr']:.2f} "
+              f"({row['train_s']}+{row['eval_s']} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,162 @@
+"""`sambar bench sequential` and `sambar bench single`: the paper's tables on a simulator suite."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+from rich.table import Table
+
+from sambar_artifacts.errors import SambarError
+
+from ._common import console, handle_errors
+from .sim import _stage_bars
+
+app = typer.Typer()
+bench_app = typer.Typer(help="Reproduce the paper's single-task and sequential tables (resumable).", no_args_is_help=True)
+
+_M = "sft,retain,lora,l2,ewc,sambar-uniform,sambar,sambar@2x,cotrain"
+
+
+def _config(
+    pretrain_tasks: str,
+    sequence: str,
+    methods: str,
+    seeds: Optional[int],
+    episodes: Optional[int],
+    stage_seeds: Optional[int],
+    stage_episodes: Optional[int],
+    steps: Optional[int],
+    pretrain_steps: Optional[int],
+    lr: Optional[float],
+    rho: Optional[float],
+    lam: Optional[float],
+    demo_episodes: Optional[int],
+    quick: bool,
+    config_file: Optional[Path],
+) -> Any:
+    from sambar_artifacts import bench
+
+    if config_file is not None:
+        try:
+            data = json.loads(config_file.read_text())
+        except (OSError, ValueError) as exc:
+            raise SambarError(f"--config: cannot read {config_file} ({exc})") from None
+        cfg = bench.config_from_dict(data.get("config", data))
+    else:
+        cfg = bench.quick_config() if quick else bench.BenchConfig()
+        over: dict[str, Any] = {"sequence": bench.task_list(sequence), "methods": bench.task_list(methods)}
+        if pretrain_tasks:
+            over["pretrain_tasks"] = bench.task_list(pretrain_tasks)
+        cfg = dataclasses.replace(cfg, **over)
+    for spec in cfg.methods:
+        bench.parse_method(spec)
+    if seeds is not None:
+        cfg = dataclasses.replace(cfg, eval_seeds=tuple(range(seeds)))
+    if episodes is not None:
+        cfg = dataclasses.replace(cfg, eval_episodes=episodes)
+    if stage_seeds is not None:
+        cfg = dataclasses.replace(cfg, stage_eval_seeds=tuple(range(stage_seeds)))
+    if stage_episodes is not None:
+        cfg = dataclasses.replace(cfg, stage_eval_episodes=stage_episodes)
+    if demo_episodes is not None:
+        cfg = dataclasses.replace(cfg, demo_episodes=demo_episodes)
+    if pretrain_steps is not None:
+        cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, steps=pretrain_steps))
+    ft = {k: v for k, v in {"steps": steps, "lr": lr}.items() if v is not None}
+    if ft:
+        cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **ft))
+    params = dict(cfg.method_params)
+    params.update({k: v for k, v in {"rho": rho, "lam": lam}.items() if v is not None})
+    return dataclasses.replace(cfg, method_params=params)
+
+
+def _run(out: Path, cfg: Any, progress: bool) -> None:
+    from sambar_artifacts import bench
+
+    stage, close = _stage_bars(progress)
+    try:
+        results = bench.run(out, cfg, stage=stage, log=lambda msg: console.print(msg, highlight=False))
+    finally:
+        close()
+    seq = results["sequence"]
+    t = Table(title=f"SR % after {' → '.join(seq)} (mean ± 95% CI over {len(cfg.eval_seeds)} seeds × {cfg.eval_episodes} episodes)")
+    for col in ("Method", "Pretrain SR", *seq, "Weighted Avg SR"):
+        t.add_column(col)
+    for name, r in results["table"].items():
+        t.add_row(name, bench._fmt(r["pretrain_sr"]), *[bench._fmt(r["tasks"][s]) for s in seq], bench._fmt(r["weighted_avg_sr"]))
+    console.print(t)
+    console.print(f"results.md, results.json, config.json and heatmap-*.png in {out}", highlight=False)
+
+
+_Out = Annotated[Path, typer.Option("--out", "-o", help="Output folder (reruns resume in it).")]
+_Pre = Annotated[Optional[str], typer.Option("--pretrain-tasks", help="mt10 or comma-separated task names (default mt10; --quick: 5 tasks).")]
+_Methods = Annotated[str, typer.Option(help="Comma-separated method specs; NAME@Nx runs N times the steps (e.g. sambar@2x).")]
+_Seeds = Annotated[Optional[int], typer.Option(help="Evaluation seeds 0..N-1 of the final (table) evaluation [5].")]
+_Eps = Annotated[Optional[int], typer.Option(help="Episodes per task and seed [10].")]
+_SSeeds = Annotated[Optional[int], typer.Option(help="Seeds of the evaluations after earlier stages (heatmap) [= --seeds].")]
+_SEps = Annotated[Optional[int], typer.Option(help="Their episodes [= --episodes].")]
+_Steps = Annotated[Optional[int], typer.Option(help="Optimizer steps per stage [3000].")]
+_PSteps = Annotated[Optional[int], typer.Option(help="Pretraining (multi-task BC) optimizer steps [6000].")]
+_Lr = Annotated[Optional[float], typer.Option(help="Finetuning learning rate [1e-4].")]
+_Rho = Annotated[Optional[float], typer.Option(help="SAMBAR's ρ [0.2].")]
+_Lam = Annotated[Optional[float], typer.Option(help="λ of l2/ewc [0.2, = ρ as in the paper].")]
+_Demo = Annotated[Optional[int], typer.Option(help="Expert demos per task [50].")]
+_Quick = Annotated[bool, typer.Option(help="Small preset (5 pretraining tasks, fewer demos/steps/episodes): minutes, not hours.")]
+_Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded config.json exactly (task lists and methods come from it; numeric options still override).")]
+_Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
+
+
+@bench_app.command("sequential")
+@handle_errors
+def sequential(
+    out: _Out,
+    sequence: Annotated[str, typer.Option(help="New tasks, learned in this order.")] = "faucet-open-v3,handle-press-v3,door-unlock-v3",
+    pretrain_tasks: _Pre = None,
+    methods: _Methods = _M,
+    seeds: _Seeds = None,
+    episodes: _Eps = None,
+    stage_seeds: _SSeeds = None,
+    stage_episodes: _SEps = None,
+    steps: _Steps = None,
+    pretrain_steps: _PSteps = None,
+    lr: _Lr = None,
+    rho: _Rho = None,
+    lam: _Lam = None,
+    demo_episodes: _Demo = None,
+    quick: _Quick = False,
+    config: _Cfg = None,
+    progress: _Prog = True,
+) -> None:
+    """Pretrain once, finetune each method through the sequence, evaluate after every stage (Table III)."""
+    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config)
+    _run(out, cfg, progress)
+
+
+@bench_app.command("single")
+@handle_errors
+def single(
+    out: _Out,
+    task: Annotated[str, typer.Option(help="The one new task.")] = "faucet-open-v3",
+    pretrain_tasks: _Pre = None,
+    methods: _Methods = _M,
+    seeds: _Seeds = None,
+    episodes: _Eps = None,
+    steps: _Steps = None,
+    pretrain_steps: _PSteps = None,
+    lr: _Lr = None,
+    rho: _Rho = None,
+    lam: _Lam = None,
+    demo_episodes: _Demo = None,
+    quick: _Quick = False,
+    config: _Cfg = None,
+    progress: _Prog = True,
+) -> None:
+    """Pretrain once, finetune each method on one new task, evaluate on all tasks (Tables I–II)."""
+    if "," in task:
+        raise SambarError("--task: one task (use `sambar bench sequential` for several)")
+    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config)
+    _run(out, cfg, progress)

@@ -1,0 +1,416 @@
+"""The paper's single-task and sequential protocols (Tables II–III) on a simulator suite.
+
+Pretrain once on m tasks (multi-task BC, Ω̄₀), then for every method finetune through a
+sequence of new tasks, each stage starting from that method's previous stage and seeing only
+the new task's demos (``cotrain`` also replays every earlier task's demos, pretraining ones
+included). After every stage the policy is evaluated on all tasks (a task × stage heatmap of
+forgetting); the evaluation after the last stage gives the table: Pretrain SR, SR on each new
+task, Weighted Avg SR, mean ± 95% CI over evaluation seeds.
+
+Everything lands in one output folder, keyed by content hashes so a rerun resumes where it
+stopped and never reuses a stage trained under other settings::
+
+    DIR/config.json                      the exact configuration, seeds and versions
+    DIR/demos/TASK/                      scripted-expert demos (LeRobot v3)
+    DIR/pretrained-HASH/                 the pretrained bundle (+ eval-HASH.json)
+    DIR/stages/METHOD/I-TASK-HASH/       bundle/ and eval-HASH.json of stage I of METHOD
+    DIR/results.json, results.md         the table (JSON and markdown)
+    DIR/heatmap-METHOD.png               task × stage success per method
+
+A method spec is a registered method name, optionally with ``@Nx`` for N times the stage's
+optimizer steps (``sambar@2x``: the paper's doubled SAMBAR budget).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import platform
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .bundle import Bundle
+from .demos import DemoSet, concat_demos, load_demos, write_demos
+from .errors import SambarError
+from .evaluate import mean_ci
+from .finetune import TrainConfig, finetune, pretrain
+from .methods import METHODS
+from .retention import evaluate_bundle
+from .sim import get_suite
+from .spec import canonical_json
+
+# Held-out Meta-World tasks (not in MT10) whose scripted experts succeeded on 50/50 demo goals.
+DEFAULT_SEQUENCE = ("faucet-open-v3", "handle-press-v3", "door-unlock-v3")
+ALL_METHODS = ("sft", "retain", "lora", "l2", "ewc", "sambar-uniform", "sambar", "sambar@2x", "cotrain")
+
+Stage = Callable[[str, int], Callable[[int, int], None]]
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What a benchmark run does (every field is recorded in ``config.json``).
+
+    Attributes:
+        suite: Simulator suite.
+        pretrain_tasks: The m pretraining tasks (``mt10`` by default).
+        sequence: New tasks learned one after another (one task: the single-task table).
+        methods: Method specs (``NAME`` or ``NAME@Nx``).
+        demo_episodes: Successful expert demos per task.
+        demo_seed: Demo goal seed (demo goals never coincide with evaluation goals).
+        pretrain: Pretraining optimization.
+        finetune: Per-stage optimization (the same for every method, bar ``@Nx``).
+        method_params: Method hyperparameters (``rho``, ``eps``, ``lam``, ``alpha``, ``rank``,
+            ``lora_alpha``, ``fisher``); each method takes the ones it accepts.
+        eval_seeds: Evaluation seeds of the final (table) evaluation.
+        eval_episodes: Episodes per task and seed there.
+        stage_eval_seeds: Seeds of the evaluations after earlier stages (heatmap); ``None``:
+            ``eval_seeds``.
+        stage_eval_episodes: Their episodes; ``None``: ``eval_episodes``.
+    """
+
+    suite: str = "metaworld"
+    pretrain_tasks: tuple[str, ...] = ("mt10",)
+    sequence: tuple[str, ...] = DEFAULT_SEQUENCE
+    methods: tuple[str, ...] = ALL_METHODS
+    demo_episodes: int = 50
+    demo_seed: int = 0
+    pretrain: TrainConfig = TrainConfig(steps=6000, lr=1e-3, batch_size=128, fisher_batches=50)
+    finetune: TrainConfig = TrainConfig(steps=3000, lr=1e-4, batch_size=64, fisher_batches=50)
+    method_params: dict[str, Any] = field(default_factory=lambda: {"rho": 0.2, "lam": 0.2, "alpha": 0.9, "rank": 8, "lora_alpha": 16.0})
+    eval_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    eval_episodes: int = 10
+    stage_eval_seeds: tuple[int, ...] | None = None
+    stage_eval_episodes: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able form (nested train configs as dicts)."""
+        d = asdict(self)
+        d["pretrain"], d["finetune"] = asdict(self.pretrain), asdict(self.finetune)
+        return d
+
+
+def quick_config(**overrides: Any) -> BenchConfig:
+    """The ``--quick`` preset: the full pipeline at a size that runs in minutes on 2 CPU cores."""
+    base = BenchConfig(
+        pretrain_tasks=("reach-v3", "push-v3", "drawer-open-v3", "button-press-topdown-v3", "window-open-v3"),
+        demo_episodes=20,
+        pretrain=TrainConfig(steps=3000, lr=1e-3, batch_size=128, fisher_batches=20),
+        finetune=TrainConfig(steps=1000, lr=1e-4, batch_size=64, fisher_batches=20),
+        eval_seeds=(0, 1),
+        eval_episodes=3,
+        stage_eval_seeds=(0,),
+        stage_eval_episodes=2,
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+def config_from_dict(d: dict[str, Any]) -> BenchConfig:
+    """Inverse of :meth:`BenchConfig.as_dict` (rerun a recorded ``config.json``)."""
+    d = dict(d)
+    d["pretrain"], d["finetune"] = TrainConfig(**d["pretrain"]), TrainConfig(**d["finetune"])
+    for k in ("pretrain_tasks", "sequence", "methods", "eval_seeds"):
+        d[k] = tuple(d[k])
+    if d.get("stage_eval_seeds") is not None:
+        d["stage_eval_seeds"] = tuple(d["stage_eval_seeds"])
+    return BenchConfig(**d)
+
+
+def parse_method(spec: str) -> tuple[str, int]:
+    """``sambar@2x`` → (``sambar``, 2); ``sft`` → (``sft``, 1).
+
+    Raises:
+        SambarError: Unknown method or malformed multiplier.
+    """
+    m = re.fullmatch(r"([a-z0-9-]+)(?:@(\d+)x)?", spec.strip())
+    if not m:
+        raise SambarError(f"--methods: cannot read {spec!r} (NAME or NAME@Nx, e.g. sambar@2x)")
+    name, mult = m.group(1), int(m.group(2) or 1)
+    if name not in METHODS:
+        raise SambarError(f"--methods: unknown method {name!r}; choose from {', '.join(METHODS)}")
+    if mult < 1:
+        raise SambarError(f"--methods: {spec!r}: the multiplier must be >= 1")
+    return name, mult
+
+
+def _hash(obj: Any) -> str:
+    return hashlib.sha256(canonical_json(obj)).hexdigest()[:12]
+
+
+def versions() -> dict[str, str]:
+    """Versions of what determines the numbers."""
+    out = {"sambar-artifacts": __version__, "python": platform.python_version(), "platform": platform.platform()}
+    for mod in ("torch", "numpy", "mujoco", "metaworld", "peft"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - a missing optional package is recorded, not fatal
+            out[mod] = "not installed"
+    return out
+
+
+class Bench:
+    """One benchmark run in an output folder (resumable; see the module docs)."""
+
+    def __init__(self, out: str | Path, cfg: BenchConfig, stage: Stage | None = None, log: Callable[[str], None] | None = None):
+        self.out = Path(out)
+        self.cfg = cfg
+        self.suite = get_suite(cfg.suite)
+        self.pretrain_tasks = self.suite.resolve_tasks(list(cfg.pretrain_tasks))
+        self.sequence = self.suite.resolve_tasks(list(cfg.sequence))
+        overlap = set(self.pretrain_tasks) & set(self.sequence)
+        if overlap:
+            raise SambarError(f"--sequence: {', '.join(sorted(overlap))} also in --pretrain-tasks; new tasks must be new")
+        if len(set(self.sequence)) != len(self.sequence):
+            raise SambarError("--sequence: a task appears twice")
+        self.methods = [(spec, *parse_method(spec)) for spec in cfg.methods]
+        self.tasks = [*self.pretrain_tasks, *self.sequence]
+        self.stage = stage or (lambda desc, total: (lambda done, total_=0: None))
+        self.log = log or (lambda msg: None)
+        self.timings: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ pieces
+    def demos(self, task: str) -> DemoSet:
+        """The task's demos, generated once into ``DIR/demos/TASK`` (reused when the config matches)."""
+        path = self.out / "demos" / task
+        meta = path.parent / f"{task}.json"
+        want = {"task": task, "episodes": self.cfg.demo_episodes, "seed": self.cfg.demo_seed}
+        if path.exists() and meta.exists() and json.loads(meta.read_text()).get("config") == want:
+            return load_demos(path)
+        bar = self.stage(f"demos {task}", self.cfg.demo_episodes)
+        episodes, stats = self.suite.generate_demos(task, self.cfg.demo_episodes, self.cfg.demo_seed, progress=bar)
+        if not episodes:
+            raise SambarError(f"{task}: the scripted expert succeeded in none of {stats['attempted']} attempts")
+        stats = {k: v for k, v in stats.items() if k != "goals"}
+        write_demos(path, episodes, overwrite=True, extra_info={"generation": stats})
+        meta.write_text(json.dumps({"config": want, "stats": stats}, indent=2))
+        return load_demos(path)
+
+    def expert_rates(self) -> dict[str, dict[str, Any]]:
+        """Scripted-expert success on the demo goals of every task (from the demo records)."""
+        out = {}
+        for t in self.tasks:
+            meta = self.out / "demos" / f"{t}.json"
+            if meta.exists():
+                st = json.loads(meta.read_text())["stats"]
+                out[t] = {"kept": st["kept"], "attempted": st["attempted"], "success_rate": st["success_rate"]}
+        return out
+
+    def pretrain_key(self) -> str:
+        c = self.cfg
+        return _hash({"tasks": self.pretrain_tasks, "demos": [c.demo_episodes, c.demo_seed], "train": asdict(c.pretrain)})
+
+    def pretrained(self) -> Bundle:
+        """The pretrained bundle, trained once per pretraining config."""
+        path = self.out / f"pretrained-{self.pretrain_key()}"
+        if not path.exists():
+            sets = [self.demos(t) for t in self.pretrain_tasks]
+            bar = self.stage("pretrain (multi-task BC)", self.cfg.pretrain.steps)
+            t0 = time.perf_counter()
+            pretrain(concat_demos(sets), out=path, config=self.cfg.pretrain, progress=lambda s, n, m: bar(s, n))
+            self.timings["pretrain"] = round(time.perf_counter() - t0, 1)
+        return Bundle.load(path)
+
+    def stage_key(self, spec: str, i: int) -> str:
+        """Hash of everything that determines stage ``i`` (0-based) of a method spec."""
+        name, mult = parse_method(spec)
+        c = self.cfg
+        return _hash({
+            "pretrain": self.pretrain_key(),
+            "sequence": self.sequence[: i + 1],
+            "method": name,
+            "mult": mult,
+            # Only the hyperparameters this method takes: changing ρ must not invalidate SFT stages.
+            "params": {k: v for k, v in sorted(c.method_params.items()) if k in {f.name for f in dataclasses.fields(METHODS[name])}},
+            "train": asdict(c.finetune),
+            "demos": [c.demo_episodes, c.demo_seed],
+        })
+
+    def stage_dir(self, spec: str, i: int) -> Path:
+        safe = spec.replace("@", "_at_")
+        return self.out / "stages" / safe / f"{i + 1}-{self.sequence[i]}-{self.stage_key(spec, i)}"
+
+    def _eval_spec(self, final: bool) -> tuple[list[int], int]:
+        c = self.cfg
+        if final:
+            return list(c.eval_seeds), c.eval_episodes
+        return list(c.stage_eval_seeds if c.stage_eval_seeds is not None else c.eval_seeds), c.stage_eval_episodes or c.eval_episodes
+
+    def evaluate(self, bundle: Bundle, where: Path, label: str, final: bool) -> dict[str, Any]:
+        """Evaluate on all tasks (cached as ``where/eval-HASH.json``)."""
+        seeds, episodes = self._eval_spec(final)
+        key = _hash({"content": bundle.content_id, "tasks": self.tasks, "seeds": seeds, "episodes": episodes, "ft": self.sequence})
+        path = where / f"eval-{key}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        bar = self.stage(f"evaluate {label}", len(self.tasks) * len(seeds) * episodes)
+        t0 = time.perf_counter()
+        rec = evaluate_bundle(bundle, suite=self.cfg.suite, tasks=self.tasks, episodes=episodes, seeds=seeds, record=False,
+                              progress=bar, finetune_tasks=self.sequence)
+        rec["seconds"] = round(time.perf_counter() - t0, 1)
+        path.write_text(json.dumps(rec, indent=2))
+        return rec
+
+    def run_method(self, spec: str) -> list[dict[str, Any]]:
+        """Finetune one method through the sequence; the evaluation after every stage."""
+        name, mult = parse_method(spec)
+        parent = self.pretrained()
+        evals = []
+        for i, task in enumerate(self.sequence):
+            d = self.stage_dir(spec, i)
+            bundle_path = d / "bundle"
+            final = i == len(self.sequence) - 1
+            if not bundle_path.exists():
+                replay = None
+                if METHODS[name].needs_replay:
+                    replay = concat_demos([self.demos(t) for t in [*self.pretrain_tasks, *self.sequence[:i]]])
+                tc = dataclasses.replace(self.cfg.finetune, steps=self.cfg.finetune.steps * mult)
+                bar = self.stage(f"{spec} stage {i + 1}/{len(self.sequence)}: train {task}", tc.steps)
+                t0 = time.perf_counter()
+                d.mkdir(parents=True, exist_ok=True)
+                finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.cfg.method_params,
+                         config=tc, replay=replay, overwrite=False, progress=lambda s, n, m: bar(s, n))
+                (d / "train.json").write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "steps": tc.steps}))
+                self.log(f"{spec} stage {i + 1} ({task}): trained in {time.perf_counter() - t0:.0f} s")
+            else:
+                self.log(f"{spec} stage {i + 1} ({task}): done before, reusing {bundle_path}")
+            child = Bundle.load(bundle_path)
+            rec = self.evaluate(child, d, f"{spec} after stage {i + 1}", final)
+            evals.append(rec)
+            parent = child
+        return evals
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> dict[str, Any]:
+        """Run (or resume) everything and write config.json, results.json/.md and heatmaps."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        t_start = time.perf_counter()
+        (self.out / "config.json").write_text(json.dumps({
+            "config": self.cfg.as_dict(),
+            "resolved": {"pretrain_tasks": self.pretrain_tasks, "sequence": self.sequence},
+            "seeds": {
+                "training": self.cfg.finetune.seed, "pretraining": self.cfg.pretrain.seed, "demo_goals": self.cfg.demo_seed,
+                "eval_goals": list(self.cfg.eval_seeds),
+                "meaning": "one trained policy per method (training seed above); CIs are over evaluation seeds (goal layouts)",
+            },
+            "versions": versions(),
+        }, indent=2))
+        for t in self.tasks:
+            self.demos(t)
+        pre = self.pretrained()
+        pre_dir = self.out / f"pretrained-{self.pretrain_key()}"
+        pre_eval = {"stage": self.evaluate(pre, pre_dir, "pretrained (stage 0)", final=False),
+                    "final": self.evaluate(pre, pre_dir, "pretrained", final=True)}
+        per_method: dict[str, list[dict[str, Any]]] = {}
+        for spec, _, _ in self.methods:
+            per_method[spec] = self.run_method(spec)
+        results = self.summarize(pre_eval, per_method)
+        results["seconds_this_invocation"] = round(time.perf_counter() - t_start, 1)
+        (self.out / "results.json").write_text(json.dumps(results, indent=2))
+        (self.out / "results.md").write_text(results_markdown(results))
+        for spec in per_method:
+            plot_heatmap(results, spec, self.out / f"heatmap-{spec.replace('@', '_at_')}.png")
+        return results
+
+    def summarize(self, pre_eval: dict[str, Any], per_method: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+        """The table (final evaluations) and the heatmap matrices (every stage)."""
+
+        def row(rec: dict[str, Any]) -> dict[str, Any]:
+            return {
+                "pretrain_sr": rec["metrics"]["pretrain_sr"],
+                "tasks": {t: {"mean": rec["per_task"][t]["sr"], "ci": rec["per_task"][t]["ci"]} for t in self.sequence},
+                "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"],
+                "per_task": {t: v["sr"] for t, v in rec["per_task"].items()},
+            }
+
+        table = {"pretrained": row(pre_eval["final"])}
+        heat = {}
+        stage_seconds = {}
+        for spec, evals in per_method.items():
+            table[spec] = row(evals[-1])
+            recs = [pre_eval["stage"], *evals]
+            heat[spec] = {t: [r["per_task"][t]["sr"] for r in recs] for t in self.tasks}
+            stage_seconds[spec] = []
+            for i in range(len(self.sequence)):
+                tj = self.stage_dir(spec, i) / "train.json"
+                stage_seconds[spec].append({
+                    "train_s": json.loads(tj.read_text())["seconds"] if tj.exists() else None,
+                    "eval_s": evals[i].get("seconds"),
+                })
+        return {
+            "config": self.cfg.as_dict(),
+            "pretrain_tasks": self.pretrain_tasks,
+            "sequence": self.sequence,
+            "expert_success": self.expert_rates(),
+            "table": table,
+            "heatmap": heat,
+            "heatmap_stages": ["pretrained", *[f"after {t}" for t in self.sequence]],
+            "stage_seconds": stage_seconds,
+            "versions": versions(),
+        }
+
+
+def _fmt(m: dict[str, Any] | None) -> str:
+    if not m:
+        return "–"
+    ci = f" ± {100 * m['ci']:.1f}" if m.get("ci") is not None else ""
+    return f"{100 * m['mean']:.1f}{ci}"
+
+
+def results_markdown(results: dict[str, Any]) -> str:
+    """Table III's shape: Pretrain SR, SR on each new task, Weighted Avg SR (%, mean ± 95% CI)."""
+    c = results["config"]
+    seq = results["sequence"]
+    head = ["Method", "Pretrain SR", *seq, "Weighted Avg SR"]
+    lines = [
+        f"Pretrained on {len(results['pretrain_tasks'])} tasks, then {' → '.join(seq)}; evaluated after the last stage on all "
+        f"{len(results['pretrain_tasks']) + len(seq)} tasks. Success rate in %, mean ± 95% CI over {len(c['eval_seeds'])} evaluation "
+        f"seeds × {c['eval_episodes']} episodes.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "| " + " | ".join(["---"] + ["---:"] * (len(head) - 1)) + " |",
+    ]
+    for name, r in results["table"].items():
+        cells = [name, _fmt(r["pretrain_sr"]), *[_fmt(r["tasks"][t]) for t in seq], _fmt(r["weighted_avg_sr"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_heatmap(results: dict[str, Any], spec: str, path: Path) -> None:
+    """Task × stage success of one method (rows: tasks, columns: after each stage)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    heat = results["heatmap"][spec]
+    tasks = list(heat)
+    stages = results["heatmap_stages"]
+    data = [[100 * v for v in heat[t]] for t in tasks]
+    fig = Figure(figsize=(1.6 + 1.3 * len(stages), 0.9 + 0.32 * len(tasks)))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    im = ax.imshow(data, vmin=0, vmax=100, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(stages)), stages, rotation=20, ha="right", fontsize=8)
+    ax.set_yticks(range(len(tasks)), [t + (" *" if t in results["sequence"] else "") for t in tasks], fontsize=8)
+    for i, row in enumerate(data):
+        for j, v in enumerate(row):
+            ax.text(j, i, f"{v:.0f}", ha="center", va="center", fontsize=7, color="white" if v < 60 else "black")
+    ax.set_title(f"{spec}: success % per task after each stage (* = new task)", fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.04)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def run(out: str | Path, cfg: BenchConfig = BenchConfig(), stage: Stage | None = None, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run or resume a benchmark into ``out``; see :class:`Bench`."""
+    return Bench(out, cfg, stage=stage, log=log).run()
+
+
+def task_list(text: str | Sequence[str]) -> tuple[str, ...]:
+    """Comma-separated names to a tuple."""
+    if isinstance(text, str):
+        return tuple(t.strip() for t in text.split(",") if t.strip())
+    return tuple(text)

@@ -1,0 +1,117 @@
+"""The benchmark protocol: LoRA via peft, method specs, and a tiny end-to-end CLI smoke run.
+
+The smoke run checks the pipeline and the output format, not the numbers: 2 pretraining tasks,
+2 stages, 2 methods, a few optimizer steps, 1 seed × 1 episode.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from sambar_artifacts.bench import parse_method
+from sambar_artifacts.errors import SambarError
+from sambar_artifacts.methods import METHODS, get_method
+from sambar_artifacts.policies import get_family
+
+
+def _model():
+    fam = get_family("mlp-gaussian")
+    torch.manual_seed(0)
+    return fam, fam.build(fam.default_config(39, 4))
+
+
+def _batch():
+    g = torch.Generator().manual_seed(1)
+    return {"obs": torch.randn(16, 39, generator=g), "text": torch.randn(16, 64, generator=g), "action": torch.randn(16, 4, generator=g)}
+
+
+def test_parse_method():
+    assert parse_method("sambar@2x") == ("sambar", 2)
+    assert parse_method("sft") == ("sft", 1)
+    with pytest.raises(SambarError):
+        parse_method("nope")
+    with pytest.raises(SambarError):
+        parse_method("sambar@x")
+
+
+def test_lora_trains_adapters_only_and_merges_back():
+    pytest.importorskip("peft")
+    fam, model = _model()
+    names = list(model.state_dict())
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    m = get_method("lora", rank=4, lora_alpha=8.0)
+    tm = m.prepare(model)
+    trainable = [k for k, p in tm.named_parameters() if p.requires_grad]
+    assert trainable and all("lora_" in k for k in trainable)
+    opt = torch.optim.AdamW([p for p in tm.parameters() if p.requires_grad], lr=1e-2)
+    for _ in range(3):
+        loss = fam.loss(tm, _batch())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        adapted = fam.loss(tm, _batch()).item()
+    merged = m.finish(tm)
+    assert list(merged.state_dict()) == names  # original architecture and tensor names
+    changed = [k for k in names if not torch.equal(merged.state_dict()[k], before[k])]
+    assert changed and all(k.endswith("weight") for k in changed)  # bias="none": only weights move
+    with torch.no_grad():
+        assert fam.loss(merged, _batch()).item() == pytest.approx(adapted, rel=1e-5)
+
+
+def test_sambar_norm_registered_and_unit_mean():
+    assert {"lora", "sambar-norm"} <= set(METHODS)
+    _, model = _model()
+    anchor = {k: p.detach().clone() for k, p in model.named_parameters()}
+    prior = {k: torch.full_like(p, 1e-6) for k, p in model.named_parameters()}
+    task = {k: torch.full_like(p, 1e-2) for k, p in model.named_parameters()}
+    m = get_method("sambar-norm", rho=0.2)
+    m.start(model, anchor, prior, task)
+    w = m._sambar.w
+    # Both scaled to mean 1: w = 1 / (1 + 1 + ε) = 0.5 everywhere (raw: ≈ 1e-4).
+    assert all(torch.allclose(v, torch.full_like(v, 0.5), atol=1e-6) for v in w.values())
+
+
+def test_bench_cli_smoke(tmp_path):
+    pytest.importorskip("metaworld")
+    from cli.main import app
+
+    out = tmp_path / "bench"
+    args = [
+        "bench", "sequential", "--out", str(out), "--quick",
+        "--pretrain-tasks", "reach-v3,button-press-topdown-v3", "--sequence", "faucet-open-v3,handle-press-v3",
+        "--methods", "sambar@2x,cotrain", "--seeds", "1", "--episodes", "1", "--stage-seeds", "1", "--stage-episodes", "1",
+        "--steps", "10", "--pretrain-steps", "20", "--demo-episodes", "2", "--no-progress",
+    ]
+    runner = CliRunner()
+    t0 = time.perf_counter()
+    res = runner.invoke(app, args + ["--rho", "0.2"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    first = time.perf_counter() - t0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["config"]["methods"] == ["sambar@2x", "cotrain"] and "torch" in cfg["versions"]
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["table"]) == {"pretrained", "sambar@2x", "cotrain"}
+    row = results["table"]["sambar@2x"]
+    assert set(row["tasks"]) == {"faucet-open-v3", "handle-press-v3"}
+    assert {"mean", "ci"} <= set(row["pretrain_sr"]) and {"mean", "ci"} <= set(row["weighted_avg_sr"])
+    assert len(results["heatmap"]["cotrain"]["reach-v3"]) == 3  # pretrained + 2 stages
+    md = (out / "results.md").read_text()
+    assert "| Method | Pretrain SR | faucet-open-v3 | handle-press-v3 | Weighted Avg SR |" in md
+    assert (out / "heatmap-sambar_at_2x.png").stat().st_size > 1000
+    # sambar@2x trained twice the steps of cotrain.
+    stage = next((out / "stages" / "sambar_at_2x").glob("1-*"))
+    assert json.loads((stage / "train.json").read_text())["steps"] == 20
+    # A rerun resumes: nothing is retrained or re-evaluated.
+    t1 = time.perf_counter()
+    res = runner.invoke(app, args + ["--rho", "0.2"], catch_exceptions=False)
+    assert res.exit_code == 0 and "done before" in res.output
+    assert time.perf_counter() - t1 < first
+    # Another ρ is another config hash: new stage directories for sambar, cotrain's are reused.
+    res = runner.invoke(app, args + ["--rho", "0.5", "--methods", "cotrain"], catch_exceptions=False)
+    assert res.exit_code == 0 and "done before" in res.output
