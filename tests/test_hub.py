@@ -18,7 +18,7 @@ from tests.hub_fixtures import hub, hub_repo_id, hub_server, hub_token  # noqa: 
 import torch  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-from cli.hub import app as hub_cli  # noqa: E402
+from sambar_cli.hub import app as hub_cli  # noqa: E402
 from sambar_artifacts import hub as sambar_hub  # noqa: E402
 from sambar_artifacts.bundle import Bundle, TaskCount, task_entry  # noqa: E402
 from sambar_artifacts.card import card_metadata, render_card  # noqa: E402
@@ -360,11 +360,11 @@ def test_offline_pull_from_cache(hub, hub_repo_id, tmp_path) -> None:
     env.pop("HF_TOKEN", None)
     script = """
 import json, sys
-import cli.hub
+import sambar_cli.hub
 lazy = "huggingface_hub" not in sys.modules
 from typer.testing import CliRunner
 runner = CliRunner()
-runs = [runner.invoke(cli.hub.app, ["pull", repo, out]) for repo, out in zip(sys.argv[1::2], sys.argv[2::2])]
+runs = [runner.invoke(sambar_cli.hub.app, ["pull", repo, out]) for repo, out in zip(sys.argv[1::2], sys.argv[2::2])]
 print(json.dumps({"lazy": lazy, "runs": [[r.exit_code, r.stdout, r.stderr] for r in runs]}))
 """
     seen = len(hub.requests)
