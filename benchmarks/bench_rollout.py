@@ -95,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     kw = dict(episodes=args.episodes, seeds=[args.seed], workers=args.workers,
               envs_per_worker=args.envs_per_worker, stop_on_success=False)
 
+    load_start = os.getloadavg()
     # Warm-up: start the forkserver (imports metaworld once) so no configuration pays for it.
     mw.evaluate(mw.ExpertActFn(), tasks[:1], episodes=1, seeds=[args.seed], workers=args.workers)
 
@@ -138,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     speedup = statistics.median(paired("expert-evaluate", "expert-serial"))
     print(f"ratio mlp/expert (evaluate) = {ratio:.2f} (rounds {', '.join(f'{x:.2f}' for x in ratio_r)})")
 
+    load_end = os.getloadavg()
     # Policy cost alone, for the write-up: one act_fn call at the evaluate batch size.
     act = make_mlp_act_fn()
     batch = np.random.default_rng(0).normal(size=((args.envs_per_worker + 1) // 2, mw.OBS_DIM)).astype(np.float32)
@@ -167,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"- Machine: {os.cpu_count()} cores ({cpu}), no GPU; Python {platform.python_version()}, "
         f"torch {torch.__version__}, mujoco {mujoco.__version__}, metaworld 3.1.1",
+        f"- 1-minute load average at start / end: {load_start[0]:.1f} / {load_end[0]:.1f} "
+        f"(on {os.cpu_count()} cores; anything above ~{os.cpu_count() + 1} means other jobs shared "
+        "the machine and absolute rates are low; the paired ratios are the robust numbers)",
         f"- Workload per configuration: {len(tasks)} tasks ({args.tasks}) x {args.episodes} episodes, "
         f"evaluation goals of seed {args.seed}, every episode run to 500 steps "
         "(`stop_on_success=False`), i.e. the same env work for every policy",

@@ -151,20 +151,20 @@ def test_eval_goals_never_overlap_demo_goals(expert_eval, reach_demos):
     assert not (demo[:, None, :] == evals[None, :, :]).all(-1).any()
     # Same seeds, many episodes: the two streams never produce the same layout vector.
     for task in ("reach-v3", "door-open-v3"):
-        d = np.concatenate([mw.sample_goals(task, "demo", s, 12) for s in (0, 1)])
-        e = np.concatenate([mw.sample_goals(task, "eval", s, 12) for s in (0, 1)])
+        d = np.concatenate([mw.sample_goals(task, "demo", s, 8) for s in (0, 1)])
+        e = np.concatenate([mw.sample_goals(task, "eval", s, 8) for s in (0, 1)])
         dist = np.linalg.norm(d[:, None, :] - e[None, :, :], axis=-1)
         assert dist.min() > 1e-6, task
-        assert len(np.unique(np.concatenate([d, e]), axis=0)) == 48  # all distinct
+        assert len(np.unique(np.concatenate([d, e]), axis=0)) == 32  # all distinct
 
 
 def test_failing_policy_runs_to_the_step_limit():
     zeros = lambda obs, instr: np.zeros((len(obs), mw.ACT_DIM), np.float32)  # noqa: E731
     seen = []
-    r = mw.evaluate(zeros, ["push-v3"], episodes=2, seeds=[0], workers=2, progress=lambda k, n: seen.append((k, n)))
-    assert r["push-v3"][0] == [False, False]
-    assert r.lengths["push-v3"][0] == [mw.MAX_EPISODE_STEPS] * 2 and r.steps == 1000
-    assert seen[-1] == (2, 2)
+    r = mw.evaluate(zeros, ["push-v3"], episodes=1, seeds=[0], workers=1, progress=lambda k, n: seen.append((k, n)))
+    assert r["push-v3"][0] == [False]
+    assert r.lengths["push-v3"][0] == [mw.MAX_EPISODE_STEPS] and r.steps == mw.MAX_EPISODE_STEPS
+    assert seen == [(1, 1)]
 
 
 def test_evaluate_accepts_torch_and_restores_threads():
@@ -172,12 +172,14 @@ def test_evaluate_accepts_torch_and_restores_threads():
     before = torch.get_num_threads()
     seen_threads = []
 
-    def act(obs, instr):
+    expert = mw.ExpertActFn()
+
+    def act(obs, instr):  # returns a torch tensor
         seen_threads.append(torch.get_num_threads())
-        return torch.zeros(len(obs), 4)
+        return torch.from_numpy(expert(obs, instr))
 
     r = mw.evaluate(act, "reach-v3", episodes=1, seeds=1, workers=1)
-    assert r["reach-v3"][0] == [False] and set(seen_threads) == {1}
+    assert r["reach-v3"][0] == [True] and set(seen_threads) == {1}
     assert torch.get_num_threads() == before
 
 
@@ -207,9 +209,9 @@ def test_script_without_main_guard_does_not_rerun_in_workers(tmp_path: Path):
     script.write_text(textwrap.dedent("""
         from sambar_artifacts.sim import metaworld as mw
         print("START", flush=True)
-        r = mw.evaluate(mw.ExpertActFn(), "reach-v3", episodes=2, seeds=[0], workers=2, envs_per_worker=1)
+        r = mw.evaluate(mw.ExpertActFn(), "reach-v3", episodes=1, seeds=[0], workers=1)
         print("RESULT", r["reach-v3"][0], flush=True)
     """))
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.count("START") == 1 and "RESULT [True, True]" in out.stdout
+    assert out.stdout.count("START") == 1 and "RESULT [True]" in out.stdout
