@@ -768,6 +768,8 @@ def evaluate(
                 act_buf[rows] = _as_actions(raw, len(rows))
                 conn.send(("act",))
         t_end = time.perf_counter()
+        if done != len(jobs):  # would mean a scheduling bug; never report partial results as whole
+            raise SambarError(f"Meta-World workers finished {done} of {len(jobs)} episodes")
     finally:
         for conn in conns:
             try:
