@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -111,10 +112,13 @@ def check_importance_values(importance: TensorSet, where: str = "importance") ->
             problems.append(f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32{hint}")
             continue
         t = importance[name]
-        if not bool(torch.isfinite(t).all()):
+        if not t.numel():
+            continue
+        lo, hi = (float(x) for x in t.aminmax())  # one pass; NaN propagates, Inf is an extreme
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             problems.append(f"{where}: tensor {name!r} has NaN or Inf values")
-        elif t.numel() and float(t.min()) < 0:
-            problems.append(f"{where}: tensor {name!r} has negative values (min {float(t.min()):.3g})")
+        elif lo < 0:
+            problems.append(f"{where}: tensor {name!r} has negative values (min {lo:.3g})")
     return problems
 
 

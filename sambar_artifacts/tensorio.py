@@ -178,7 +178,11 @@ class MemoryTensors(TensorSet):
 
 
 class LazyTensors(TensorSet):
-    """Tensors in one or more safetensors files, read on access through ``safe_open`` (mmap)."""
+    """Tensors in one or more safetensors files, read on access through ``safe_open`` (mmap).
+
+    A returned tensor may share memory with the file mapping (private, so the file never
+    changes): clone it before modifying it in place, or later reads see the change.
+    """
 
     def __init__(self, files: Iterable[str | Path]):
         self._files = [Path(f) for f in files]
