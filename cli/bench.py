@@ -37,6 +37,7 @@ def _config(
     demo_episodes: Optional[int],
     quick: bool,
     config_file: Optional[Path],
+    method_param: Optional[list[str]] = None,
 ) -> Any:
     from sambar_artifacts import bench
 
@@ -71,6 +72,14 @@ def _config(
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **ft))
     params = dict(cfg.method_params)
     params.update({k: v for k, v in {"rho": rho, "lam": lam}.items() if v is not None})
+    for item in method_param or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise SambarError(f"--method-param: expected KEY=VALUE or METHOD.KEY=VALUE, got {item!r}")
+        try:
+            params[key.strip()] = json.loads(value)
+        except ValueError:
+            params[key.strip()] = value
     return dataclasses.replace(cfg, method_params=params)
 
 
@@ -107,6 +116,7 @@ _Lam = Annotated[Optional[float], typer.Option(help="λ of l2/ewc [0.2, = ρ as 
 _Demo = Annotated[Optional[int], typer.Option(help="Expert demos per task [50].")]
 _Quick = Annotated[bool, typer.Option(help="Small preset (5 pretraining tasks, fewer demos/steps/episodes): minutes, not hours.")]
 _Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded config.json exactly (task lists and methods come from it; numeric options still override).")]
+_MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VALUE or METHOD.KEY=VALUE (repeatable), e.g. sambar-norm.rho=0.02.")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
 
 
@@ -129,10 +139,11 @@ def sequential(
     demo_episodes: _Demo = None,
     quick: _Quick = False,
     config: _Cfg = None,
+    method_param: _MP = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method through the sequence, evaluate after every stage (Table III)."""
-    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config)
+    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param)
     _run(out, cfg, progress)
 
 
@@ -153,10 +164,11 @@ def single(
     demo_episodes: _Demo = None,
     quick: _Quick = False,
     config: _Cfg = None,
+    method_param: _MP = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method on one new task, evaluate on all tasks (Tables I–II)."""
     if "," in task:
         raise SambarError("--task: one task (use `sambar bench sequential` for several)")
-    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config)
+    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param)
     _run(out, cfg, progress)

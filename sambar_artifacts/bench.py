@@ -66,7 +66,8 @@ class BenchConfig:
         pretrain: Pretraining optimization.
         finetune: Per-stage optimization (the same for every method, bar ``@Nx``).
         method_params: Method hyperparameters (``rho``, ``eps``, ``lam``, ``alpha``, ``rank``,
-            ``lora_alpha``, ``fisher``); each method takes the ones it accepts.
+            ``lora_alpha``, ``fisher``); each method takes the ones it accepts, and a key
+            ``NAME.key`` (e.g. ``sambar-norm.rho``) overrides ``key`` for method NAME only.
         eval_seeds: Evaluation seeds of the final (table) evaluation.
         eval_episodes: Episodes per task and seed there.
         stage_eval_seeds: Seeds of the evaluations after earlier stages (heatmap); ``None``:
@@ -215,6 +216,13 @@ class Bench:
             self.timings["pretrain"] = round(time.perf_counter() - t0, 1)
         return Bundle.load(path)
 
+    def method_params(self, name: str) -> dict[str, Any]:
+        """The hyperparameters ``name`` accepts: shared ones, overridden by ``NAME.key`` entries."""
+        shared = {k: v for k, v in self.cfg.method_params.items() if "." not in k}
+        shared.update({k.split(".", 1)[1]: v for k, v in self.cfg.method_params.items() if k.startswith(name + ".")})
+        accepted = {f.name for f in dataclasses.fields(METHODS[name])}
+        return {k: v for k, v in sorted(shared.items()) if k in accepted}
+
     def stage_key(self, spec: str, i: int) -> str:
         """Hash of everything that determines stage ``i`` (0-based) of a method spec."""
         name, mult = parse_method(spec)
@@ -225,7 +233,7 @@ class Bench:
             "method": name,
             "mult": mult,
             # Only the hyperparameters this method takes: changing ρ must not invalidate SFT stages.
-            "params": {k: v for k, v in sorted(c.method_params.items()) if k in {f.name for f in dataclasses.fields(METHODS[name])}},
+            "params": self.method_params(name),
             "train": asdict(c.finetune),
             "demos": [c.demo_episodes, c.demo_seed],
         })
@@ -272,7 +280,7 @@ class Bench:
                 bar = self.stage(f"{spec} stage {i + 1}/{len(self.sequence)}: train {task}", tc.steps)
                 t0 = time.perf_counter()
                 d.mkdir(parents=True, exist_ok=True)
-                finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.cfg.method_params,
+                finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.method_params(name),
                          config=tc, replay=replay, overwrite=False, progress=lambda s, n, m: bar(s, n))
                 (d / "train.json").write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "steps": tc.steps}))
                 self.log(f"{spec} stage {i + 1} ({task}): trained in {time.perf_counter() - t0:.0f} s")
