@@ -31,6 +31,18 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def fsync_tree(root: Path) -> None:
+    """fsync every file, then every directory bottom-up, so the tree is durable before a rename."""
+    for dirpath, _dirs, files in os.walk(root, topdown=False):
+        for f in files:
+            fd = os.open(Path(dirpath) / f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(Path(dirpath))
+
+
 def _exchange(a: Path, b: Path) -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
@@ -69,7 +81,7 @@ def atomic_dir(path: str | Path, overwrite: bool = False, what: str = "output") 
     tmp.mkdir()
     try:
         yield tmp
-        fsync_dir(tmp)
+        fsync_tree(tmp)  # cheap for files the writer already fsynced
         if path.exists():
             if _exchange(tmp, path):
                 shutil.rmtree(tmp)  # tmp now holds the old content

@@ -17,15 +17,10 @@ Only JSON and parquet are read; nothing is ever unpickled.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import hashlib
 import json
 import numbers
-import os
 import re
-import shutil
-import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -37,6 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from .atomic import atomic_dir
 from .errors import DemoError
 
 CODEBASE_VERSION = "v3.0"
@@ -402,33 +398,6 @@ def _pandas_tasks_table(instructions: list[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode("utf-8")})
 
 
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    # Files first, then directories bottom-up, so every entry is durable before the rename.
-    for dirpath, _dirs, files in os.walk(root, topdown=False):
-        for f in files:
-            _fsync_file(Path(dirpath) / f)
-        _fsync_file(Path(dirpath))
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap two paths with Linux ``renameat2(RENAME_EXCHANGE)``; False if unsupported."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
-
-
 def _looks_like_dataset(path: Path) -> bool:
     return (path / INFO_PATH).is_file() or (path.is_dir() and not any(path.iterdir()))
 
@@ -614,10 +583,8 @@ def write_demos(
         }
     )
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
+    # The existence/overwrite checks above already ran; atomic_dir swaps the old set out whole.
+    with atomic_dir(path, overwrite=True, what="dataset") as tmp:
         (tmp / "meta/episodes/chunk-000").mkdir(parents=True)
         (tmp / "data/chunk-000").mkdir(parents=True)
         (tmp / INFO_PATH).write_text(info_text + "\n", encoding="utf-8")
@@ -628,21 +595,6 @@ def write_demos(
         with pq.ParquetWriter(tmp / DATA_PATH, data_schema, compression="snappy") as w:
             for a, b in zip(starts.tolist(), ends.tolist()):
                 w.write_table(frames_table(a, b), row_group_size=max(1, b - a))
-        _fsync_tree(tmp)
-        if path.exists():
-            if _exchange(tmp, path):
-                shutil.rmtree(tmp)  # tmp now holds the old dataset
-            else:
-                old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-                os.rename(path, old)
-                os.rename(tmp, path)
-                shutil.rmtree(old)
-        else:
-            os.rename(tmp, path)
-        _fsync_file(path.parent)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 
