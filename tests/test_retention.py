@@ -114,3 +114,18 @@ def test_merging_two_branches_and_evaluating_the_result(toy, tmp_path):
     rec = json.loads(r.output)["evaluation"]
     assert set(rec["per_task"]) == {"reach-v3", "button-press-topdown-v3", "drawer-close-v3", "window-close-v3"}
     assert set(rec["finetune_tasks"]) == {"drawer-close-v3", "window-close-v3"}
+
+
+def test_policies_that_cannot_act_in_the_suite_are_refused(tmp_path):
+    from sambar_artifacts.finetune import TrainConfig, pretrain
+
+    from .factories import synthetic_demos
+
+    small = synthetic_demos({"reach-v3": "reach the goal"}, episodes=1, length=5, obs_dim=12)
+    pretrain(small, out=tmp_path / "obs12", config=TrainConfig(steps=2, fisher_batches=1, batch_size=4), policy_config={"hidden": [8]})
+    r = runner.invoke(app, ["eval", str(tmp_path / "obs12"), "--episodes", "1", "--seeds", "1", "--no-progress"])
+    assert r.exit_code == 1 and "cannot act in metaworld" in r.output and "12" in r.output
+    b = Bundle.load(tmp_path / "obs12")
+    Bundle.create(b.weights, policy={"family": "generic"}, tasks=b.tasks, task_count=b.task_count).save(tmp_path / "generic")
+    r = runner.invoke(app, ["eval", str(tmp_path / "generic"), "--episodes", "1", "--seeds", "1", "--no-progress"])
+    assert r.exit_code == 1 and "unknown policy family 'generic'" in r.output
