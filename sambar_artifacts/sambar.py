@@ -19,7 +19,18 @@ Two identities keep the bookkeeping cheap and exact without storing z or the pre
 
 State beyond the optimizer's: u, θ* and q (q is omitted for ``use_importance=False``, the paper's
 "SAMBAR w/o importance", whose anchor is θ* itself), optionally with θ* and q in bfloat16; plus
-one scratch buffer the size of the largest parameter. Every operation is in place.
+one scratch buffer the size of the largest parameter (with ``fused=True``, for the small
+parameters only: at most ``_GROUP`` floats). Every operation is in place.
+
+Cost. Per parameter, ``augment_gradients`` computes s = θ − θ* into the scratch buffer, then
+u ← u − ρ q ⊙ s and g ← g + u + ρ s (the updated u already holds −ρ q ⊙ s, so ρ(1 − q) ⊙ s
+needs no separate pass): four in-place kernels; ``dual_update`` two more. Parameters of at most
+``_GROUP`` elements are packed into groups handled with one ``torch._foreach_*`` call per
+operation, so a small policy costs a handful of calls per step rather than several per tensor.
+``fused=True`` runs the large parameters through two ``torch.compile``-generated kernels, one
+pass each over θ, θ*, q, u and the gradient, with no scratch buffer; it falls back to the eager
+path (with a warning) where compilation is unavailable. Both paths sum the same terms in
+different orders, so gradients, θ, u and z agree to float32 rounding, not to the bit.
 
 Note what Algorithm 1 implies for a parameter no earlier task cares about (Ω̄ = 0, w = 0): the
 constraint θ = z holds trivially, yet u still accumulates ρ(θᵏ − θᵏ⁻¹), i.e. u = ρ(θ − θ*): a
@@ -28,13 +39,45 @@ fixed spring of stiffness ρ toward θ*, not a free parameter. Tests pin this be
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
 from torch import nn
 
 from .errors import TrainingError
+
+# Parameters with at most this many elements are packed into foreach groups of at most this
+# many elements in all (and left to the eager path when ``fused=True``).
+_GROUP = 1 << 16
+
+
+# The fused kernels (``fused=True``): the eager path's arithmetic on flat views, for torch.compile.
+def _augment_kernel(p: torch.Tensor, a: torch.Tensor, q: torch.Tensor, u: torch.Tensor, g: torch.Tensor, rho: float) -> None:
+    s = p - a
+    u.addcmul_(s, q, value=-rho)
+    g.add_(u).add_(s, alpha=rho)
+
+
+def _augment_kernel_plain(p: torch.Tensor, a: torch.Tensor, u: torch.Tensor, g: torch.Tensor, rho: float) -> None:
+    g.add_(u).add_(p - a, alpha=rho)
+
+
+def _dual_kernel(p: torch.Tensor, a: torch.Tensor, u: torch.Tensor, rho: float) -> None:
+    u.add_(p - a, alpha=rho)
+
+
+_KERNELS: dict[str, Callable[..., None]] = {"augment": _augment_kernel, "augment_plain": _augment_kernel_plain, "dual": _dual_kernel}
+_COMPILED: dict[str, Callable[..., None]] = {}
+
+
+def _compiled(name: str) -> Callable[..., None]:
+    fn = _COMPILED.get(name)
+    if fn is None:
+        # One graph for every length (dynamic shapes), so a model compiles each kernel once.
+        fn = _COMPILED[name] = torch.compile(_KERNELS[name], dynamic=True, fullgraph=True)
+    return fn
 
 
 class Sambar:
@@ -58,6 +101,10 @@ class Sambar:
         use_importance: False gives SAMBAR w/o importance (z = θ*ᵢ₋₁, eqs. 8–9).
         state_dtype: dtype for θ* and q = 1 − w (``torch.bfloat16`` halves their memory on large
             models, at bfloat16 precision of the anchor); u is always float32.
+        fused: Opt-in: update the large float32 parameters with ``torch.compile``-fused kernels
+            (fewer memory passes, no full-size scratch buffer; the first step compiles, tens of
+            seconds on a CPU). Falls back to the eager path, with a warning, where compilation
+            is unavailable or fails.
 
     Raises:
         TrainingError: ρ or ε not positive, or names/shapes that do not match the model.
@@ -73,6 +120,7 @@ class Sambar:
         eps: float = 1e-8,
         use_importance: bool = True,
         state_dtype: torch.dtype = torch.float32,
+        fused: bool = False,
     ):
         if not rho > 0:
             raise TrainingError(f"--rho must be > 0, got {rho}")
@@ -100,15 +148,73 @@ class Sambar:
                     raise TrainingError(f"Sambar: importance for {k!r} has shape {list(prior.shape)}/{list(task.shape)}, parameter has {list(p.shape)}")
                 self._q[k] = ((task + self.eps) / (prior + task + self.eps)).to(state_dtype)
         self._u = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in self._params.items()}  # u ← 0
-        # One scratch buffer the size of the largest parameter, not one per tensor.
-        self._scratch = torch.empty(max((p.numel() for p in self._params.values()), default=0), dtype=torch.float32,
-                                    device=next(iter(self._params.values())).device if self._params else "cpu")
+        self.fused = bool(fused)
+        self._plan()
         self._pending = False
         self.steps = 0
 
+    def _plan(self) -> None:
+        """Sort the parameters into foreach groups, fused ones and the rest; size the scratch buffer.
+
+        Groups are lists of ``(name, drift)``, ``drift`` being the parameter's slot in the scratch
+        buffer; a float32 parameter of at most ``_GROUP`` elements goes into one. With ``fused``,
+        the other contiguous float32 parameters (with contiguous state) are fused; everything else
+        is handled one whole tensor at a time.
+        """
+        device = next(iter(self._params.values())).device if self._params else torch.device("cpu")
+        small, self._fusable, self._whole = [], set(), []
+        for k, p in self._params.items():
+            if p.dtype == torch.float32 and 0 < p.numel() <= _GROUP and p.device == device:
+                small.append(k)
+                continue
+            self._whole.append(k)
+            states = [p, self._u[k], self._anchor[k]] + ([self._q[k]] if self._q is not None else [])
+            if self.fused and p.dtype == torch.float32 and p.numel() > 1 and all(t.is_contiguous() for t in states):
+                self._fusable.add(k)
+        # One scratch buffer, not one per tensor: a group's drifts, or the largest unfused parameter.
+        groups: list[list[str]] = []
+        used = _GROUP
+        for k in small:
+            n = self._params[k].numel()
+            if used + n > _GROUP:
+                groups.append([])
+                used = 0
+            groups[-1].append(k)
+            used += n
+        size = max([sum(self._params[k].numel() for k in g) for g in groups]
+                   + [self._params[k].numel() for k in self._whole if k not in self._fusable], default=0)
+        self._scratch = torch.empty(size, dtype=torch.float32, device=device)
+        self._groups: list[list[tuple[str, torch.Tensor]]] = []
+        for g in groups:
+            off, group = 0, []
+            for k in g:
+                p = self._params[k]
+                group.append((k, self._scratch[off : off + p.numel()].view(p.shape)))
+                off += p.numel()
+            self._groups.append(group)
+
+    def _unfuse(self, exc: BaseException) -> None:
+        """Give up on the fused kernels for good (the eager path gives the same results to rounding)."""
+        warnings.warn(f"Sambar(fused=True): torch.compile is unavailable or failed ({type(exc).__name__}: {exc}); using the eager path", RuntimeWarning, stacklevel=3)
+        self.fused = False
+        self._plan()
+
+    def _run_fused(self, name: str, k: str, *tensors: torch.Tensor) -> bool:
+        """One fused kernel on parameter ``k``'s flat views; False (nothing changed) if it cannot run."""
+        if not self.fused or k not in self._fusable:
+            return False
+        try:
+            _compiled(name)(*(t.view(-1) for t in tensors), self.rho)
+        except Exception as exc:  # noqa: BLE001 -- any compile failure: fall back (before any write)
+            self._unfuse(exc)
+            return False
+        return True
+
     # ------------------------------------------------------------------ hooks
     def _drift(self, k: str, p: torch.Tensor) -> torch.Tensor:
-        """θ − θ* in the shared scratch buffer (valid until the next call)."""
+        """θ − θ* in the shared scratch buffer (valid until the next call); fresh where it does not fit (fused)."""
+        if p.numel() > self._scratch.numel():
+            return torch.sub(p.detach().float(), self._anchor[k])
         s = self._scratch[: p.numel()].view(p.shape)
         return torch.sub(p.detach(), self._anchor[k], out=s)
 
@@ -118,17 +224,37 @@ class Sambar:
         if self._pending:
             raise RuntimeError("Sambar.augment_gradients called twice without dual_update() after the optimizer step")
         rho = self.rho
-        for k, p in self._params.items():
+        for p in self._params.values():
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
+        rest: list[str] = []
+        for group in self._groups:
+            if any(self._params[k].grad.dtype != torch.float32 for k, _ in group):
+                rest.extend(k for k, _ in group)
+                continue
+            ps = [self._params[k] for k, _ in group]
+            ds = [d for _, d in group]
+            us = [self._u[k] for k, _ in group]
+            gs = [p.grad for p in ps]
+            torch._foreach_copy_(ds, ps)
+            torch._foreach_sub_(ds, [self._anchor[k] for k, _ in group])  # s = θ − θ*
+            if self._q is not None:
+                torch._foreach_addcmul_(us, ds, [self._q[k] for k, _ in group], value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
+            torch._foreach_add_(gs, us)
+            torch._foreach_add_(gs, ds, alpha=rho)  # g + u − ρqs + ρs = g + u + ρ(θ − z)
+        for k in rest + self._whole:
+            p = self._params[k]
+            u = self._u[k]
+            if p.grad.dtype == torch.float32 and p.grad.is_contiguous():
+                done = self._run_fused("augment", k, p.detach(), self._anchor[k], self._q[k], u, p.grad) if self._q is not None else \
+                    self._run_fused("augment_plain", k, p.detach(), self._anchor[k], u, p.grad)
+                if done:
+                    continue
             g = p.grad if p.grad.dtype == torch.float32 else p.grad.float()
             s = self._drift(k, p)
-            u = self._u[k]
-            g.add_(u).add_(s, alpha=rho)
             if self._q is not None:
-                q = self._q[k]
-                g.addcmul_(s, q, value=-rho)  # ρ(θ − z) = ρ(1 − q)(θ − θ*)
-                u.addcmul_(s, q, value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
+                u.addcmul_(s, self._q[k], value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
+            g.add_(u).add_(s, alpha=rho)  # ρ(θ − z) = ρ(1 − q)(θ − θ*) = ρs − ρqs, the latter now in u
             if g is not p.grad:
                 p.grad.copy_(g)
         self._pending = True
@@ -139,8 +265,15 @@ class Sambar:
         if not self._pending:
             raise RuntimeError("Sambar.dual_update called without augment_gradients() before the optimizer step")
         rho = self.rho
-        for k, p in self._params.items():
-            self._u[k].add_(self._drift(k, p), alpha=rho)
+        for group in self._groups:
+            ds = [d for _, d in group]
+            torch._foreach_copy_(ds, [self._params[k] for k, _ in group])
+            torch._foreach_sub_(ds, [self._anchor[k] for k, _ in group])
+            torch._foreach_add_([self._u[k] for k, _ in group], ds, alpha=rho)
+        for k in self._whole:
+            p = self._params[k]
+            if not self._run_fused("dual", k, p.detach(), self._anchor[k], self._u[k]):
+                self._u[k].add_(self._drift(k, p), alpha=rho)
         self._pending = False
         self.steps += 1
 
