@@ -46,8 +46,7 @@ DOC_PATH = ROOT / "docs" / "benchmarks-merge.md"
 MB = 1 << 20
 COLS = 1024  # float32 columns per row (4 KiB rows)
 N_LAYERS = 24
-CHUNKED = "+chunked-check"
-METHOD_ORDER = ("linear", "fisher", "task-arithmetic", "ties", "retain", "linear" + CHUNKED, "ties" + CHUNKED)
+METHOD_ORDER = ("linear", "fisher", "task-arithmetic", "ties", "retain")
 
 
 # ---------------------------------------------------------------------------- child side
@@ -56,34 +55,6 @@ def _status_kb(key: str) -> int:
         if line.startswith(key + ":"):
             return int(line.split()[1])
     return -1
-
-
-def _use_chunked_value_check() -> None:
-    """Swap ``Bundle.create``'s importance value check for one that reads each tensor in 4 Mi
-    element parts (same problems reported). The stock check runs ``torch.isfinite`` on the whole
-    tensor, which for floats allocates ``t.abs()`` (a full float copy) and bool temporaries:
-    ≈ 2.75 × the largest importance tensor. This shows what that change to bundle.py would buy."""
-    import torch
-
-    import sambar_artifacts.bundle as bundle_mod
-
-    def check(importance, where="importance"):
-        problems = []
-        for name in sorted(importance):
-            info = importance.info(name)
-            if info.dtype != "F32":
-                problems.append(f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32")
-                continue
-            for part in importance[name].reshape(-1).split(1 << 22):
-                if not bool(torch.isfinite(part).all()):
-                    problems.append(f"{where}: tensor {name!r} has NaN or Inf values")
-                    break
-                if part.numel() and float(part.min()) < 0:
-                    problems.append(f"{where}: tensor {name!r} has negative values")
-                    break
-        return problems
-
-    bundle_mod.check_importance_values = check
 
 
 def child(spec: dict) -> None:
@@ -110,8 +81,6 @@ def child(spec: dict) -> None:
             os.fsync(fd)
             os.close(fd)
     else:
-        if spec.get("chunked_check"):
-            _use_chunked_value_check()
         cfg = MergeConfig.from_dict(spec["config"])
         merge(cfg, spec["out"])
     seconds = time.perf_counter() - t0
@@ -254,38 +223,29 @@ def render(results: dict, layout: dict, args: argparse.Namespace) -> str:
         r = results[name]
         peak = r["peak_kb"] * 1024 - r["baseline_kb"] * 1024
         thr = layout["bundle_bytes"] / r["seconds"] / 1e6
-        if name == "copy":
-            label = "plain copy (`shutil.copyfile` + fsync)"
-        elif name.endswith(CHUNKED):
-            label = f"merge `{name.removesuffix(CHUNKED)}`, chunked Ω̄ value check in `Bundle.create` (proposed)"
-        else:
-            label = f"merge `{name}`"
+        label = "plain copy (`shutil.copyfile` + fsync)" if name == "copy" else f"merge `{name}`"
         lines.append(
             f"| {label} | {r['seconds']:.1f} | {r['cpu_seconds']:.1f} | {thr:.0f} | {r['seconds'] / copy['seconds']:.1f} | {peak / MB:.0f} | {peak / largest:.2f} |"
         )
-    worst = max((results[m]["peak_kb"] - results[m]["baseline_kb"]) * 1024 for m in METHOD_ORDER if m in results and not m.endswith(CHUNKED))
-    chunked = [m for m in METHOD_ORDER if m in results and m.endswith(CHUNKED)]
-    worst_chunked = max(((results[m]["peak_kb"] - results[m]["baseline_kb"]) * 1024 for m in chunked), default=None)
+    worst = max((results[m]["peak_kb"] - results[m]["baseline_kb"]) * 1024 for m in METHOD_ORDER if m in results)
     if not copy["hwm_reset"]:
         lines += ["", "(/proc/self/clear_refs was not writable: the peaks include the baseline.)"]
     lines += [
         "",
         f"Bound: peak RSS ≤ 2 × largest tensor + a constant. Worst merge: {worst / MB:.0f} MiB = "
-        f"{worst / largest:.2f} × the largest tensor ({largest / MB:.0f} MiB); 2 × largest = {2 * largest / MB:.0f} MiB, "
-        f"so the constant part is at most {max(0, worst - 2 * largest) / MB:.0f} MiB.",
-        "",
-        "Where the memory goes. The merge itself holds the output tensor being computed (float32 here) and a few "
-        "row chunks per input (4 Mi elements, 16 MiB per buffer; TIES needs about ten such temporaries): "
-        "1 × the tensor + a constant. The peak of the stock runs is not the merge but `Bundle.create`'s check of "
-        "the merged Ω̄ values, `check_importance_values`, which calls `torch.isfinite` on the whole tensor; for "
-        "floats that allocates `t.abs()` (a second full float copy) plus bool temporaries, ≈ 2.75 × the largest "
-        "importance tensor."
+        f"{worst / largest:.2f} × the largest tensor ({largest / MB:.0f} MiB; 2 × largest = {2 * largest / MB:.0f} MiB)"
         + (
-            f" With that check done in 4 Mi-element parts (the `(proposed)` rows, patched in the child process only) "
-            f"the peak is {worst_chunked / MB:.0f} MiB = {worst_chunked / largest:.2f} × the largest tensor."
-            if worst_chunked is not None
-            else ""
+            ", inside the bound with no constant needed."
+            if worst <= 2 * largest
+            else f", so the constant part is {(worst - 2 * largest) / MB:.0f} MiB."
         ),
+        "",
+        "Where the memory goes: the output tensor being computed (float32 here), the previous tensor that "
+        "`Bundle.save` is still writing and hashing when it asks for the next one, and a few row chunks per input "
+        "(2 Mi elements, 8 MiB per buffer; TIES holds about ten). Freed chunk buffers are handed back to the OS "
+        "after each tensor (`malloc_trim`): glibc otherwise keeps them on its heap once it has seen blocks of that "
+        "size freed, which added 100-250 MiB with 16 MiB chunks. `Bundle.create` checks the merged Ω̄ values one "
+        "tensor at a time (`aminmax`, no temporaries), so it stays under the same bound.",
         "",
         "Inputs are read through `safe_open`, opened for each chunk: a kept-open `safe_open` maps the file, and "
         "every page a read touched stays in the process's RSS until the handle closes (a 2 GB input read through "
@@ -293,7 +253,7 @@ def render(results: dict, layout: dict, args: argparse.Namespace) -> str:
         "",
         "Why a merge is slower than a copy: it reads 2–3 inputs per output byte, computes in float32, and "
         "`Bundle.create` checks the merged Ω̄ values (NaN, negative) before `Bundle.save` computes them again to write "
-        "them, so the statistics are computed twice (see the report of issue 7). `ties` makes two counting passes over "
+        "them, so the statistics are computed twice (once to check, once to write; a `check_values=False` option in `Bundle.create` for sources that validate themselves would remove one pass). `ties` makes two counting passes over "
         "each task vector to find its exact top-k threshold; `fisher` one pass over the importances for their scale.",
         "",
     ]
@@ -307,10 +267,20 @@ def main() -> None:
     ap.add_argument("--methods", default=",".join(METHOD_ORDER))
     ap.add_argument("--tmp", default=None, help="parent directory for the bundles (default: system temp)")
     ap.add_argument("--write-docs", action="store_true", help=f"write {DOC_PATH.relative_to(ROOT)}")
+    ap.add_argument("--from-results", help="re-render the report from the JSON line a run printed last")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(json.loads(args.child))
+        return
+    if args.from_results:
+        saved = json.loads(Path(args.from_results).read_text())
+        args.quick = saved.get("quick", False)
+        text = render(saved["results"], saved["layout"], args)
+        print(text)
+        if args.write_docs:
+            DOC_PATH.write_text(text)
+            print(f"wrote {DOC_PATH}")
         return
     size = 0.25 if args.quick else args.size_gb
     methods = [m for m in args.methods.split(",") if m]
@@ -327,8 +297,7 @@ def main() -> None:
         cfgs = configs(root)
         for m in methods:
             out = root / f"merged-{m}"
-            key = m.removesuffix(CHUNKED)
-            results[m] = run_child({"kind": "merge", "config": cfgs[key], "out": str(out), "chunked_check": m.endswith(CHUNKED)})
+            results[m] = run_child({"kind": "merge", "config": cfgs[m], "out": str(out)})
             r = results[m]
             print(f"  {m}: {r['seconds']:.1f} s, peak {(r['peak_kb'] - r['baseline_kb']) / 1024:.0f} MiB over baseline", flush=True)
             shutil.rmtree(out)
@@ -340,6 +309,7 @@ def main() -> None:
         DOC_PATH.parent.mkdir(exist_ok=True)
         DOC_PATH.write_text(text)
         print(f"wrote {DOC_PATH}")
+    print(json.dumps({"layout": layout, "results": results, "quick": args.quick}))
 
 
 if __name__ == "__main__":

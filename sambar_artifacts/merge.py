@@ -26,6 +26,7 @@ chunks (see ``docs/benchmarks-merge.md``).
 from __future__ import annotations
 
 import copy
+import ctypes
 import json
 import math
 import warnings
@@ -42,9 +43,10 @@ from .constants import DEFAULT_MAX_SHARD_BYTES
 from .errors import BundleError, SambarError
 from .tensorio import LazyTensors, TensorInfo, TensorSet
 
-# Elements per chunk read from each source: 4M float32 = 16 MB per buffer, so even TIES over a
-# handful of inputs works in a fixed ~100-200 MB besides the output tensor.
-CHUNK_ELEMS = 1 << 22
+# Elements per chunk read from each source: 2 Mi float32 = 8 MiB per buffer. TIES holds about
+# ten such buffers, so the working set stays near 100-170 MiB besides the output tensor; smaller
+# chunks cost more CPU (a safe_open per read), larger ones more memory.
+CHUNK_ELEMS = 1 << 21
 
 # Provenance fields that must agree for two importances to be combined (SPEC.md §3.1).
 PROVENANCE_KEYS = ("estimator", "granularity", "loss")
@@ -177,6 +179,8 @@ class MergeConfig:
         cls = METHODS.get(self.method)
         if cls is None:
             raise SambarError(f"--method: unknown merge method {self.method!r} (choose from {', '.join(METHODS)})")
+        if isinstance(self.inputs, (str, Path)):
+            raise SambarError(f"inputs: expected a list of bundle paths, got {str(self.inputs)!r}")
         inputs = tuple(str(p) for p in self.inputs)
         object.__setattr__(self, "inputs", inputs)
         object.__setattr__(self, "ancestors", tuple(str(p) for p in self.ancestors))
@@ -336,6 +340,30 @@ def read_config(path: str | Path) -> tuple[MergeConfig, dict[str, Any]]:
 
 
 # ============================================================================ reading sources
+def _load_malloc_trim() -> Any:
+    try:
+        fn = ctypes.CDLL(None).malloc_trim  # glibc; absent on musl/macOS
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_malloc_trim = _load_malloc_trim()
+
+
+def _release_freed_memory() -> None:
+    """Hand freed chunk buffers back to the OS after each tensor.
+
+    Once glibc has seen 16 MiB blocks freed it serves them from its heap instead of mmap, and
+    keeps them when they are freed again: a merge would otherwise carry its peak working set of
+    chunks (≈ 100-250 MiB at 16 MiB chunks) on top of the tensor being written.
+    """
+    if _malloc_trim is not None:
+        _malloc_trim(0)
+
+
 def _chunks(shape: tuple[int, ...], chunk_elems: int | None = None) -> list[slice | None]:
     """Row ranges of a tensor to read at a time (``None``: the whole tensor)."""
     chunk_elems = chunk_elems or CHUNK_ELEMS
@@ -650,6 +678,8 @@ class MergedWeights(TensorSet):
             for rows in _chunks(info.shape):
                 part = _read(src, name, rows, dtype=None)
                 (out if rows is None else out[rows]).copy_(part)
+            del part
+            _release_freed_memory()
             return out
         imps = None
         if self._method.uses_importance and all(i is not None and name in i for i in self._imps):
@@ -661,6 +691,8 @@ class MergedWeights(TensorSet):
             base = job.read_base(rows) if self._base is not None else None
             merged = self._method.combine(job, rows, xs, base, state)
             (out if rows is None else out[rows]).copy_(merged)
+        del xs, base, merged
+        _release_freed_memory()
         return out
 
 
@@ -727,6 +759,8 @@ class MergedImportance(TensorSet):
                     worst = max(worst, float(rel.max()))
                 dst.clamp_min_(0.0)
         self.clamped[name] = clamped
+        pos = neg = None
+        _release_freed_memory()
         if worst > 0 and name not in self._warned:
             self._warned.add(name)
             warnings.warn(

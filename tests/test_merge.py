@@ -354,6 +354,22 @@ def test_conflicting_ledger_entries_are_refused_unless_forced(lineage, tmp_path)
     assert res.bundle.task_count == TaskCount(2, 2)  # two tasks were learned, the ledger names one
 
 
+def test_unrelated_bundles_add_up_and_a_task_learned_twice_is_warned(tmp_path):
+    """No shared ancestor: Ω̄ = Σ c Ω̄ / Σ c; a task name in both ledgers was learned twice."""
+    sd = tiny_state_dict(0)
+    omegas = {}
+    for name, tasks, seed in (("X", ["reach", "push"], 1), ("Y", ["reach", "open", "close"], 2)):
+        omegas[name] = tiny_importance(sd, seed=seed)
+        Bundle.create(_shifted(sd, seed), policy=POLICY, importance=omegas[name], provenance=PROV,
+                      tasks=[task_entry(t, t, "pretrain") for t in tasks]).save(tmp_path / name)
+    with pytest.warns(UserWarning, match="task 'reach' is also in .* learned twice"):
+        res = merge(MergeConfig("linear", (str(tmp_path / "X"), str(tmp_path / "Y"))), tmp_path / "M")
+    assert res.bundle.task_count == TaskCount(5, 0)
+    assert [t["name"] for t in res.bundle.tasks] == ["reach", "push", "open", "close"]
+    for k in omegas["X"]:
+        assert _close(res.bundle.importance[k], (2 * omegas["X"][k] + 3 * omegas["Y"][k]) / 5)
+
+
 # ============================================================================ CLI, config, refusals
 def test_cli_merge_then_verify(lineage, tmp_path):
     out = tmp_path / "M"
