@@ -102,14 +102,19 @@ def default_provenance(task_count: int, fields: Mapping[str, Any] | None = None)
     return prov
 
 
-def check_importance_values(importance: TensorSet, where: str = "importance") -> list[str]:
-    """Problems with importance values: non-float32 storage, NaN, Inf or negative entries."""
+def check_importance_values(importance: TensorSet, where: str = "importance", values: bool = True) -> list[str]:
+    """Problems with importance values: non-float32 storage, NaN, Inf or negative entries.
+
+    With ``values=False`` only the storage dtype is checked (no tensor data is read).
+    """
     problems = []
     for name in sorted(importance):
         info = importance.info(name)
         if info.dtype != "F32":
             hint = " (float16 underflows small Fisher values)" if info.dtype in ("F16", "BF16") else ""
             problems.append(f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32{hint}")
+            continue
+        if not values:
             continue
         t = importance[name]
         if not t.numel():
@@ -120,6 +125,14 @@ def check_importance_values(importance: TensorSet, where: str = "importance") ->
         elif lo < 0:
             problems.append(f"{where}: tensor {name!r} has negative values (min {lo:.3g})")
     return problems
+
+
+def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
+    """The tensor as float32, or a BundleError (aborting an atomic save) for NaN, Inf or negatives."""
+    problems = check_importance_values(MemoryTensors({name: t.to(torch.float32)}))
+    if problems:
+        raise BundleError(problems[0])
+    return t.to(torch.float32)
 
 
 def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[str, TensorInfo]) -> list[str]:
@@ -224,7 +237,13 @@ class Bundle:
         iset = None
         if importance is not None:
             iset = importance if isinstance(importance, TensorSet) else MemoryTensors(importance)
-            problems = agreement_problems(wset.infos(), iset.infos()) + check_importance_values(iset)
+            problems = agreement_problems(wset.infos(), iset.infos())
+            if isinstance(iset, MemoryTensors):
+                problems += check_importance_values(iset)
+            else:
+                # Lazy sources (files, merges): dtypes from the headers now, values tensor by
+                # tensor as save() writes them, so a computed Ω̄ is not computed twice.
+                problems += check_importance_values(iset, values=False)
             if problems:
                 raise BundleError(problems[0] + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
         tasks = [dict(t) for t in tasks]
@@ -524,7 +543,7 @@ class Bundle:
                 imp = self._importance
                 meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
                 entries, index = write_sharded(
-                    tmp, "importance", imp.infos(), lambda k: imp[k].to(torch.float32), max_shard_bytes, meta
+                    tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta
                 )
                 for e in entries:
                     e["role"] = "importance-index" if e["path"] == index else "importance"

@@ -300,3 +300,13 @@ def test_weights_by_reference(tmp_path, state_dict):
     (src / "model.safetensors").write_bytes((src / "model.safetensors").read_bytes()[:-4] + b"xxxx")
     with pytest.raises(BundleError, match="sha256 differs from the pinned"):
         Bundle.load(tmp_path / "imp-only").attach_weights(src)
+
+
+def test_bad_values_in_a_lazy_importance_abort_the_save(tmp_path, state_dict):
+    bad = tiny_importance(state_dict)
+    bad["net.2.bias"][1] = float("nan")
+    save_file(bad, tmp_path / "imp.safetensors")
+    b = Bundle.create(state_dict, policy={"family": "g"}, importance=LazyTensors([tmp_path / "imp.safetensors"]))
+    with pytest.raises(BundleError, match="'net.2.bias' has NaN or Inf"):
+        b.save(tmp_path / "out")
+    assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["imp.safetensors"]
