@@ -146,7 +146,12 @@ class Sambar:
                 task = task_importance[k].detach().float()
                 if prior.shape != p.shape or task.shape != p.shape:
                     raise TrainingError(f"Sambar: importance for {k!r} has shape {list(prior.shape)}/{list(task.shape)}, parameter has {list(p.shape)}")
-                self._q[k] = ((task + self.eps) / (prior + task + self.eps)).to(state_dtype)
+                # (Ω + ε) / (Ω̄ + Ω + ε) with one temporary instead of three (the same roundings).
+                q = torch.add(task, self.eps)
+                den = torch.add(prior, task)
+                q.div_(den.add_(self.eps))
+                del den
+                self._q[k] = q.to(state_dtype)
         self._u = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in self._params.items()}  # u ← 0
         self.fused = bool(fused)
         self._plan()
