@@ -8,6 +8,7 @@ tiny and would underflow in half precision.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -94,18 +95,21 @@ def estimate_importance(
     params = trainable_parameters(model)
     if not params:
         raise ValueError("the model has no trainable parameters")
-    names = list(params)
     acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
+    inputs = list(params.values())
+    accs = list(acc.values())
     count = 0
     for i, batch in enumerate(batches):
         if granularity == "batch":
             loss = loss_fn(model, batch)
             _check_finite(loss, i)
-            grads = torch.autograd.grad(loss, list(params.values()), allow_unused=True)
-            for k, g in zip(names, grads):
-                if g is not None:
-                    g = g.float()
-                    acc[k].addcmul_(g, g)
+            grads = torch.autograd.grad(loss, inputs, allow_unused=True)
+            # acc += g ⊙ g for every gradient in one foreach call (the same kernel per tensor,
+            # without a Python round trip per parameter: that overhead shows on small policies).
+            a_l = [a for a, g in zip(accs, grads) if g is not None]
+            g_l = [g if g.dtype == torch.float32 else g.float() for g in grads if g is not None]
+            if g_l:
+                torch._foreach_addcmul_(a_l, g_l, g_l)
             count += 1
         else:
             count += _accumulate_per_sample(model, loss_fn, batch, params, acc, i)
@@ -119,7 +123,9 @@ def estimate_importance(
 
 
 def _check_finite(loss: torch.Tensor, i: int) -> None:
-    if not bool(torch.isfinite(loss.detach()).all()):
+    # A scalar loss (the usual case) is checked with one conversion instead of three kernels.
+    finite = math.isfinite(float(loss.detach())) if loss.numel() == 1 else bool(torch.isfinite(loss.detach()).all())
+    if not finite:
         raise TrainingError(f"importance: loss is {float(loss.detach().sum())} on batch {i}; cannot estimate importance")
 
 
