@@ -38,6 +38,7 @@ def _config(
     quick: bool,
     config_file: Optional[Path],
     method_param: Optional[list[str]] = None,
+    train_seed: Optional[int] = None,
 ) -> Any:
     from sambar_artifacts import bench
 
@@ -67,7 +68,7 @@ def _config(
         cfg = dataclasses.replace(cfg, demo_episodes=demo_episodes)
     if pretrain_steps is not None:
         cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, steps=pretrain_steps))
-    ft = {k: v for k, v in {"steps": steps, "lr": lr}.items() if v is not None}
+    ft = {k: v for k, v in {"steps": steps, "lr": lr, "seed": train_seed}.items() if v is not None}
     if ft:
         cfg = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, **ft))
     params = dict(cfg.method_params)
@@ -117,6 +118,7 @@ _Demo = Annotated[Optional[int], typer.Option(help="Expert demos per task [50]."
 _Quick = Annotated[bool, typer.Option(help="Small preset (5 pretraining tasks, fewer demos/steps/episodes): minutes, not hours.")]
 _Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded config.json exactly (task lists and methods come from it; numeric options still override).")]
 _MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VALUE or METHOD.KEY=VALUE (repeatable), e.g. sambar-norm.rho=0.02.")]
+_TSeed = Annotated[Optional[int], typer.Option(help="Finetuning (minibatch) seed [0]; the pretrained policy is shared.")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
 
 
@@ -140,10 +142,11 @@ def sequential(
     quick: _Quick = False,
     config: _Cfg = None,
     method_param: _MP = None,
+    train_seed: _TSeed = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method through the sequence, evaluate after every stage (Table III)."""
-    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param)
+    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed)
     _run(out, cfg, progress)
 
 
@@ -165,10 +168,11 @@ def single(
     quick: _Quick = False,
     config: _Cfg = None,
     method_param: _MP = None,
+    train_seed: _TSeed = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method on one new task, evaluate on all tasks (Tables I–II)."""
     if "," in task:
         raise SambarError("--task: one task (use `sambar bench sequential` for several)")
-    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param)
+    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed)
     _run(out, cfg, progress)
