@@ -63,12 +63,6 @@ def median(xs: list[float]) -> float:
     return statistics.median(xs)
 
 
-def fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def loadavg() -> str:
@@ -186,6 +180,7 @@ def status():
             d[k] = int(v.split()[0]) * 1024
     return d
 import torch
+from sambar_artifacts.atomic import fsync_dir
 mode, path = sys.argv[1], sys.argv[2]
 res = {"after_import": status()}
 if mode != "bare":

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from sambar_artifacts.sim import metaworld as mw
+from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,14 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     per_call_us = (time.perf_counter() - t0) / 500 * 1e6
     torch.set_num_threads(n_threads)
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     import mujoco
 
     lines = [

@@ -54,6 +54,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
+from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
 SECTION = "## SAMBAR bookkeeping"
@@ -412,14 +413,7 @@ def bench_importance(name: str, threads: int, n_batches: int, reps: int, sample_
 
 # ---------------------------------------------------------------------------- report
 def machine() -> dict:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return {"cpu": cpu, "nproc": os.cpu_count(), "linux": platform.release(), "python": platform.python_version(),
             "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
 
