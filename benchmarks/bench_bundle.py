@@ -47,9 +47,11 @@ sys.path.insert(0, str(ROOT))
 
 import safetensors  # noqa: E402
 import torch  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 from sambar_artifacts import tensorio  # noqa: E402
 from sambar_artifacts.bundle import Bundle  # noqa: E402
+from sambar_artifacts.atomic import fsync_dir  # noqa: E402
 
 SECTION_HEADING = "## Bundle save and load"
 DOC_PATH = ROOT / "docs" / "benchmarks.md"
@@ -70,16 +72,6 @@ def loadavg() -> str:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
     except OSError:
         return "n/a"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def fs_of(path: Path) -> str:
@@ -180,7 +172,6 @@ def status():
             d[k] = int(v.split()[0]) * 1024
     return d
 import torch
-from sambar_artifacts.atomic import fsync_dir
 mode, path = sys.argv[1], sys.argv[2]
 res = {"after_import": status()}
 if mode != "bare":
