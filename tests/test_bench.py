@@ -79,7 +79,7 @@ def test_sambar_norm_registered_and_unit_mean():
 
 def test_bench_cli_smoke(tmp_path):
     pytest.importorskip("metaworld")
-    from cli.main import app
+    from sambar_cli.main import app
 
     out = tmp_path / "bench"
     args = [
