@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import re
-import sys
 import warnings
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -68,10 +67,6 @@ def human_bytes(n: int) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1000
     return str(n)
-
-
-def stdout_is_tty() -> bool:
-    return sys.stdout.isatty()
 
 
 class StepProgress:

@@ -38,7 +38,6 @@ from . import __version__
 from .bundle import Bundle
 from .demos import DemoSet, concat_demos, load_demos, write_demos
 from .errors import SambarError
-from .evaluate import mean_ci
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
 from .retention import evaluate_bundle

@@ -40,7 +40,6 @@ from .tensorio import (
     TensorSet,
     check_index,
     files_from_index,
-    read_header,
     sha256_file,
     write_bytes,
     write_sharded,

@@ -13,13 +13,13 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
@@ -428,8 +428,6 @@ def finetune(
     )
     child.save(out, overwrite=overwrite)
     if ckpt.exists():
-        import shutil
-
         shutil.rmtree(ckpt, ignore_errors=True)
     return child
 
@@ -501,11 +499,3 @@ def pretrain(
     )
     bundle.save(out, overwrite=overwrite)
     return bundle
-
-
-def as_numpy_act(family: PolicyFamily, model: nn.Module) -> Callable[[np.ndarray, list[str]], np.ndarray]:
-    """A batched ``act_fn(observations, instructions)`` for the simulator suites."""
-    model.eval()
-    return lambda obs, instr: family.act(model, obs, instr)
-
-
