@@ -15,7 +15,7 @@ from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
 from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
 from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
-from sambar_artifacts.sim import get_suite
+from sambar_artifacts.sim import cached_demos, get_suite
 
 from ._common import StepProgress, console, err_console, handle_errors
 
@@ -104,11 +104,7 @@ def pretrain(
             sets = []
             cache = out.parent / f"{out.name}.demos"
             for t in names:
-                path = cache / t
-                if not path.exists():
-                    eps, _ = s.generate_demos(t, episodes, demo_seed, progress=stage(f"demos {t}", episodes))
-                    write_demos(path, eps)
-                sets.append(load_demos(path))
+                sets.append(cached_demos(s, t, cache / t, episodes, demo_seed, make_progress=lambda t=t: stage(f"demos {t}", episodes)))
             demos = concat_demos(sets)
         bar = stage("pretrain (multi-task BC)", steps)
         cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)

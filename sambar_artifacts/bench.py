@@ -36,12 +36,12 @@ from typing import Any
 
 from . import __version__
 from .bundle import Bundle
-from .demos import DemoSet, concat_demos, load_demos, write_demos
+from .demos import DemoSet, concat_demos
 from .errors import SambarError
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
 from .retention import evaluate_bundle
-from .sim import get_suite
+from .sim import cached_demos, demo_generation, get_suite
 from .spec import canonical_json
 
 # Held-out Meta-World tasks (not in MT10) whose scripted experts succeeded on 50/50 demo goals.
@@ -178,27 +178,15 @@ class Bench:
     # ------------------------------------------------------------------ pieces
     def demos(self, task: str) -> DemoSet:
         """The task's demos, generated once into ``DIR/demos/TASK`` (reused when the config matches)."""
-        path = self.out / "demos" / task
-        meta = path.parent / f"{task}.json"
-        want = {"task": task, "episodes": self.cfg.demo_episodes, "seed": self.cfg.demo_seed}
-        if path.exists() and meta.exists() and json.loads(meta.read_text()).get("config") == want:
-            return load_demos(path)
-        bar = self.stage(f"demos {task}", self.cfg.demo_episodes)
-        episodes, stats = self.suite.generate_demos(task, self.cfg.demo_episodes, self.cfg.demo_seed, progress=bar)
-        if not episodes:
-            raise SambarError(f"{task}: the scripted expert succeeded in none of {stats['attempted']} attempts")
-        stats = {k: v for k, v in stats.items() if k != "goals"}
-        write_demos(path, episodes, overwrite=True, extra_info={"generation": stats})
-        meta.write_text(json.dumps({"config": want, "stats": stats}, indent=2))
-        return load_demos(path)
+        return cached_demos(self.suite, task, self.out / "demos" / task, self.cfg.demo_episodes, self.cfg.demo_seed,
+                            make_progress=lambda: self.stage(f"demos {task}", self.cfg.demo_episodes))
 
     def expert_rates(self) -> dict[str, dict[str, Any]]:
         """Scripted-expert success on the demo goals of every task (from the demo records)."""
         out = {}
         for t in self.tasks:
-            meta = self.out / "demos" / f"{t}.json"
-            if meta.exists():
-                st = json.loads(meta.read_text())["stats"]
+            st = demo_generation(self.out / "demos" / t)
+            if st is not None:
                 out[t] = {"kept": st["kept"], "attempted": st["attempted"], "success_rate": st["success_rate"]}
         return out
 

@@ -14,11 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from .bundle import Bundle
-from .demos import DemoSet, concat_demos, load_demos, write_demos
-from .errors import SambarError
+from .demos import DemoSet, concat_demos
 from .finetune import TrainConfig, finetune, pretrain
 from .retention import evaluate_bundle
-from .sim import get_suite
+from .sim import cached_demos
 
 # Chosen so that the whole run fits in ~10 minutes on 2 CPU cores; see docs/quickstart.md.
 PRETRAIN_TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-topdown-v3", "window-open-v3")
@@ -48,16 +47,8 @@ Stage = Callable[[str, int], Callable[[int, int], None]]
 
 
 def _demos(cfg: QuickstartConfig, task: str, out: Path, stage: Stage) -> DemoSet:
-    path = out / "demos" / task
-    if path.exists():
-        return load_demos(path)
-    suite = get_suite(cfg.suite)
-    report = stage(f"demos {task}", cfg.demo_episodes)
-    episodes, stats = suite.generate_demos(task, cfg.demo_episodes, cfg.demo_seed, progress=report)
-    if not episodes:
-        raise SambarError(f"{task}: the scripted expert succeeded in none of {stats['attempted']} attempts")
-    write_demos(path, episodes, extra_info={"generation": {k: v for k, v in stats.items() if k != "goals"}})
-    return load_demos(path)
+    return cached_demos(cfg.suite, task, out / "demos" / task, cfg.demo_episodes, cfg.demo_seed,
+                        make_progress=lambda: stage(f"demos {task}", cfg.demo_episodes))
 
 
 def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stage | None = None, overwrite: bool = False) -> dict[str, Any]:
