@@ -390,24 +390,20 @@ class _Handler(BaseHTTPRequestHandler):
                     while self.rfile.readline(65537) not in (b"\r\n", b"\n", b""):
                         pass
                     return
-                remaining = size
-                while remaining:
-                    data = self.rfile.read(min(remaining, chunk_size))
-                    if not data:
-                        raise ConnectionError("client closed mid-body")
-                    remaining -= len(data)
-                    self._count_in(len(data))
-                    yield data
+                yield from self._read_exactly(size, chunk_size)
                 self.rfile.readline(3)
         else:
-            remaining = int(self.headers.get("Content-Length") or 0)
-            while remaining:
-                data = self.rfile.read(min(remaining, chunk_size))
-                if not data:
-                    raise ConnectionError("client closed mid-body")
-                remaining -= len(data)
-                self._count_in(len(data))
-                yield data
+            yield from self._read_exactly(int(self.headers.get("Content-Length") or 0), chunk_size)
+
+    def _read_exactly(self, remaining: int, chunk_size: int):
+        """Yield ``remaining`` body bytes in chunks, counting them; a short read is a dropped client."""
+        while remaining:
+            data = self.rfile.read(min(remaining, chunk_size))
+            if not data:
+                raise ConnectionError("client closed mid-body")
+            remaining -= len(data)
+            self._count_in(len(data))
+            yield data
 
     def _count_in(self, n: int) -> None:
         self._bytes_in += n
