@@ -56,8 +56,13 @@ def _config(
         cfg = dataclasses.replace(cfg, **over)
     for spec in cfg.methods:
         bench.parse_method(spec)
+    if train_seed is not None:  # one policy per method, evaluated on every seed
+        cfg = dataclasses.replace(cfg, train_seeds=None)
     if seeds is not None:
-        cfg = dataclasses.replace(cfg, eval_seeds=tuple(range(seeds)))
+        if seeds < 1:
+            raise SambarError(f"--seeds: must be >= 1, got {seeds}")
+        n = tuple(range(seeds))
+        cfg = dataclasses.replace(cfg, eval_seeds=n, train_seeds=n if cfg.train_seeds is not None else None)
     if episodes is not None:
         cfg = dataclasses.replace(cfg, eval_episodes=episodes)
     if stage_seeds is not None:
@@ -93,7 +98,7 @@ def _run(out: Path, cfg: Any, progress: bool) -> None:
     finally:
         close()
     seq = results["sequence"]
-    t = Table(title=f"SR % after {' → '.join(seq)} (mean ± 95% CI over {len(cfg.eval_seeds)} seeds × {cfg.eval_episodes} episodes)")
+    t = Table(title=f"SR % after {' → '.join(seq)} (mean ± 95% CI over {bench.seeds_caption(cfg.as_dict())})")
     for col in ("Method", "Pretrain SR", *seq, "Weighted Avg SR"):
         t.add_column(col)
     for name, r in results["table"].items():
@@ -105,9 +110,9 @@ def _run(out: Path, cfg: Any, progress: bool) -> None:
 _Out = Annotated[Path, typer.Option("--out", "-o", help="Output folder (reruns resume in it).")]
 _Pre = Annotated[Optional[str], typer.Option("--pretrain-tasks", help="mt10 or comma-separated task names (default mt10; --quick: 5 tasks).")]
 _Methods = Annotated[str, typer.Option(help="Comma-separated method specs; NAME@Nx runs N times the steps (e.g. sambar@2x).")]
-_Seeds = Annotated[Optional[int], typer.Option(help="Evaluation seeds 0..N-1 of the final (table) evaluation [5].")]
+_Seeds = Annotated[Optional[int], typer.Option(help="Runs 0..N-1: run s finetunes with seed s and is evaluated on evaluation seed s [5]; with --train-seed, evaluation seeds of one policy.")]
 _Eps = Annotated[Optional[int], typer.Option(help="Episodes per task and seed [10].")]
-_SSeeds = Annotated[Optional[int], typer.Option(help="Seeds of the evaluations after earlier stages (heatmap) [= --seeds].")]
+_SSeeds = Annotated[Optional[int], typer.Option(help="Evaluation seeds 0..N-1 after earlier stages, first run only (heatmap) [its own seed].")]
 _SEps = Annotated[Optional[int], typer.Option(help="Their episodes [= --episodes].")]
 _Steps = Annotated[Optional[int], typer.Option(help="Optimizer steps per stage [3000].")]
 _PSteps = Annotated[Optional[int], typer.Option(help="Pretraining (multi-task BC) optimizer steps [6000].")]
@@ -118,7 +123,7 @@ _Demo = Annotated[Optional[int], typer.Option(help="Expert demos per task [50]."
 _Quick = Annotated[bool, typer.Option(help="Small preset (5 pretraining tasks, fewer demos/steps/episodes): minutes, not hours.")]
 _Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded config.json exactly (task lists and methods come from it; numeric options still override).")]
 _MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VALUE or METHOD.KEY=VALUE (repeatable), e.g. sambar-norm.rho=0.02.")]
-_TSeed = Annotated[Optional[int], typer.Option(help="Finetuning (minibatch) seed [0]; the pretrained policy is shared.")]
+_TSeed = Annotated[Optional[int], typer.Option(help="Train one policy per method with this finetuning seed and evaluate it on every seed (instead of one run per seed).")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
 
 

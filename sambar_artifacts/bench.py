@@ -5,7 +5,12 @@ sequence of new tasks, each stage starting from that method's previous stage and
 the new task's demos (``cotrain`` also replays every earlier task's demos, pretraining ones
 included). After every stage the policy is evaluated on all tasks (a task × stage heatmap of
 forgetting); the evaluation after the last stage gives the table: Pretrain SR, SR on each new
-task, Weighted Avg SR, mean ± 95% CI over evaluation seeds.
+task, Weighted Avg SR, mean ± 95% CI over seeds.
+
+A seed is a whole run by default: run ``s`` finetunes every stage with minibatch seed ``s``
+and is evaluated on evaluation seed ``s`` (goal layouts), so the interval covers training
+randomness as well as goal layouts. ``train_seeds=None`` trains one policy per method and
+evaluates it on every evaluation seed (the interval then covers goal layouts only).
 
 Everything lands in one output folder, keyed by content hashes so a rerun resumes where it
 stopped and never reuses a stage trained under other settings::
@@ -13,7 +18,7 @@ stopped and never reuses a stage trained under other settings::
     DIR/config.json                      the exact configuration, seeds and versions
     DIR/demos/TASK/                      scripted-expert demos (LeRobot v3)
     DIR/pretrained-HASH/                 the pretrained bundle (+ eval-HASH.json)
-    DIR/stages/METHOD/I-TASK-HASH/       bundle/ and eval-HASH.json of stage I of METHOD
+    DIR/stages/METHOD/I-TASK-seedS-HASH/ bundle/ and eval-HASH.json of stage I of METHOD, run S
     DIR/results.json, results.md         the table (JSON and markdown)
     DIR/heatmap-METHOD.png               task × stage success per method
 
@@ -40,6 +45,7 @@ from .demos import DemoSet, concat_demos
 from .errors import SambarError
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
+from .evaluate import result_record
 from .retention import evaluate_bundle
 from .sim import cached_demos, demo_generation, get_suite
 from .spec import canonical_json
@@ -69,8 +75,11 @@ class BenchConfig:
             ``NAME.key`` (e.g. ``sambar-norm.rho``) overrides ``key`` for method NAME only.
         eval_seeds: Evaluation seeds of the final (table) evaluation.
         eval_episodes: Episodes per task and seed there.
-        stage_eval_seeds: Seeds of the evaluations after earlier stages (heatmap); ``None``:
-            ``eval_seeds``.
+        train_seeds: Finetuning seeds, paired with ``eval_seeds`` (run i trains with
+            ``train_seeds[i]`` and is evaluated on ``eval_seeds[i]``); ``None``: one policy per
+            method, trained with ``finetune.seed`` and evaluated on every evaluation seed.
+        stage_eval_seeds: Seeds of the evaluations after earlier stages (heatmap columns),
+            which are made for the first run only; ``None``: that run's evaluation seed(s).
         stage_eval_episodes: Their episodes; ``None``: ``eval_episodes``.
     """
 
@@ -87,8 +96,20 @@ class BenchConfig:
     method_params: dict[str, Any] = field(default_factory=lambda: {"rho": 0.02, "lam": 0.02, "alpha": 0.9, "rank": 8, "lora_alpha": 16.0, "sambar-norm.rho": 0.02})
     eval_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     eval_episodes: int = 10
+    train_seeds: tuple[int, ...] | None = (0, 1, 2, 3, 4)
     stage_eval_seeds: tuple[int, ...] | None = None
     stage_eval_episodes: int | None = None
+
+    def __post_init__(self) -> None:
+        if not self.eval_seeds:
+            raise SambarError("--seeds: at least one seed")
+        if self.train_seeds is not None:
+            if len(self.train_seeds) != len(self.eval_seeds):
+                raise SambarError(f"train_seeds ({len(self.train_seeds)}) and eval_seeds ({len(self.eval_seeds)}) must pair up one to one")
+            if len(set(self.train_seeds)) != len(self.train_seeds):
+                raise SambarError("train_seeds: a seed appears twice")
+        if len(set(self.eval_seeds)) != len(self.eval_seeds):
+            raise SambarError("eval_seeds: a seed appears twice")
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able form (nested train configs as dicts)."""
@@ -106,6 +127,7 @@ def quick_config(**overrides: Any) -> BenchConfig:
         finetune=TrainConfig(steps=1000, lr=1e-4, batch_size=64, fisher_batches=20),
         eval_seeds=(0, 1),
         eval_episodes=3,
+        train_seeds=None,  # one policy per method keeps the preset within minutes
         stage_eval_seeds=(0,),
         stage_eval_episodes=2,
     )
@@ -118,8 +140,10 @@ def config_from_dict(d: dict[str, Any]) -> BenchConfig:
     d["pretrain"], d["finetune"] = TrainConfig(**d["pretrain"]), TrainConfig(**d["finetune"])
     for k in ("pretrain_tasks", "sequence", "methods", "eval_seeds"):
         d[k] = tuple(d[k])
-    if d.get("stage_eval_seeds") is not None:
-        d["stage_eval_seeds"] = tuple(d["stage_eval_seeds"])
+    d.setdefault("train_seeds", None)  # files written before paired runs existed: one policy
+    for k in ("stage_eval_seeds", "train_seeds"):
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
     return BenchConfig(**d)
 
 
@@ -212,8 +236,15 @@ class Bench:
         accepted = {f.name for f in dataclasses.fields(METHODS[name])}
         return {k: v for k, v in sorted(shared.items()) if k in accepted}
 
-    def stage_key(self, spec: str, i: int) -> str:
-        """Hash of everything that determines stage ``i`` (0-based) of a method spec."""
+    def runs(self) -> list[tuple[int, list[int]]]:
+        """(training seed, evaluation seeds of the table) per run."""
+        c = self.cfg
+        if c.train_seeds is None:
+            return [(c.finetune.seed, list(c.eval_seeds))]
+        return [(s, [e]) for s, e in zip(c.train_seeds, c.eval_seeds)]
+
+    def stage_key(self, spec: str, i: int, seed: int) -> str:
+        """Hash of everything that determines stage ``i`` (0-based) of a method spec in run ``seed``."""
         name, mult = parse_method(spec)
         c = self.cfg
         return _hash({
@@ -223,23 +254,24 @@ class Bench:
             "mult": mult,
             # Only the hyperparameters this method takes: changing ρ must not invalidate SFT stages.
             "params": self.method_params(name),
-            "train": asdict(c.finetune),
+            "train": asdict(dataclasses.replace(c.finetune, seed=seed)),
             "demos": [c.demo_episodes, c.demo_seed],
         })
 
-    def stage_dir(self, spec: str, i: int) -> Path:
+    def stage_dir(self, spec: str, i: int, seed: int) -> Path:
         safe = spec.replace("@", "_at_")
-        return self.out / "stages" / safe / f"{i + 1}-{self.sequence[i]}-{self.stage_key(spec, i)}"
+        return self.out / "stages" / safe / f"{i + 1}-{self.sequence[i]}-seed{seed}-{self.stage_key(spec, i, seed)}"
 
-    def _eval_spec(self, final: bool) -> tuple[list[int], int]:
+    def stage_eval_seeds(self) -> list[int]:
+        """Seeds of the evaluations after earlier stages (of the first run) and of the pretrained heatmap column."""
         c = self.cfg
-        if final:
-            return list(c.eval_seeds), c.eval_episodes
-        return list(c.stage_eval_seeds if c.stage_eval_seeds is not None else c.eval_seeds), c.stage_eval_episodes or c.eval_episodes
+        if c.stage_eval_seeds is not None:
+            return list(c.stage_eval_seeds)
+        return self.runs()[0][1]
 
-    def evaluate(self, bundle: Bundle, where: Path, label: str, final: bool) -> dict[str, Any]:
+    def evaluate(self, bundle: Bundle, where: Path, label: str, seeds: Sequence[int], episodes: int) -> dict[str, Any]:
         """Evaluate on all tasks (cached as ``where/eval-HASH.json``)."""
-        seeds, episodes = self._eval_spec(final)
+        seeds = list(seeds)
         key = _hash({"content": bundle.content_id, "tasks": self.tasks, "seeds": seeds, "episodes": episodes, "ft": self.sequence})
         path = where / f"eval-{key}.json"
         if path.exists():
@@ -252,47 +284,83 @@ class Bench:
         path.write_text(json.dumps(rec, indent=2))
         return rec
 
-    def run_method(self, spec: str) -> list[dict[str, Any]]:
-        """Finetune one method through the sequence; the evaluation after every stage."""
+    def run_method(self, spec: str) -> dict[str, Any]:
+        """Finetune one method through the sequence in every run.
+
+        Returns:
+            ``{"stages": [evaluation after stage 1, 2, ... of the first run], "final": the table
+            evaluation pooled over runs, "runs": [{"train_seed", "eval_seeds", "content_id",
+            "seconds"}]}``.
+        """
         name, mult = parse_method(spec)
-        parent = self.pretrained()
-        evals = []
-        for i, task in enumerate(self.sequence):
-            d = self.stage_dir(spec, i)
-            bundle_path = d / "bundle"
-            final = i == len(self.sequence) - 1
-            if not bundle_path.exists():
-                replay = None
-                if METHODS[name].needs_replay:
-                    replay = concat_demos([self.demos(t) for t in [*self.pretrain_tasks, *self.sequence[:i]]])
-                tc = dataclasses.replace(self.cfg.finetune, steps=self.cfg.finetune.steps * mult)
-                bar = self.stage(f"{spec} stage {i + 1}/{len(self.sequence)}: train {task}", tc.steps)
-                t0 = time.perf_counter()
-                d.mkdir(parents=True, exist_ok=True)
-                finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.method_params(name),
-                         config=tc, replay=replay, overwrite=False, progress=lambda s, n, m: bar(s, n))
-                (d / "train.json").write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "steps": tc.steps}))
-                self.log(f"{spec} stage {i + 1} ({task}): trained in {time.perf_counter() - t0:.0f} s")
-            else:
-                self.log(f"{spec} stage {i + 1} ({task}): done before, reusing {bundle_path}")
-            child = Bundle.load(bundle_path)
-            rec = self.evaluate(child, d, f"{spec} after stage {i + 1}", final)
-            evals.append(rec)
-            parent = child
-        return evals
+        c = self.cfg
+        stage_eps = c.stage_eval_episodes or c.eval_episodes
+        stages: list[dict[str, Any]] = []
+        finals: list[dict[str, Any]] = []
+        runs: list[dict[str, Any]] = []
+        for r, (seed, eval_seeds) in enumerate(self.runs()):
+            parent = self.pretrained()
+            seconds = []
+            for i, task in enumerate(self.sequence):
+                d = self.stage_dir(spec, i, seed)
+                bundle_path = d / "bundle"
+                final = i == len(self.sequence) - 1
+                where = f"{spec} seed {seed} stage {i + 1}/{len(self.sequence)}"
+                if not bundle_path.exists():
+                    replay = None
+                    if METHODS[name].needs_replay:
+                        replay = concat_demos([self.demos(t) for t in [*self.pretrain_tasks, *self.sequence[:i]]])
+                    tc = dataclasses.replace(c.finetune, steps=c.finetune.steps * mult, seed=seed)
+                    bar = self.stage(f"{where}: train {task}", tc.steps)
+                    t0 = time.perf_counter()
+                    d.mkdir(parents=True, exist_ok=True)
+                    finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.method_params(name),
+                             config=tc, replay=replay, overwrite=False, progress=lambda s, n, m: bar(s, n))
+                    (d / "train.json").write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "steps": tc.steps}))
+                    self.log(f"{where} ({task}): trained in {time.perf_counter() - t0:.0f} s")
+                else:
+                    self.log(f"{where} ({task}): done before, reusing {bundle_path}")
+                child = Bundle.load(bundle_path)
+                tj = d / "train.json"
+                entry = {"train_s": json.loads(tj.read_text())["seconds"] if tj.exists() else None, "eval_s": None}
+                if final:
+                    rec = self.evaluate(child, d, f"{where} (table)", eval_seeds, c.eval_episodes)
+                    finals.append(rec)
+                    entry["eval_s"] = rec.get("seconds")
+                    runs.append({"train_seed": seed, "eval_seeds": eval_seeds, "content_id": child.content_id})
+                elif r == 0:  # the heatmap's intermediate columns come from the first run
+                    rec = self.evaluate(child, d, where, self.stage_eval_seeds(), stage_eps)
+                    stages.append(rec)
+                    entry["eval_s"] = rec.get("seconds")
+                seconds.append(entry)
+                parent = child
+            runs[-1]["seconds"] = seconds
+        return {"stages": stages, "final": self.pool(finals), "runs": runs}
+
+    def pool(self, finals: list[dict[str, Any]]) -> dict[str, Any]:
+        """One table evaluation from the runs' final evaluations (a seed per run)."""
+        if len(finals) == 1 and self.cfg.train_seeds is None:
+            return finals[0]
+        rates: dict[str, dict[int, float]] = {t: {} for t in self.tasks}
+        for (seed, eval_seeds), rec in zip(self.runs(), finals):
+            for t in self.tasks:
+                rates[t][seed] = rec["per_task"][t]["per_seed"][str(eval_seeds[0])]
+        return result_record(rates, suite=self.cfg.suite, finetune_tasks=self.sequence, episodes=self.cfg.eval_episodes,
+                             extra={"pooled": "one value per run: training seed s, evaluated on evaluation seed s"})
 
     # ------------------------------------------------------------------ the run
     def run(self) -> dict[str, Any]:
         """Run (or resume) everything and write config.json, results.json/.md and heatmaps."""
         self.out.mkdir(parents=True, exist_ok=True)
         t_start = time.perf_counter()
+        c = self.cfg
         (self.out / "config.json").write_text(json.dumps({
-            "config": self.cfg.as_dict(),
+            "config": c.as_dict(),
             "resolved": {"pretrain_tasks": self.pretrain_tasks, "sequence": self.sequence},
             "seeds": {
-                "training": self.cfg.finetune.seed, "pretraining": self.cfg.pretrain.seed, "demo_goals": self.cfg.demo_seed,
-                "eval_goals": list(self.cfg.eval_seeds),
-                "meaning": "one trained policy per method (training seed above); CIs are over evaluation seeds (goal layouts)",
+                "runs": [{"train_seed": s, "eval_seeds": e} for s, e in self.runs()],
+                "pretraining": c.pretrain.seed, "demo_goals": c.demo_seed,
+                "meaning": self.seeds_meaning(),
             },
             "versions": versions(),
         }, indent=2))
@@ -300,11 +368,9 @@ class Bench:
             self.demos(t)
         pre = self.pretrained()
         pre_dir = self.out / f"pretrained-{self.pretrain_key()}"
-        pre_eval = {"stage": self.evaluate(pre, pre_dir, "pretrained (stage 0)", final=False),
-                    "final": self.evaluate(pre, pre_dir, "pretrained", final=True)}
-        per_method: dict[str, list[dict[str, Any]]] = {}
-        for spec, _, _ in self.methods:
-            per_method[spec] = self.run_method(spec)
+        pre_eval = {"stage": self.evaluate(pre, pre_dir, "pretrained (stage 0)", self.stage_eval_seeds(), c.stage_eval_episodes or c.eval_episodes),
+                    "final": self.evaluate(pre, pre_dir, "pretrained", c.eval_seeds, c.eval_episodes)}
+        per_method = {spec: self.run_method(spec) for spec, _, _ in self.methods}
         results = self.summarize(pre_eval, per_method)
         results["seconds_this_invocation"] = round(time.perf_counter() - t_start, 1)
         (self.out / "results.json").write_text(json.dumps(results, indent=2))
@@ -313,7 +379,16 @@ class Bench:
             plot_heatmap(results, spec, self.out / f"heatmap-{spec.replace('@', '_at_')}.png")
         return results
 
-    def summarize(self, pre_eval: dict[str, Any], per_method: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    def seeds_meaning(self) -> str:
+        c = self.cfg
+        if c.train_seeds is None:
+            return (f"one trained policy per method (finetuning seed {c.finetune.seed}); CIs are over "
+                    f"{len(c.eval_seeds)} evaluation seeds (goal layouts) only")
+        return (f"{len(c.train_seeds)} runs per method: run s finetunes with seed s and is evaluated on evaluation seed s; "
+                "CIs are over runs (training randomness and goal layouts); the pretrained row is one policy over the same "
+                "evaluation seeds")
+
+    def summarize(self, pre_eval: dict[str, Any], per_method: dict[str, dict[str, Any]]) -> dict[str, Any]:
         """The table (final evaluations) and the heatmap matrices (every stage)."""
 
         def row(rec: dict[str, Any]) -> dict[str, Any]:
@@ -322,31 +397,26 @@ class Bench:
                 "tasks": {t: {"mean": rec["per_task"][t]["sr"], "ci": rec["per_task"][t]["ci"]} for t in self.sequence},
                 "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"],
                 "per_task": {t: v["sr"] for t, v in rec["per_task"].items()},
+                "per_seed": {t: v["per_seed"] for t, v in rec["per_task"].items()},
             }
 
         table = {"pretrained": row(pre_eval["final"])}
         heat = {}
-        stage_seconds = {}
-        for spec, evals in per_method.items():
-            table[spec] = row(evals[-1])
-            recs = [pre_eval["stage"], *evals]
+        for spec, res in per_method.items():
+            table[spec] = row(res["final"])
+            recs = [pre_eval["stage"], *res["stages"], res["final"]]
             heat[spec] = {t: [r["per_task"][t]["sr"] for r in recs] for t in self.tasks}
-            stage_seconds[spec] = []
-            for i in range(len(self.sequence)):
-                tj = self.stage_dir(spec, i) / "train.json"
-                stage_seconds[spec].append({
-                    "train_s": json.loads(tj.read_text())["seconds"] if tj.exists() else None,
-                    "eval_s": evals[i].get("seconds"),
-                })
         return {
             "config": self.cfg.as_dict(),
+            "seeds_meaning": self.seeds_meaning(),
             "pretrain_tasks": self.pretrain_tasks,
             "sequence": self.sequence,
             "expert_success": self.expert_rates(),
             "table": table,
             "heatmap": heat,
-            "heatmap_stages": ["pretrained", *[f"after {t}" for t in self.sequence]],
-            "stage_seconds": stage_seconds,
+            "heatmap_stages": ["pretrained", *[f"after {t}" for t in self.sequence[:-1]],
+                               f"after {self.sequence[-1]}" + (f" ({len(self.runs())} runs)" if len(self.runs()) > 1 else "")],
+            "runs": {spec: res["runs"] for spec, res in per_method.items()},
             "versions": versions(),
         }
 
@@ -365,8 +435,7 @@ def results_markdown(results: dict[str, Any]) -> str:
     head = ["Method", "Pretrain SR", *seq, "Weighted Avg SR"]
     lines = [
         f"Pretrained on {len(results['pretrain_tasks'])} tasks, then {' → '.join(seq)}; evaluated after the last stage on all "
-        f"{len(results['pretrain_tasks']) + len(seq)} tasks. Success rate in %, mean ± 95% CI over {len(c['eval_seeds'])} evaluation "
-        f"seeds × {c['eval_episodes']} episodes.",
+        f"{len(results['pretrain_tasks']) + len(seq)} tasks. Success rate in %, mean ± 95% CI over {seeds_caption(c)}.",
         "",
         "| " + " | ".join(head) + " |",
         "| " + " | ".join(["---"] + ["---:"] * (len(head) - 1)) + " |",
@@ -375,6 +444,14 @@ def results_markdown(results: dict[str, Any]) -> str:
         cells = [name, _fmt(r["pretrain_sr"]), *[_fmt(r["tasks"][t]) for t in seq], _fmt(r["weighted_avg_sr"])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def seeds_caption(c: dict[str, Any]) -> str:
+    """What the interval is over, for table captions (``c``: a config as a dict)."""
+    n, eps = len(c["eval_seeds"]), c["eval_episodes"]
+    if c.get("train_seeds") is None:
+        return f"{n} evaluation seeds × {eps} episodes of one trained policy per method"
+    return f"{n} runs (run s: finetuning seed s, evaluation seed s) × {eps} episodes per task"
 
 
 def plot_heatmap(results: dict[str, Any], spec: str, path: Path) -> None:

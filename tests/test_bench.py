@@ -115,3 +115,66 @@ def test_bench_cli_smoke(tmp_path):
     # Another ρ is another config hash: new stage directories for sambar, cotrain's are reused.
     res = runner.invoke(app, args + ["--rho", "0.5", "--methods", "cotrain"], catch_exceptions=False)
     assert res.exit_code == 0 and "done before" in res.output
+
+
+def test_paired_runs_pool_one_value_per_training_seed(tmp_path):
+    """Default protocol: run s finetunes with seed s and is evaluated on evaluation seed s."""
+    pytest.importorskip("metaworld")
+    import dataclasses
+
+    from sambar_artifacts import bench
+    from sambar_artifacts.finetune import TrainConfig
+
+    cfg = bench.quick_config(
+        pretrain_tasks=("reach-v3", "button-press-topdown-v3"), sequence=("faucet-open-v3", "handle-press-v3"),
+        methods=("sft",), demo_episodes=2, eval_seeds=(0, 1), train_seeds=(0, 1), eval_episodes=1, stage_eval_episodes=1,
+        stage_eval_seeds=None, pretrain=TrainConfig(steps=20, lr=1e-3, batch_size=32, fisher_batches=2),
+        finetune=TrainConfig(steps=10, lr=1e-4, batch_size=32, fisher_batches=2),
+    )
+    out = tmp_path / "paired"
+    results = bench.run(out, cfg)
+    b = bench.Bench(out, cfg)
+    finals = []
+    for seed in (0, 1):
+        first, last = b.stage_dir("sft", 0, seed), b.stage_dir("sft", 1, seed)
+        assert f"seed{seed}" in last.name and (last / "bundle").is_dir()
+        # Intermediate (heatmap) evaluations are made for the first run only.
+        assert bool(list(first.glob("eval-*.json"))) == (seed == 0)
+        (rec,) = [json.loads(p.read_text()) for p in last.glob("eval-*.json")]
+        assert rec["seeds"] == [seed]  # evaluated on its own evaluation seed
+        finals.append(rec)
+    # Different minibatch seeds give different policies.
+    assert finals[0]["extra"]["content_id"] != finals[1]["extra"]["content_id"]
+    row = results["table"]["sft"]
+    assert row["weighted_avg_sr"]["n"] == 2
+    wa = [f["metrics"]["weighted_avg_sr"]["mean"] for f in finals]
+    assert row["weighted_avg_sr"]["mean"] == pytest.approx(sum(wa) / 2)
+    for t in b.tasks:
+        assert row["per_seed"][t] == {str(s): finals[s]["per_task"][t]["per_seed"][str(s)] for s in (0, 1)}
+        assert results["heatmap"]["sft"][t][-1] == pytest.approx(row["per_task"][t])
+    assert [r["train_seed"] for r in results["runs"]["sft"]] == [0, 1]
+    assert "2 runs" in (out / "results.md").read_text()
+    # The pretrained row is one policy over the same evaluation seeds.
+    assert results["table"]["pretrained"]["weighted_avg_sr"]["n"] == 2
+    # Unpaired seeds are refused; a config.json from before paired runs means one policy.
+    with pytest.raises(SambarError, match="pair up"):
+        dataclasses.replace(cfg, train_seeds=(0,))
+    old = cfg.as_dict()
+    del old["train_seeds"]
+    assert bench.config_from_dict(old).train_seeds is None
+
+
+def test_bench_cli_seed_options():
+    from sambar_cli.bench import _config
+
+    def cfg(seeds=None, train_seed=None, quick=False):
+        return _config("", "faucet-open-v3", "sft", seeds, None, None, None, None, None, None, None, None, None, quick, None, None, train_seed)
+
+    assert cfg().train_seeds == (0, 1, 2, 3, 4)
+    c = cfg(seeds=3)
+    assert c.train_seeds == c.eval_seeds == (0, 1, 2)
+    c = cfg(seeds=3, train_seed=7)
+    assert c.train_seeds is None and c.finetune.seed == 7 and c.eval_seeds == (0, 1, 2)
+    assert cfg(quick=True, seeds=4).train_seeds is None
+    with pytest.raises(SambarError, match="--seeds"):
+        cfg(seeds=0)
