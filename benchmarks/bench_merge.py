@@ -112,11 +112,8 @@ def build_lineage(root: Path, size_gb: float) -> dict:
     shapes = {"embed.weight": (big_rows, COLS), "head.bias": (COLS,)}
     shapes.update({f"layers.{i:02d}.weight": (layer_rows, COLS) for i in range(N_LAYERS)})
 
-    class Synthetic(TensorSet):
-        """Deterministic pseudo-random tensors made on demand (never all in memory)."""
-
-        def __init__(self, seed: int, positive: bool):
-            self.seed, self.positive = seed, positive
+    class _Shaped(TensorSet):
+        """F32 tensors of ``shapes``, each made on demand (never all in memory)."""
 
         def __iter__(self):
             return iter(sorted(shapes))
@@ -126,26 +123,23 @@ def build_lineage(root: Path, size_gb: float) -> dict:
 
         def info(self, name):
             return TensorInfo("F32", shapes[name])
+
+    class Synthetic(_Shaped):
+        """Deterministic pseudo-random tensors."""
+
+        def __init__(self, seed: int, positive: bool):
+            self.seed, self.positive = seed, positive
 
         def __getitem__(self, name):
             g = torch.Generator().manual_seed(self.seed * 1000 + sorted(shapes).index(name))
             t = torch.rand(shapes[name], generator=g)
             return t if self.positive else t.sub_(0.5)
 
-    class Eq11(TensorSet):
-        """Ω̄ after one more task, eq. (11): (c Ω̄_prior + Ω_new) / (c + 1), computed on demand."""
+    class Eq11(_Shaped):
+        """Ω̄ after one more task, eq. (11): (c Ω̄_prior + Ω_new) / (c + 1)."""
 
         def __init__(self, prior: TensorSet, count: int, new: TensorSet):
             self.prior, self.count, self.new = prior, count, new
-
-        def __iter__(self):
-            return iter(sorted(shapes))
-
-        def __len__(self):
-            return len(shapes)
-
-        def info(self, name):
-            return TensorInfo("F32", shapes[name])
 
         def __getitem__(self, name):
             return self.prior[name].mul_(self.count).add_(self.new[name]).div_(self.count + 1)
@@ -246,8 +240,8 @@ def render(results: dict, layout: dict, args: argparse.Namespace) -> str:
         "one handle shows as 2 GB of RSS).",
         "",
         "Why a merge is slower than a copy: it reads 2–3 inputs per output byte, computes in float32, and "
-        "`Bundle.create` checks the merged Ω̄ values (NaN, negative) before `Bundle.save` computes them again to write "
-        "them, so the statistics are computed twice (once to check, once to write; a `check_values=False` option in `Bundle.create` for sources that validate themselves would remove one pass). `ties` makes two counting passes over "
+        "the merged Ω̄ is computed once, its values (NaN, negative) checked tensor by tensor as `Bundle.save` writes them. "
+        "`ties` makes two counting passes over "
         "each task vector to find its exact top-k threshold; `fisher` one pass over the importances for their scale.",
         "",
     ]

@@ -21,8 +21,8 @@ from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.finetune import finetune
 from sambar_artifacts.retention import evaluate_bundle
 
-# (label, method, params, steps multiplier, lr)
-GRID = [
+# (label, method, params, steps multiplier, lr[, other TrainConfig fields])
+GRID: list[tuple] = [
     ("sft", "sft", {}, 1, 1e-4),
     ("sambar rho=0.02", "sambar", {"rho": 0.02}, 1, 1e-4),
     ("sambar rho=0.2", "sambar", {"rho": 0.2}, 1, 1e-4),
@@ -34,6 +34,15 @@ GRID = [
     ("sambar-norm rho=1", "sambar-norm", {"rho": 1.0}, 1, 1e-4),
     ("sft lr=1e-3", "sft", {}, 1, 1e-3),
     ("sambar rho=0.2 lr=1e-3", "sambar", {"rho": 0.2}, 1, 1e-3),
+    # Second round, around the chosen default ρ = 0.02: learning rate, batch size, ε, N_B.
+    ("sambar rho=0.02 lr=1e-3", "sambar", {"rho": 0.02}, 1, 1e-3),
+    ("sambar rho=0.02 lr=3e-5", "sambar", {"rho": 0.02}, 1, 3e-5),
+    ("sambar rho=0.02 batch=32", "sambar", {"rho": 0.02}, 1, 1e-4, {"batch_size": 32}),
+    ("sambar rho=0.02 batch=256", "sambar", {"rho": 0.02}, 1, 1e-4, {"batch_size": 256}),
+    ("sambar rho=0.02 eps=1e-6", "sambar", {"rho": 0.02, "eps": 1e-6}, 1, 1e-4),
+    ("sambar rho=0.02 eps=1e-4", "sambar", {"rho": 0.02, "eps": 1e-4}, 1, 1e-4),
+    ("sambar rho=0.02 N_B=10", "sambar", {"rho": 0.02}, 1, 1e-4, {"fisher_batches": 10}),
+    ("sambar rho=0.02 N_B=200", "sambar", {"rho": 0.02}, 1, 1e-4, {"fisher_batches": 200}),
 ]
 
 
@@ -52,10 +61,11 @@ def main() -> None:
     log = args.out / "sweep.jsonl"
     done = {json.loads(line)["label"] for line in log.read_text().splitlines()} if log.exists() else set()
     only = {s.strip() for s in args.only.split(",") if s.strip()}
-    for label, method, params, mult, lr in GRID:
+    for label, method, params, mult, lr, *extra in GRID:
         if label in done or (only and label not in only):
             continue
-        tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr)
+        train = extra[0] if extra else {}
+        tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr, **train)
         out = args.out / "sweep" / label.replace(" ", "_").replace("=", "")
         t0 = time.perf_counter()
         if not out.exists():
@@ -63,7 +73,7 @@ def main() -> None:
         t1 = time.perf_counter()
         rec = evaluate_bundle(Bundle.load(out), tasks=tasks, episodes=args.episodes, seeds=seeds, record=False, finetune_tasks=[task])
         row = {
-            "label": label, "method": method, "params": params, "steps": tc.steps, "lr": lr, "task": task,
+            "label": label, "method": method, "params": params, "steps": tc.steps, "lr": lr, "train": train, "task": task,
             "seeds": seeds, "episodes": args.episodes,
             "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"], "finetune_sr": rec["metrics"]["finetune_sr"]["mean"],
             "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
