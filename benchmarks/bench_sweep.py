@@ -5,7 +5,13 @@ setting; evaluated on the pretraining tasks and the new task on *validation* eva
 (100, 101 by default), which the reported tables (seeds 0-4) never use. Results are appended to
 ``OUT/sweep.jsonl`` (a finished setting is skipped on rerun).
 
-Usage: python benchmarks/bench_sweep.py BENCH_DIR [--seeds 100,101] [--episodes 5]
+With ``--sequential`` each setting (``--only`` picks them) is trained through the whole sequence
+instead (each stage from the previous one, as in the bench) and only the final policy is
+evaluated, on all tasks and the same validation seeds; rows go to ``OUT/sweep-sequential.jsonl``.
+A single-stage sweep does not predict the sequential outcome (docs/results.md), so candidate
+defaults are checked this way before they are adopted.
+
+Usage: python benchmarks/bench_sweep.py BENCH_DIR [--seeds 100,101] [--episodes 5] [--sequential --only LABELS]
 """
 
 from __future__ import annotations
@@ -52,10 +58,13 @@ def main() -> None:
     ap.add_argument("--seeds", default="100,101")
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--only", default="", help="comma-separated labels to run")
+    ap.add_argument("--sequential", action="store_true", help="train through the whole sequence; evaluate the last stage")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     bench = Bench(args.out, BenchConfig())
     pre = bench.pretrained()
+    if args.sequential:
+        return sequential(bench, pre, args, seeds)
     task = bench.sequence[0]
     tasks = [*bench.pretrain_tasks, task]
     log = args.out / "sweep.jsonl"
@@ -83,6 +92,38 @@ def main() -> None:
         with open(log, "a") as f:
             f.write(json.dumps(row) + "\n")
         print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {row['finetune_sr']:.2f} wavg {row['weighted_avg_sr']:.2f} "
+              f"({row['train_s']}+{row['eval_s']} s)", flush=True)
+
+
+def sequential(bench: Bench, pre: Bundle, args: argparse.Namespace, seeds: list[int]) -> None:
+    log = args.out / "sweep-sequential.jsonl"
+    done = {json.loads(line)["label"] for line in log.read_text().splitlines()} if log.exists() else set()
+    only = {s.strip() for s in args.only.split(",") if s.strip()}
+    for label, method, params, mult, lr, *extra in GRID:
+        if label in done or (only and label not in only):
+            continue
+        train = extra[0] if extra else {}
+        tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr, **train)
+        root = args.out / "sweep-sequential" / label.replace(" ", "_").replace("=", "")
+        parent, t0 = pre, time.perf_counter()
+        for i, task in enumerate(bench.sequence):
+            out = root / f"{i + 1}-{task}"
+            if not out.exists():
+                finetune(parent, bench.demos(task), task=task, out=out, method=method, method_params=params, config=tc)
+            parent = Bundle.load(out)
+        t1 = time.perf_counter()
+        rec = evaluate_bundle(parent, tasks=bench.tasks, episodes=args.episodes, seeds=seeds, record=False,
+                              finetune_tasks=list(bench.sequence))
+        row = {
+            "label": label, "stage": f"after {len(bench.sequence)} stages (sequential)", "method": method, "params": params,
+            "steps": tc.steps, "lr": lr, "train": train, "seeds": seeds, "episodes": args.episodes,
+            "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"], "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
+            "new": {t: rec["per_task"][t]["sr"] for t in bench.sequence},
+            "train_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1),
+        }
+        with open(log, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {row['new']} wavg {row['weighted_avg_sr']:.2f} "
               f"({row['train_s']}+{row['eval_s']} s)", flush=True)
 
 
