@@ -49,6 +49,11 @@ GRID: list[tuple] = [
     ("sambar rho=0.02 eps=1e-4", "sambar", {"rho": 0.02, "eps": 1e-4}, 1, 1e-4),
     ("sambar rho=0.02 N_B=10", "sambar", {"rho": 0.02}, 1, 1e-4, {"fisher_batches": 10}),
     ("sambar rho=0.02 N_B=200", "sambar", {"rho": 0.02}, 1, 1e-4, {"fisher_batches": 200}),
+    # sambar-post differs from sambar only from stage 2 on (Ω̄ updated with the Fisher at θ*ᵢ):
+    # sequential checks only.
+    ("sambar-post rho=0.02", "sambar-post", {"rho": 0.02}, 1, 1e-4),
+    ("sambar-post rho=0.2", "sambar-post", {"rho": 0.2}, 1, 1e-4),
+    ("sambar-post rho=1", "sambar-post", {"rho": 1.0}, 1, 1e-4),
 ]
 
 

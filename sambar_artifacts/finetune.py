@@ -415,6 +415,8 @@ def finetune(
     tc = parent.task_count
     new_importance = None
     if prior is not None:
+        if m.statistics_fisher == "end":
+            omega = task_importance(family, model, data, config)
         new_importance = accumulate_importance(prior, tc.total, omega)
     hyper = {"method": m.hyperparameters(), **dataclasses.asdict(config), "final_loss": result.final_loss, "seconds": round(result.seconds, 3)}
     entry = task_entry(task, instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)

@@ -31,6 +31,9 @@ class Method:
     name: ClassVar[str] = "sft"
     needs_importance: ClassVar[bool] = False
     needs_replay: ClassVar[bool] = False
+    # Where the new task's Fisher that enters Ω̄ (eq. 11) is taken: "start" = Ωᵢ at θ*ᵢ₋₁, as in
+    # Algorithm 1; "end" = recomputed at the finetuned θ*ᵢ (variant sambar-post).
+    statistics_fisher: ClassVar[str] = "start"
     description: ClassVar[str] = "supervised finetuning on the new task, no protection against forgetting"
 
     def __post_init__(self) -> None:
@@ -223,6 +226,23 @@ class SambarNorm(SambarMethod):
 
 
 @dataclass
+class SambarPost(SambarMethod):
+    """Variant: Algorithm 1 within the stage; Ω̄ is updated with the Fisher at the *finetuned* θ*ᵢ.
+
+    Algorithm 1 adds Ωᵢ = IMPORTANCE(θ*ᵢ₋₁, Dᵢ) to Ω̄ (eq. 11): the Fisher of a task not yet
+    learned, whose gradients are large (on Meta-World its mean was ~9000× that of Ω̄₀, which is
+    taken at the pretrained optimum). Ω̄ is then dominated by the newest tasks and the
+    pretraining tasks' importance is swamped in every later stage. Taking the new task's Fisher
+    at θ*ᵢ, where it has been learned, puts every task's entry in Ω̄ on the same footing as Ω̄₀.
+    The stage itself (w from Ωᵢ at θ*ᵢ₋₁, ρ, the dual) is unchanged; one more Fisher pass per stage.
+    """
+
+    name: ClassVar[str] = "sambar-post"
+    description: ClassVar[str] = "variant: Algorithm 1, but Ω̄ updated with the new task's Fisher at the finetuned θ*ᵢ"
+    statistics_fisher: ClassVar[str] = "end"
+
+
+@dataclass
 class LoRA(Method):
     """LoRA through ``peft``: adapters on every Linear layer, only they train, merged at the end.
 
@@ -300,7 +320,7 @@ class CoTrain(Method):
     description: ClassVar[str] = "replay: half of every batch from earlier tasks' demos (needs old data)"
 
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, LoRA, Retain, CoTrain)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, LoRA, Retain, CoTrain)}
 
 
 def get_method(name: str, **hyperparameters: Any) -> Method:
