@@ -91,9 +91,11 @@ class BenchConfig:
     demo_seed: int = 0
     pretrain: TrainConfig = TrainConfig(steps=6000, lr=1e-3, batch_size=128, fisher_batches=50)
     finetune: TrainConfig = TrainConfig(steps=3000, lr=1e-4, batch_size=64, fisher_batches=50)
-    # ρ = λ = 0.02 (the paper's values): the best ρ on validation seeds after the whole sequence
-    # (docs/results.md); a single-stage sweep had preferred 0.2, which then fails the third task.
-    method_params: dict[str, Any] = field(default_factory=lambda: {"rho": 0.02, "lam": 0.02, "alpha": 0.9, "rank": 8, "lora_alpha": 16.0, "sambar-norm.rho": 0.02})
+    # ρ = λ = 0.02 (the paper's values): the best ρ for Algorithm 1 on validation seeds after the
+    # whole sequence (docs/results.md); a single-stage sweep had preferred 0.2, which then fails the
+    # third task. The variants' ρ were picked the same way (sambar-post: 0.2).
+    method_params: dict[str, Any] = field(default_factory=lambda: {
+        "rho": 0.02, "lam": 0.02, "alpha": 0.9, "rank": 8, "lora_alpha": 16.0, "sambar-norm.rho": 0.02, "sambar-post.rho": 0.2})
     eval_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     eval_episodes: int = 10
     train_seeds: tuple[int, ...] | None = (0, 1, 2, 3, 4)
