@@ -56,6 +56,8 @@ GRID: list[tuple] = [
     ("sambar-post rho=1", "sambar-post", {"rho": 1.0}, 1, 1e-4),
     ("sambar-post rho=0.5", "sambar-post", {"rho": 0.5}, 1, 1e-4),
     ("sambar-post rho=0.2 2x", "sambar-post", {"rho": 0.2}, 2, 1e-4),
+    ("sambar-norm-post rho=0.02", "sambar-norm-post", {"rho": 0.02}, 1, 1e-4),
+    ("sambar-norm-post rho=0.2", "sambar-norm-post", {"rho": 0.2}, 1, 1e-4),
 ]
 
 

@@ -4,7 +4,7 @@
 m·ΣΩ̄₀ / ((m+i)·ΣΩ̄ᵢ). Reads the stage bundles of a `sambar bench` folder (and, with
 ``--sweep LABEL``, those of a `bench_sweep.py --sequential` setting) and prints JSON.
 
-Usage: python benchmarks/importance_mass.py BENCH_DIR [--method sambar] [--seed 0] [--sweep LABEL ...]
+Usage: python benchmarks/importance_mass.py BENCH_DIR [--method sambar [sambar-post ...]] [--seed 0] [--sweep LABEL ...]
 """
 
 from __future__ import annotations
@@ -34,14 +34,14 @@ def shares(pre: Bundle, stages: list[Bundle]) -> list[dict[str, float]]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("out", type=Path)
-    ap.add_argument("--method", default="sambar")
+    ap.add_argument("--method", nargs="+", default=["sambar"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sweep", nargs="*", default=[])
     args = ap.parse_args()
-    bench = Bench(args.out, BenchConfig(methods=(args.method,)))
+    bench = Bench(args.out, BenchConfig(methods=tuple(args.method)))
     pre = bench.pretrained()
-    res = {f"{args.method} (bench, seed {args.seed})": shares(pre, [Bundle.load(bench.stage_dir(args.method, i, args.seed) / "bundle")
-                                                                  for i in range(len(bench.sequence))])}
+    res = {f"{m} (bench, seed {args.seed})": shares(pre, [Bundle.load(bench.stage_dir(m, i, args.seed) / "bundle")
+                                                        for i in range(len(bench.sequence))]) for m in args.method}
     for label in args.sweep:
         root = args.out / "sweep-sequential" / label.replace(" ", "_").replace("=", "")
         res[label] = shares(pre, [Bundle.load(root / f"{i + 1}-{t}") for i, t in enumerate(bench.sequence)])

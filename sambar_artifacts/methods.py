@@ -243,6 +243,16 @@ class SambarPost(SambarMethod):
 
 
 @dataclass
+class SambarNormPost(SambarNorm):
+    """Variant: both fixes together: unit-mean Ω̄ and Ω within the stage (``sambar-norm``) and Ω̄
+    updated with the Fisher at the finetuned θ*ᵢ (``sambar-post``)."""
+
+    name: ClassVar[str] = "sambar-norm-post"
+    description: ClassVar[str] = "variant: sambar-norm within the stage, Ω̄ updated as in sambar-post"
+    statistics_fisher: ClassVar[str] = "end"
+
+
+@dataclass
 class LoRA(Method):
     """LoRA through ``peft``: adapters on every Linear layer, only they train, merged at the end.
 
@@ -320,7 +330,7 @@ class CoTrain(Method):
     description: ClassVar[str] = "replay: half of every batch from earlier tasks' demos (needs old data)"
 
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, LoRA, Retain, CoTrain)}
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain)}
 
 
 def get_method(name: str, **hyperparameters: Any) -> Method:
