@@ -93,12 +93,13 @@ def test_every_method_produces_a_valid_bundle(world, tmp_path, method):
     assert child.tasks[-1]["method"] == method
 
 
-def test_sambar_post_updates_importance_with_the_fisher_at_the_finetuned_weights(world, tmp_path):
+@pytest.mark.parametrize(("variant", "base"), [("sambar-post", "sambar"), ("sambar-norm-post", "sambar-norm")])
+def test_post_variants_update_importance_with_the_fisher_at_the_finetuned_weights(world, tmp_path, variant, base):
     cfg = TrainConfig(steps=40, **FAST)
     parent = Bundle.load(world / "pre")
-    post = finetune(parent, world / "new-demos", task="c-v3", method="sambar-post", out=tmp_path / "post", config=cfg)
-    plain = finetune(parent, world / "new-demos", task="c-v3", method="sambar", out=tmp_path / "plain", config=cfg)
-    # The stage itself is Algorithm 1: the same weights as `sambar`.
+    post = finetune(parent, world / "new-demos", task="c-v3", method=variant, out=tmp_path / "post", config=cfg)
+    plain = finetune(parent, world / "new-demos", task="c-v3", method=base, out=tmp_path / "plain", config=cfg)
+    # The stage itself is the base method's: the same weights.
     for k in plain.weights:
         assert torch.equal(post.weights[k], plain.weights[k])
     # Ω̄₁ = (m Ω̄₀ + Ω(θ*₁)) / (m + 1): the new task's Fisher at the finetuned weights, not at θ*₀.
@@ -107,7 +108,7 @@ def test_sambar_post_updates_importance_with_the_fisher_at_the_finetuned_weights
     for k, v in at_end.items():
         torch.testing.assert_close(post.importance[k], (2 * parent.importance[k] + v) / 3, rtol=1e-5, atol=1e-12)
     assert any(not torch.allclose(at_end[k], at_start[k]) for k in at_end)
-    assert post.tasks[-1]["method"] == "sambar-post" and post.verify() == []
+    assert post.tasks[-1]["method"] == variant and post.verify() == []
 
 
 def test_retain_interpolates_between_start_and_sft(world, tmp_path):
