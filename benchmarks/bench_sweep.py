@@ -11,7 +11,7 @@ evaluated, on all tasks and the same validation seeds; rows go to ``OUT/sweep-se
 A single-stage sweep does not predict the sequential outcome (docs/results.md), so candidate
 defaults are checked this way before they are adopted.
 
-Usage: python benchmarks/bench_sweep.py BENCH_DIR [--seeds 100,101] [--episodes 5] [--sequential --only LABELS]
+Usage: python benchmarks/bench_sweep.py BENCH_DIR [--seeds 100,101] [--episodes 5] [--sequential --only LABELS] [--sequence T1,T2,T3]
 """
 
 from __future__ import annotations
@@ -68,9 +68,13 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--only", default="", help="comma-separated labels to run")
     ap.add_argument("--sequential", action="store_true", help="train through the whole sequence; evaluate the last stage")
+    ap.add_argument("--sequence", default="", help="comma-separated new tasks (default: the bench's default sequence)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    bench = Bench(args.out, BenchConfig())
+    cfg = BenchConfig()
+    if args.sequence:
+        cfg = dataclasses.replace(cfg, sequence=tuple(t.strip() for t in args.sequence.split(",") if t.strip()))
+    bench = Bench(args.out, cfg)
     pre = bench.pretrained()
     if args.sequential:
         return sequential(bench, pre, args, seeds)
