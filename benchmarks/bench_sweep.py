@@ -76,11 +76,10 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, sequence=tuple(t.strip() for t in args.sequence.split(",") if t.strip()))
     bench = Bench(args.out, cfg)
     pre = bench.pretrained()
-    if args.sequential:
-        return sequential(bench, pre, args, seeds)
-    task = bench.sequence[0]
-    tasks = [*bench.pretrain_tasks, task]
-    log = args.out / "sweep.jsonl"
+    # One stage (the sequence's first task) or the whole sequence; only the last stage is evaluated.
+    stages = list(bench.sequence) if args.sequential else [bench.sequence[0]]
+    tasks = [*bench.pretrain_tasks, *stages]
+    log = args.out / ("sweep-sequential.jsonl" if args.sequential else "sweep.jsonl")
     done = {json.loads(line)["label"] for line in log.read_text().splitlines()} if log.exists() else set()
     only = {s.strip() for s in args.only.split(",") if s.strip()}
     for label, method, params, mult, lr, *extra in GRID:
@@ -88,55 +87,29 @@ def main() -> None:
             continue
         train = extra[0] if extra else {}
         tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr, **train)
-        out = args.out / "sweep" / label.replace(" ", "_").replace("=", "")
-        t0 = time.perf_counter()
-        if not out.exists():
-            finetune(pre, bench.demos(task), task=task, out=out, method=method, method_params=params, config=tc)
-        t1 = time.perf_counter()
-        rec = evaluate_bundle(Bundle.load(out), tasks=tasks, episodes=args.episodes, seeds=seeds, record=False, finetune_tasks=[task])
-        row = {
-            "label": label, "method": method, "params": params, "steps": tc.steps, "lr": lr, "train": train, "task": task,
-            "seeds": seeds, "episodes": args.episodes,
-            "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"], "finetune_sr": rec["metrics"]["finetune_sr"]["mean"],
-            "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
-            "per_task": {t: v["sr"] for t, v in rec["per_task"].items()},
-            "train_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1),
-        }
-        with open(log, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {row['finetune_sr']:.2f} wavg {row['weighted_avg_sr']:.2f} "
-              f"({row['train_s']}+{row['eval_s']} s)", flush=True)
-
-
-def sequential(bench: Bench, pre: Bundle, args: argparse.Namespace, seeds: list[int]) -> None:
-    log = args.out / "sweep-sequential.jsonl"
-    done = {json.loads(line)["label"] for line in log.read_text().splitlines()} if log.exists() else set()
-    only = {s.strip() for s in args.only.split(",") if s.strip()}
-    for label, method, params, mult, lr, *extra in GRID:
-        if label in done or (only and label not in only):
-            continue
-        train = extra[0] if extra else {}
-        tc = dataclasses.replace(bench.cfg.finetune, steps=bench.cfg.finetune.steps * mult, lr=lr, **train)
-        root = args.out / "sweep-sequential" / label.replace(" ", "_").replace("=", "")
+        name = label.replace(" ", "_").replace("=", "")
         parent, t0 = pre, time.perf_counter()
-        for i, task in enumerate(bench.sequence):
-            out = root / f"{i + 1}-{task}"
+        for i, task in enumerate(stages):
+            out = args.out / "sweep-sequential" / name / f"{i + 1}-{task}" if args.sequential else args.out / "sweep" / name
             if not out.exists():
                 finetune(parent, bench.demos(task), task=task, out=out, method=method, method_params=params, config=tc)
             parent = Bundle.load(out)
         t1 = time.perf_counter()
-        rec = evaluate_bundle(parent, tasks=bench.tasks, episodes=args.episodes, seeds=seeds, record=False,
-                              finetune_tasks=list(bench.sequence))
-        row = {
-            "label": label, "stage": f"after {len(bench.sequence)} stages (sequential)", "method": method, "params": params,
-            "steps": tc.steps, "lr": lr, "train": train, "seeds": seeds, "episodes": args.episodes,
-            "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"], "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
-            "new": {t: rec["per_task"][t]["sr"] for t in bench.sequence},
-            "train_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1),
-        }
+        rec = evaluate_bundle(parent, tasks=tasks, episodes=args.episodes, seeds=seeds, record=False, finetune_tasks=stages)
+        m = rec["metrics"]
+        row = {"label": label, "method": method, "params": params, "steps": tc.steps, "lr": lr, "train": train,
+               "seeds": seeds, "episodes": args.episodes, "pretrain_sr": m["pretrain_sr"]["mean"]}
+        if args.sequential:
+            row |= {"stage": f"after {len(stages)} stages (sequential)", "weighted_avg_sr": m["weighted_avg_sr"]["mean"],
+                    "new": {t: rec["per_task"][t]["sr"] for t in stages}}
+        else:
+            row |= {"task": stages[0], "finetune_sr": m["finetune_sr"]["mean"], "weighted_avg_sr": m["weighted_avg_sr"]["mean"],
+                    "per_task": {t: v["sr"] for t, v in rec["per_task"].items()}}
+        row |= {"train_s": round(t1 - t0, 1), "eval_s": round(time.perf_counter() - t1, 1)}
         with open(log, "a") as f:
             f.write(json.dumps(row) + "\n")
-        print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {row['new']} wavg {row['weighted_avg_sr']:.2f} "
+        new = {t: rec["per_task"][t]["sr"] for t in stages}
+        print(f"{label:28s} pre {row['pretrain_sr']:.2f} new {new} wavg {row['weighted_avg_sr']:.2f} "
               f"({row['train_s']}+{row['eval_s']} s)", flush=True)
 
 
