@@ -45,7 +45,7 @@ from .demos import DemoSet, concat_demos
 from .errors import SambarError
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
-from .evaluate import result_record
+from .evaluate import mean_ci, result_record
 from .retention import evaluate_bundle
 from .sim import cached_demos, demo_generation, get_suite
 from .spec import canonical_json
@@ -419,6 +419,7 @@ class Bench:
             "heatmap_stages": ["pretrained", *[f"after {t}" for t in self.sequence[:-1]],
                                f"after {self.sequence[-1]}" + (f" ({len(self.runs())} runs)" if len(self.runs()) > 1 else "")],
             "runs": {spec: res["runs"] for spec, res in per_method.items()},
+            "paired": paired_differences(table, self.tasks) if self.cfg.train_seeds is not None else None,
             "versions": versions(),
         }
 
@@ -445,7 +446,46 @@ def results_markdown(results: dict[str, Any]) -> str:
     for name, r in results["table"].items():
         cells = [name, _fmt(r["pretrain_sr"]), *[_fmt(r["tasks"][t]) for t in seq], _fmt(r["weighted_avg_sr"])]
         lines.append("| " + " | ".join(cells) + " |")
+    paired = results.get("paired")
+    if paired:
+        ref = paired["reference"]
+        lines += ["", f"Weighted Avg SR of {ref} minus each method's, paired by run (points, mean ± 95% CI over runs; "
+                      "an interval that excludes 0 is a difference these runs resolve):", "",
+                  f"| {ref} − … | difference | per run |", "| --- | ---: | --- |"]
+        for name, d in paired["differences"].items():
+            per_run = ", ".join(f"{100 * x:+.1f}" for x in d["per_run"])
+            lines.append(f"| {name} | {100 * d['mean']:+.1f} ± {100 * d['ci']:.1f} | {per_run} |")
     return "\n".join(lines) + "\n"
+
+
+def paired_differences(table: dict[str, Any], tasks: Sequence[str], reference: str | None = None) -> dict[str, Any] | None:
+    """Weighted Avg SR of ``reference`` minus each other method's, paired by run.
+
+    Run s of every method shares its minibatch seed and its evaluation goals, so the per-run
+    difference cancels the goal-layout noise both share; the CI is Student t over runs.
+    ``reference`` defaults to ``sambar`` when it ran, else the first method. ``None`` with
+    fewer than two runs or no second method.
+    """
+    methods = [m for m in table if m != "pretrained"]
+    reference = reference or ("sambar" if "sambar" in methods else (methods[0] if methods else None))
+    if reference is None or len(methods) < 2:
+        return None
+
+    def per_run(m: str) -> dict[str, float]:
+        ps = table[m]["per_seed"]
+        return {s: sum(ps[t][s] for t in tasks) / len(tasks) for s in ps[tasks[0]]}
+
+    ref = per_run(reference)
+    if len(ref) < 2:
+        return None
+    out = {}
+    for m in methods:
+        if m == reference:
+            continue
+        other = per_run(m)
+        diffs = [ref[s] - other[s] for s in ref]
+        out[m] = {**mean_ci(diffs).as_dict(), "per_run": diffs}
+    return {"reference": reference, "differences": out}
 
 
 def seeds_caption(c: dict[str, Any]) -> str:

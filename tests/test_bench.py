@@ -127,7 +127,7 @@ def test_paired_runs_pool_one_value_per_training_seed(tmp_path):
 
     cfg = bench.quick_config(
         pretrain_tasks=("reach-v3", "button-press-topdown-v3"), sequence=("faucet-open-v3", "handle-press-v3"),
-        methods=("sft",), demo_episodes=2, eval_seeds=(0, 1), train_seeds=(0, 1), eval_episodes=1, stage_eval_episodes=1,
+        methods=("sft", "l2"), demo_episodes=2, eval_seeds=(0, 1), train_seeds=(0, 1), eval_episodes=1, stage_eval_episodes=1,
         stage_eval_seeds=None, pretrain=TrainConfig(steps=20, lr=1e-3, batch_size=32, fisher_batches=2),
         finetune=TrainConfig(steps=10, lr=1e-4, batch_size=32, fisher_batches=2),
     )
@@ -153,7 +153,15 @@ def test_paired_runs_pool_one_value_per_training_seed(tmp_path):
         assert row["per_seed"][t] == {str(s): finals[s]["per_task"][t]["per_seed"][str(s)] for s in (0, 1)}
         assert results["heatmap"]["sft"][t][-1] == pytest.approx(row["per_task"][t])
     assert [r["train_seed"] for r in results["runs"]["sft"]] == [0, 1]
-    assert "2 runs" in (out / "results.md").read_text()
+    md = (out / "results.md").read_text()
+    assert "2 runs" in md
+    # Paired differences against the first method (no sambar here): per run, then mean ± CI.
+    paired = results["paired"]
+    assert paired["reference"] == "sft" and set(paired["differences"]) == {"l2"}
+    d = paired["differences"]["l2"]
+    l2 = results["table"]["l2"]["weighted_avg_sr"]["mean"]
+    assert len(d["per_run"]) == 2 and d["mean"] == pytest.approx(row["weighted_avg_sr"]["mean"] - l2)
+    assert "| sft − … | difference | per run |" in md
     # The pretrained row is one policy over the same evaluation seeds.
     assert results["table"]["pretrained"]["weighted_avg_sr"]["n"] == 2
     # Unpaired seeds are refused; a config.json from before paired runs means one policy.
