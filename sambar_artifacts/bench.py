@@ -43,9 +43,9 @@ from . import __version__
 from .bundle import Bundle
 from .demos import DemoSet, concat_demos
 from .errors import SambarError
+from .evaluate import mean_ci, result_record
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
-from .evaluate import mean_ci, result_record
 from .retention import evaluate_bundle
 from .sim import cached_demos, demo_generation, get_suite
 from .spec import canonical_json
@@ -300,8 +300,9 @@ class Bench:
         stages: list[dict[str, Any]] = []
         finals: list[dict[str, Any]] = []
         runs: list[dict[str, Any]] = []
+        pre = self.pretrained()
         for r, (seed, eval_seeds) in enumerate(self.runs()):
-            parent = self.pretrained()
+            parent = pre
             seconds = []
             for i, task in enumerate(self.sequence):
                 d = self.stage_dir(spec, i, seed)
@@ -382,6 +383,7 @@ class Bench:
         return results
 
     def seeds_meaning(self) -> str:
+        """What a seed is in this run, for config.json and results.json."""
         c = self.cfg
         if c.train_seeds is None:
             return (f"one trained policy per method (finetuning seed {c.finetune.seed}); CIs are over "
