@@ -22,7 +22,11 @@ IMPORTANCE_ESTIMATOR = "diagonal-empirical-fisher"
 # Extensions of pickle-based formats that are never opened.
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".pkl", ".pickle", ".ckpt")
 
+# Entry-point groups through which installed packages add plug-ins (see docs/extending.md).
 POLICY_ENTRY_POINT_GROUP = "sambar_artifacts.policies"
+METHOD_ENTRY_POINT_GROUP = "sambar_artifacts.methods"
+MERGE_METHOD_ENTRY_POINT_GROUP = "sambar_artifacts.merge_methods"
+SUITE_ENTRY_POINT_GROUP = "sambar_artifacts.suites"
 
 # safetensors __metadata__ key under which `sambar fisher` stores the importance provenance (JSON).
 PROVENANCE_METADATA_KEY = "sambar_provenance"

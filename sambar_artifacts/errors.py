@@ -23,3 +23,11 @@ class TrainingError(SambarError):
 
 class HubError(SambarError):
     """Talking to the Hub failed: bad repo id, missing repo or revision, refused token, network."""
+
+
+class RegistryError(SambarError):
+    """A plug-in name is unknown, untrusted, or its package fails to load."""
+
+
+class ParameterError(SambarError):
+    """A method's hyperparameter is unknown or outside its declared range."""

@@ -1,0 +1,157 @@
+"""Hyperparameters declared once: default, help text and valid range on the dataclass field.
+
+Like PEFT's config fields, the declaration is the single source for validation, the CLI's flags,
+``sambar methods``, the bench defaults and the docs table::
+
+    @dataclass
+    class MyMethod(Method):
+        rho: float = param(0.02, "penalty ρ and dual step size", gt=0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from .errors import ParameterError
+
+_KEY = "sambar_param"
+
+
+@dataclass(frozen=True)
+class Param:
+    """What a hyperparameter accepts.
+
+    Attributes:
+        default: The value used when none is given.
+        help: One line for ``--help``, ``sambar methods`` and the docs.
+        gt, ge, lt, le: Bounds (exclusive / inclusive) for numbers.
+        choices: The allowed values for strings.
+        per_input: A merge parameter that may take one number per input bundle.
+        flag: The CLI flag name when it differs from the field name (``ewc-fisher`` for EWC's ``fisher``).
+    """
+
+    default: Any
+    help: str
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    choices: tuple[str, ...] | None = None
+    per_input: bool = False
+    flag: str | None = None
+
+    def range_text(self) -> str:
+        """``> 0``, ``in [0, 1]``, ``one of prior, task`` (empty when unconstrained)."""
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        lo = f"({self.gt:g}" if self.gt is not None else f"[{self.ge:g}" if self.ge is not None else None
+        hi = f"{self.lt:g})" if self.lt is not None else f"{self.le:g}]" if self.le is not None else None
+        if lo and hi:
+            return f"in {lo}, {hi}"
+        if lo:
+            return f"{'>' if self.gt is not None else '>='} {lo[1:]}"
+        if hi:
+            return f"{'<' if self.lt is not None else '<='} {hi[:-1]}"
+        return ""
+
+    def check(self, owner: str, name: str, value: Any) -> Any:
+        """``value`` converted to the default's type, or a one-line :class:`ParameterError`."""
+        where = f"{owner}: {name}"
+        if self.choices is not None:
+            if value not in self.choices:
+                raise ParameterError(f"{where} must be {self.range_text()}, got {value!r}")
+            return value
+        if isinstance(self.default, bool):
+            if not isinstance(value, bool):
+                raise ParameterError(f"{where} must be true or false, got {value!r}")
+            return value
+        if isinstance(self.default, (int, float)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f"{where} must be a number, got {value!r}")
+            if isinstance(self.default, int) and not isinstance(self.default, bool) and float(value) != int(value):
+                raise ParameterError(f"{where} must be an integer, got {value!r}")
+            if not math.isfinite(value):
+                raise ParameterError(f"{where} must be a finite number, got {value}")
+            bad = (
+                (self.gt is not None and not value > self.gt)
+                or (self.ge is not None and not value >= self.ge)
+                or (self.lt is not None and not value < self.lt)
+                or (self.le is not None and not value <= self.le)
+            )
+            if bad:
+                raise ParameterError(f"{where} must be {self.range_text()}, got {value:g}")
+            return type(self.default)(value)
+        return value
+
+
+def param(default: Any, help: str, **constraints: Any) -> Any:
+    """A dataclass field carrying its :class:`Param` declaration."""
+    return dataclasses.field(default=default, metadata={_KEY: Param(default, help, **constraints)})
+
+
+def declared(cls_or_obj: Any) -> dict[str, Param]:
+    """The declared hyperparameters of a dataclass (in field order)."""
+    if not dataclasses.is_dataclass(cls_or_obj):
+        return {}
+    return {f.name: f.metadata[_KEY] for f in dataclasses.fields(cls_or_obj) if _KEY in f.metadata}
+
+
+def check_declared(obj: Any, owner: str | None = None) -> None:
+    """Validate every declared field of a dataclass instance in place (call from ``__post_init__``)."""
+    owner = owner or getattr(obj, "name", type(obj).__name__)
+    for name, p in declared(obj).items():
+        object.__setattr__(obj, name, p.check(owner, name, getattr(obj, name)))
+
+
+def split_known(owner: str, params: Mapping[str, Param], given: Mapping[str, Any], *, strict: bool = True) -> dict[str, Any]:
+    """The entries of ``given`` that ``params`` declares; an unknown key is an error when ``strict``.
+
+    ``None`` values mean "not given" and are dropped.
+    """
+    given = {k: v for k, v in given.items() if v is not None}
+    unknown = sorted(set(given) - set(params))
+    if unknown and strict:
+        import difflib
+
+        hints = []
+        for k in unknown:
+            close = difflib.get_close_matches(k, list(params), n=1)
+            hints.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        accepted = ", ".join(params) or "none"
+        raise ParameterError(f"{owner}: unknown parameter {', '.join(hints)}; it accepts: {accepted}")
+    return {k: v for k, v in given.items() if k in params}
+
+
+def parse_assignments(items: Sequence[str], where: str = "--param") -> dict[str, Any]:
+    """``["rho=0.2", "fisher=task"]`` → ``{"rho": 0.2, "fisher": "task"}`` (numbers and booleans parsed)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ParameterError(f"{where} {item!r}: expected KEY=VALUE")
+        out[key.strip().replace("-", "_")] = _parse_value(raw.strip())
+    return out
+
+
+def _parse_value(raw: str) -> Any:
+    low = raw.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(raw)
+        except ValueError:
+            pass
+    return raw
+
+
+def params_table(params: Mapping[str, Param]) -> list[tuple[str, str, str, str]]:
+    """(name, default, range, help) rows, for ``sambar methods`` and docs."""
+    return [(n, repr(p.default) if isinstance(p.default, str) else f"{p.default:g}" if isinstance(p.default, float) else str(p.default), p.range_text(), p.help) for n, p in params.items()]
+
+
+__all__ = ["Param", "param", "declared", "check_declared", "split_known", "parse_assignments", "params_table"]
