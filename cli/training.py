@@ -7,20 +7,16 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from safetensors.torch import save
 
-from sambar_artifacts.atomic import atomic_write_bytes
-
-from sambar_artifacts.constants import PROVENANCE_METADATA_KEY
 from sambar_artifacts.errors import SambarError
-from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher, finetune as run_finetune
 from sambar_artifacts.methods import METHODS
 
 from ._common import StepProgress, console, handle_errors
+from ._params import finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "; ".join(f"{name}: {cls.description}" for name, cls in METHODS.items())
+_METHOD_HELP = "One of: " + ", ".join(METHODS.names()) + " (`sambar methods` describes each)."
 
 
 @app.command("fisher")
@@ -36,6 +32,12 @@ def fisher(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
+    from safetensors.torch import save
+
+    from sambar_artifacts.atomic import atomic_write_bytes
+    from sambar_artifacts.constants import PROVENANCE_METADATA_KEY
+    from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher
+
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
@@ -48,6 +50,7 @@ def fisher(
 
 @app.command("finetune")
 @handle_errors
+@method_options(finetuning_sources)
 def finetune(
     bundle: Annotated[Path, typer.Argument(help="The bundle to continue from (θ*, Ω̄, task count).")],
     data: Annotated[Path, typer.Option("--data", help="The new task's demonstrations (LeRobotDataset v3 directory).")],
@@ -59,11 +62,6 @@ def finetune(
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 0.0,
-    rho: Annotated[float, typer.Option(help="sambar / sambar-uniform: penalty ρ and dual step.")] = 0.02,
-    eps: Annotated[float, typer.Option(help="sambar: stabilizer ε.")] = 1e-8,
-    lam: Annotated[float, typer.Option(help="l2 / ewc: penalty λ.")] = 0.02,
-    ewc_fisher: Annotated[str, typer.Option(help="ewc: F from the bundle's Ω̄ ('prior') or the stage-start Fisher ('task').")] = "prior",
-    alpha: Annotated[float, typer.Option(help="retain: interpolation α.")] = 0.9,
     fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
     granularity: Annotated[str, typer.Option(help="Importance granularity: batch or sample.")] = "batch",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
@@ -74,13 +72,19 @@ def finetune(
     allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
+    from sambar_artifacts.finetune import TrainConfig, finetune as run_finetune
+    from sambar_artifacts.methods import get_method_class
+    from sambar_artifacts.params import split_known
+
+    # Keep only what this method declares: --rho means nothing to sft, and saying so beats ignoring it.
+    params = split_known(method, get_method_class(method).params(), method_params or {})
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
     )
-    params = {"rho": rho, "eps": eps, "lam": lam, "fisher": ewc_fisher, "alpha": alpha}
     with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:
         child = run_finetune(
             bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
@@ -88,3 +92,27 @@ def finetune(
         )
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)
+
+
+@app.command("methods")
+@handle_errors
+def methods(
+    as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+) -> None:
+    """List the finetuning methods, what each does, and its parameters with defaults and ranges."""
+    from sambar_artifacts.params import params_table
+
+    rows = []
+    for name in METHODS.names():
+        cls = METHODS.get(name)
+        rows.append({"name": name, "description": cls.description, "needs_importance": cls.needs_importance,
+                     "needs_replay": cls.needs_replay, "params": [dict(zip(("name", "default", "range", "help"), r)) for r in params_table(cls.params())]})
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2, ensure_ascii=False))
+        return
+    for r in rows:
+        needs = [w for w, flag in (("needs Ω̄", r["needs_importance"]), ("needs --replay", r["needs_replay"])) if flag]
+        console.print(f"[bold]{r['name']}[/]  {r['description']}" + (f"  [dim]({', '.join(needs)})[/]" if needs else ""), highlight=False)
+        for p in r["params"]:
+            rng = f", {p['range']}" if p["range"] else ""
+            console.print(f"    --{p['name'].replace('_', '-')} {p['default']}{rng}: {p['help']}", highlight=False)

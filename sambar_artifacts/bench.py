@@ -46,6 +46,7 @@ from .errors import SambarError
 from .evaluate import mean_ci, result_record
 from .finetune import TrainConfig, finetune, pretrain
 from .methods import METHODS
+from .params import split_known
 from .retention import evaluate_bundle
 from .sim import cached_demos, demo_generation, get_suite
 from .spec import canonical_json
@@ -94,8 +95,8 @@ class BenchConfig:
     # ρ = λ = 0.02 (the paper's values): the best ρ for Algorithm 1 on validation seeds after the
     # whole sequence (docs/results.md); a single-stage sweep had preferred 0.2, which then fails the
     # third task. The variants' ρ were picked the same way (sambar-post: 0.2).
-    method_params: dict[str, Any] = field(default_factory=lambda: {
-        "rho": 0.02, "lam": 0.02, "alpha": 0.9, "rank": 8, "lora_alpha": 16.0, "sambar-norm.rho": 0.02, "sambar-post.rho": 0.2})
+    # Only deviations from the methods' declared defaults (sambar_artifacts.methods).
+    method_params: dict[str, Any] = field(default_factory=lambda: {"sambar-post.rho": 0.2})
     eval_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     eval_episodes: int = 10
     train_seeds: tuple[int, ...] | None = (0, 1, 2, 3, 4)
@@ -160,7 +161,7 @@ def parse_method(spec: str) -> tuple[str, int]:
         raise SambarError(f"--methods: cannot read {spec!r} (NAME or NAME@Nx, e.g. sambar@2x)")
     name, mult = m.group(1), int(m.group(2) or 1)
     if name not in METHODS:
-        raise SambarError(f"--methods: unknown method {name!r}; choose from {', '.join(METHODS)}")
+        raise SambarError(f"--methods: {METHODS.unknown_message(name)}")
     if mult < 1:
         raise SambarError(f"--methods: {spec!r}: the multiplier must be >= 1")
     return name, mult
@@ -232,11 +233,12 @@ class Bench:
         return Bundle.load(path)
 
     def method_params(self, name: str) -> dict[str, Any]:
-        """The hyperparameters ``name`` accepts: shared ones, overridden by ``NAME.key`` entries."""
-        shared = {k: v for k, v in self.cfg.method_params.items() if "." not in k}
-        shared.update({k.split(".", 1)[1]: v for k, v in self.cfg.method_params.items() if k.startswith(name + ".")})
-        accepted = {f.name for f in dataclasses.fields(METHODS[name])}
-        return {k: v for k, v in sorted(shared.items()) if k in accepted}
+        """Every hyperparameter of ``name``: its declared defaults, then the shared entries it
+        declares, then ``NAME.key`` entries (an unknown ``NAME.key`` is an error)."""
+        cls = METHODS[name]
+        shared = split_known(name, cls.params(), {k: v for k, v in self.cfg.method_params.items() if "." not in k}, strict=False)
+        own = split_known(name, cls.params(), {k.split(".", 1)[1]: v for k, v in self.cfg.method_params.items() if k.startswith(name + ".")})
+        return dict(sorted(cls(**{**shared, **own}).hyperparameters().items()))
 
     def runs(self) -> list[tuple[int, list[int]]]:
         """(training seed, evaluation seeds of the table) per run."""

@@ -415,16 +415,14 @@ def finetune(
     tc = parent.task_count
     new_importance = None
     if prior is not None:
-        if m.statistics_fisher == "end":
-            omega = task_importance(family, model, data, config)
-        new_importance = accumulate_importance(prior, tc.total, omega)
+        new_importance = m.update_statistics(prior, tc.total, omega, lambda: task_importance(family, model, data, config))
     hyper = {"method": m.hyperparameters(), **dataclasses.asdict(config), "final_loss": result.final_loss, "seconds": round(result.seconds, 3)}
     entry = task_entry(task, instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)
     child = parent.derive(
         operation={"kind": "finetune", "method": method, "params": hyper},
         weights={k: v.detach().clone() for k, v in model.state_dict().items()},
         importance=new_importance,
-        provenance=provenance(family, config) if new_importance is not None else None,
+        provenance={**provenance(family, config), "update_rule": m.statistics_rule} if new_importance is not None else None,
         new_tasks=[entry],
         task_count=TaskCount(tc.pretrain, tc.finetune + 1),
     )

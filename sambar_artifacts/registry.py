@@ -54,6 +54,7 @@ class Registry(Generic[T]):
         self.group = group
         self._objects: dict[str, T] = {}
         self._lazy: dict[str, str] = {}
+        self._order: list[str] = []
 
     def register(self, name: str | None = None) -> Callable[[T], T]:
         """Decorator adding ``obj`` under ``name`` (default: its ``name`` attribute)."""
@@ -65,6 +66,7 @@ class Registry(Generic[T]):
             if key in self._objects or key in self._lazy:
                 raise RegistryError(f"{self.kind} {key!r} is registered twice")
             self._objects[key] = obj
+            self._order.append(key)
             return obj
 
         return add
@@ -74,13 +76,23 @@ class Registry(Generic[T]):
         if name in self._objects or name in self._lazy:
             raise RegistryError(f"{self.kind} {name!r} is registered twice")
         self._lazy[name] = target
+        self._order.append(name)
 
     def _entry_points(self) -> dict[str, Any]:
         return {ep.name: ep for ep in entry_points(group=self.group)}
 
     def names(self) -> list[str]:
-        """Built-in and installed names, sorted."""
-        return sorted({*self._objects, *self._lazy, *self._entry_points()})
+        """Built-in names in registration order, then installed plug-ins, sorted."""
+        return self._order + sorted(set(self._entry_points()) - set(self._order))
+
+    def __iter__(self):
+        return iter(self.names())
+
+    def __len__(self) -> int:
+        return len(self.names())
+
+    def __getitem__(self, name: str) -> T:
+        return self.get(name)
 
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and (name in self._objects or name in self._lazy or name in self._entry_points())
@@ -100,16 +112,18 @@ class Registry(Generic[T]):
         if name in self._objects:
             return self._objects[name]
         if name in self._lazy:
-            obj = import_object(self._lazy[name], self.kind)
+            obj = import_object(self._lazy.pop(name), self.kind)
             self._objects[name] = obj
-            del self._lazy[name]
             return obj
         eps = self._entry_points()
         if name in eps:
             try:
-                return eps[name].load()
+                obj = eps[name].load()
             except Exception as exc:  # a broken plug-in must not crash with its own traceback
                 raise RegistryError(f"{self.kind} {name!r}: the installed plug-in failed to load ({type(exc).__name__}: {exc})") from None
+            self._objects[name] = obj
+            self._order.append(name)
+            return obj
         if ":" in name:
             if not trust_remote_code:
                 raise RegistryError(

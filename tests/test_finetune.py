@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.demos import write_demos
-from sambar_artifacts.errors import DemoError, SambarError, TrainingError
+from sambar_artifacts.errors import DemoError, ParameterError, SambarError, TrainingError
 from sambar_artifacts.finetune import TrainConfig, finetune, fisher, pretrain
 from sambar_cli.main import app
 
@@ -133,9 +133,9 @@ def test_bad_inputs_write_nothing(world, tmp_path):
     cfg = TrainConfig(steps=5, **FAST)
     with pytest.raises(SambarError, match="already in the task ledger"):
         finetune(world / "pre", world / "new-demos", task="a-v3", out=out, config=cfg)
-    with pytest.raises(TrainingError, match="--rho must be > 0"):
+    with pytest.raises(ParameterError, match="sambar: rho must be > 0"):
         finetune(world / "pre", world / "new-demos", task="c-v3", method_params={"rho": 0}, out=out, config=cfg)
-    with pytest.raises(TrainingError, match="--eps must be > 0"):
+    with pytest.raises(ParameterError, match="sambar: eps must be > 0"):
         finetune(world / "pre", world / "new-demos", task="c-v3", method_params={"eps": -1.0}, out=out, config=cfg)
     wrong = synthetic_demos({"d-v3": "do d"}, obs_dim=12)
     with pytest.raises(DemoError, match="observation size 12 does not match the policy's 39"):
@@ -150,7 +150,7 @@ def test_bad_inputs_write_nothing(world, tmp_path):
     with pytest.raises(TrainingError, match="sambar fisher"):
         finetune(tmp_path / "noimp", world / "new-demos", task="c-v3", out=out, config=cfg)
     r = runner.invoke(app, ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--out", str(out), "--rho", "-1", "--no-progress"])
-    assert r.exit_code == 1 and "--rho must be > 0" in r.output and not out.exists()
+    assert r.exit_code == 1 and "sambar: rho must be > 0" in r.output and not out.exists()
 
 
 def test_deterministic_under_seed(world, tmp_path):

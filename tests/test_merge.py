@@ -13,6 +13,8 @@ import yaml
 from typer.testing import CliRunner
 
 import sambar_artifacts.merge as merge_mod
+import sambar_artifacts.merge.stream as merge_stream
+from sambar_artifacts.merge.methods.ties import _kth_largest
 from sambar_artifacts.bundle import Bundle, TaskCount, task_entry
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.merge import METHODS, MergeConfig, PrefixRule, merge, plan_merge, read_config, resolve
@@ -172,7 +174,7 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
     sd = {k: v + torch.randn(v.shape, generator=g) for k, v in base.items()}
     sd["w"][3, 4] = sd["w"][5, 6] = 100.0  # duplicated top values
     b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry("a", "a")]).save(tmp_path / "A")
-    monkeypatch.setattr(merge_mod, "CHUNK_ELEMS", 40)
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 40)
     cfg = MergeConfig("ties", (str(tmp_path / "A"),), base=str(tmp_path / "P"))
     plan = plan_merge(cfg)
     for name in ("w", "v"):
@@ -180,7 +182,7 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
         job = merge_mod.TensorJob(name, plan.weights.info(name), cfg, plan.weights._inputs, plan.weights._base, None)
         assert len(job.chunks()) > 1
         for k in (1, 2, 7, tau.numel()):
-            assert merge_mod._kth_largest(job, k) == [float(tau.topk(k).values[-1])]
+            assert _kth_largest(job, k) == [float(tau.topk(k).values[-1])]
 
 
 @pytest.mark.parametrize("method", list(METHODS))
@@ -189,7 +191,7 @@ def test_chunked_streaming_gives_the_same_result(method, lineage, monkeypatch, t
     base = _path(lineage, "P") if METHODS[method].needs_base else None
     cfg = MergeConfig(method, inputs, base=base, ancestors=(_path(lineage, "P"),))
     whole = merge(cfg, tmp_path / "whole").bundle
-    monkeypatch.setattr(merge_mod, "CHUNK_ELEMS", 7)  # 8x5 weight -> 1 row per chunk
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 7)  # 8x5 weight -> 1 row per chunk
     chunked = merge(cfg, tmp_path / "chunked").bundle
     for k in whole.weights:
         assert torch.equal(whole.weights[k], chunked.weights[k]), k
@@ -422,7 +424,7 @@ def test_config_validation_errors_name_the_file(tmp_path):
     for body, match in (
         ("method: linear\ninputs: [a, b]\nfoo: 1\n", r"bad.yaml: unknown key\(s\) \['foo'\]"),
         ("method: nope\ninputs: [a, b]\n", r"bad.yaml: .*unknown merge method 'nope'"),
-        ("method: ties\ninputs: [a]\nbase: p\nparameters: {density: 0}\n", r"bad.yaml: ties: parameter 'density' must be in \(0.0"),
+        ("method: ties\ninputs: [a]\nbase: p\nparameters: {density: 0}\n", r"bad.yaml: ties: density must be in \(0, 1\]"),
         ("method: linear\ninputs: [a, b]\nparameters: {weights: [1, 2, 3]}\n", r"has 3 values for 2 inputs"),
         ("method: ties\ninputs: [a, b]\nbase: p\nparameters: {lambda: [1, 2]}\n", r"takes one number, not one per input"),
         ("method: [\n", r"bad.yaml: merge config is not valid YAML"),

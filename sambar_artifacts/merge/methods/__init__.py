@@ -1,0 +1,20 @@
+"""Weight-merge methods, one file each (mergekit style), in one registry.
+
+A plug-in package adds one with an entry point in ``sambar_artifacts.merge_methods`` naming a
+:class:`MergeMethod` subclass (see docs/extending.md).
+"""
+
+from __future__ import annotations
+
+# Imported for their registration, in the order `sambar merge --help` lists them.
+from . import linear, retain, fisher, task_arithmetic, ties  # noqa: F401, I001
+from .base import MergeMethod, TensorJob
+from .registry import METHODS
+
+
+def register_method(cls: type[MergeMethod]) -> type[MergeMethod]:
+    """Add a method class to :data:`METHODS` under ``cls.name``."""
+    return METHODS.register()(cls)
+
+
+__all__ = ["METHODS", "MergeMethod", "TensorJob", "register_method"]

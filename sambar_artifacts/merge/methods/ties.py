@@ -1,0 +1,93 @@
+"""TIES-merging: trim, elect a sign, disjoint mean."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from ...params import Param
+from .base import MergeMethod, TensorJob
+from .registry import METHODS
+
+def _top_bucket(hist: torch.Tensor, k: int) -> tuple[int, int]:
+    """The highest bucket ``h`` with at least ``k`` values at or above it, and how many of the
+    k largest values fall inside it."""
+    at_or_above = hist.numpy()[::-1].cumsum()[::-1]  # [h] = count of values in buckets >= h
+    h = int((at_or_above >= k).nonzero()[0].max())
+    above = int(at_or_above[h + 1]) if h + 1 < len(at_or_above) else 0
+    return h, k - above
+
+
+def _kth_largest(job: TensorJob, k: int) -> list[float]:
+    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, in two counting passes.
+
+    Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
+    finds the bucket holding the k-th value and a second one over the low 16 bits inside that
+    bucket finds the value itself; memory stays at a few chunks whatever the tensor size, and
+    the base is read once per chunk for all inputs.
+    """
+
+    def bits(rows: slice | None) -> list[torch.Tensor]:
+        base = job.read_base(rows)
+        return [x.sub_(base).abs_().reshape(-1).view(torch.int32) for x in job.read_inputs(rows)]
+
+    n = len(job.inputs)
+    high = [torch.zeros(1 << 15, dtype=torch.int64) for _ in range(n)]
+    for rows in job.chunks():
+        for h, b in zip(high, bits(rows)):
+            h += torch.bincount(b >> 16, minlength=1 << 15)[: 1 << 15]
+    buckets = [_top_bucket(h, k) for h in high]
+    low = [torch.zeros(1 << 16, dtype=torch.int64) for _ in range(n)]
+    for rows in job.chunks():
+        for lo, b, (hi, _) in zip(low, bits(rows), buckets):
+            lo += torch.bincount(b[(b >> 16) == hi] & 0xFFFF, minlength=1 << 16)
+    out = []
+    for lo, (hi, k_in) in zip(low, buckets):
+        lo_bucket, _ = _top_bucket(lo, k_in)
+        out.append(float(torch.tensor([(hi << 16) | lo_bucket], dtype=torch.int32).view(torch.float32)))
+    return out
+
+
+@METHODS.register()
+class Ties(MergeMethod):
+    """TIES-merging: trim task vectors to their top-``density`` magnitudes, elect a sign per
+    element by the sum, and average the entries that agree with it (disjoint mean)."""
+
+    name = "ties"
+    needs_base = True
+    min_inputs = 1
+    params = {
+        "density": Param(0.2, "fraction of each task vector kept (by magnitude)", gt=0.0, le=1.0),
+        "lambda": Param(1.0, "scale of the merged task vector"),
+    }
+    formula = "τ̂ⱼ = top-k(θⱼ − θ_base); γ = sign Σ τ̂ⱼ; θ = θ_base + λ mean{τ̂ⱼ : sign τ̂ⱼ = γ}"
+
+    def prepare(self, job: TensorJob) -> Any:
+        density = float(job.param("density"))  # type: ignore[arg-type]
+        n = job.info.numel
+        k = int(round(density * n))
+        if density >= 1.0 or n == 0:
+            return [0.0] * len(job.inputs)
+        if k == 0:
+            return [math.inf] * len(job.inputs)
+        # Keep |τ| >= the k-th largest value (ties at the threshold are all kept).
+        return _kth_largest(job, k)
+
+    def combine(self, job, rows, xs, base, state):
+        lam = float(job.param("lambda"))  # type: ignore[arg-type]
+        taus = []
+        for x, thr in zip(xs, state):
+            tau = x.sub_(base)
+            if thr > 0:
+                tau.masked_fill_(tau.abs() < thr, 0.0)
+            taus.append(tau)
+        elected = torch.sign(sum(taus))
+        num = torch.zeros_like(base)
+        cnt = torch.zeros_like(base)
+        for tau in taus:
+            agree = (tau * elected > 0).to(torch.float32)  # nonzero and of the elected sign
+            num.addcmul_(tau, agree)
+            cnt.add_(agree)
+        return base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
