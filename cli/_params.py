@@ -36,7 +36,10 @@ def _help(name: str, first: Param, owners: dict[str, Param]) -> str:
     defaults = {_default_text(p) for p in owners.values()}
     default = f"default {defaults.pop()}" if len(defaults) == 1 else "default " + ", ".join(f"{o} {_default_text(p)}" for o, p in owners.items())
     rng = first.range_text()
-    return f"{' / '.join(owners)}: {first.help} ({default}{'; ' + rng if rng else ''})."
+    names = list(owners)
+    who = " / ".join(names) if len(names) <= 2 else f"{names[0]} and {len(names) - 1} more"
+    per_input = " One number, or one per input: 0.7,0.3." if first.per_input else ""
+    return f"{who}: {first.help} ({default}{'; ' + rng if rng else ''}).{per_input}"
 
 
 def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], target: str = "method_params") -> Callable:
@@ -47,7 +50,8 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
         declared = collect(sources())
         extra: list[inspect.Parameter] = []
         for name, (first, owners) in declared.items():
-            typ = str if first.choices or isinstance(first.default, str) else type(first.default)
+            # Per-input values arrive as "0.7,0.3" and are split by the command.
+            typ = str if first.choices or first.per_input or isinstance(first.default, str) else type(first.default)
             flag = "--" + (first.flag or name.replace("_", "-"))
             option = typer.Option(flag, help=_help(name, first, owners), show_default=False, rich_help_panel="Method parameters")
             extra.append(inspect.Parameter(_PREFIX + name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[typ], option]))
@@ -74,7 +78,14 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
 
 
 def finetuning_sources() -> dict[str, dict[str, Param]]:
-    """The built-in finetuning methods' declared hyperparameters (imported without torch at help time? no: methods need torch)."""
+    """The registered finetuning methods' declared hyperparameters."""
     from sambar_artifacts.methods import METHODS
 
     return {name: METHODS.get(name).params() for name in METHODS.names()}
+
+
+def merge_sources() -> dict[str, dict[str, Param]]:
+    """The registered merge methods' declared parameters."""
+    from sambar_artifacts.merge.methods import METHODS
+
+    return {name: METHODS.get(name).params for name in METHODS.names()}

@@ -12,6 +12,7 @@ from sambar_artifacts.errors import SambarError
 from sambar_artifacts.merge import METHODS, MergeConfig, merge as run_merge, read_config
 
 from ._common import console, handle_errors, parse_size
+from ._params import merge_sources, method_options
 
 app = typer.Typer()
 
@@ -29,23 +30,20 @@ def _numbers(text: str | None, option: str) -> float | list[float] | None:
 
 @app.command("merge")
 @handle_errors
+@method_options(merge_sources)
 def merge(
     inputs: Annotated[Optional[list[Path]], typer.Argument(help="Bundles to merge, in order (or give them in --config).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="The merged bundle directory to write.")] = None,
     method: Annotated[Optional[str], typer.Option("--method", "-m", help=f"One of: {', '.join(METHODS)}.")] = None,
     base: Annotated[Optional[Path], typer.Option(help="The bundle the inputs were finetuned from (task-arithmetic, ties, retain).")] = None,
     ancestor: Annotated[Optional[list[Path]], typer.Option(help="A shared ancestor's bundle, to count its tasks once (repeatable).")] = None,
-    weights: Annotated[Optional[str], typer.Option(help="linear: weight per input, e.g. 0.7,0.3.")] = None,
-    alpha: Annotated[Optional[float], typer.Option(help="retain: weight of the finetuned input (default 0.9).")] = None,
-    lambda_: Annotated[Optional[str], typer.Option("--lambda", help="task-arithmetic: scale per task vector (one number or one per input); ties: scale of the merged vector.")] = None,
-    density: Annotated[Optional[float], typer.Option(help="ties: fraction of each task vector kept (default 0.2).")] = None,
-    epsilon: Annotated[Optional[float], typer.Option(help="fisher: regularizer relative to the largest importance (default 1e-8).")] = None,
     include: Annotated[Optional[list[str]], typer.Option(help="Merge only tensors whose name starts with this prefix (repeatable); others come from --base or the first input.")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", "-c", help="A YAML merge config (see docs/merge.md); options given here override it.")] = None,
     force: Annotated[bool, typer.Option(help="Merge importances of differing provenance and conflicting ledger entries anyway.")] = False,
     drop_importance: Annotated[bool, typer.Option(help="Write the merge without Ω̄ (when some input has none).")] = False,
     max_shard_size: Annotated[Optional[str], typer.Option(help="Shard tensor files above this size (e.g. 5GB).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
+    method_params: dict | None = None,
 ) -> None:
     """Merge bundles: weights by METHOD, Ω̄ and task counts exactly (a shared ancestor's tasks counted once).
 
@@ -77,19 +75,12 @@ def merge(
     data["force"] = force or bool(data.get("force"))
     data["drop_importance"] = drop_importance or bool(data.get("drop_importance"))
     params = dict(data.get("parameters") or {})
-    for name, value in (
-        ("weights", _numbers(weights, "--weights")),
-        ("alpha", alpha),
-        ("lambda", _numbers(lambda_, "--lambda")),
-        ("density", density),
-        ("epsilon", epsilon),
-    ):
-        if value is None:
-            continue
-        if name not in METHODS[data["method"]].params:
+    declared = METHODS[data["method"]].params
+    for name, value in (method_params or {}).items():
+        if name not in declared:
             takes = ", ".join(f"--{p}" for p in METHODS[data["method"]].params) or "no parameters"
             raise SambarError(f"--{name}: not a parameter of method {data['method']} (it takes {takes})")
-        params[name] = value
+        params[name] = _numbers(value, f"--{name}") if isinstance(value, str) else value
     data["parameters"] = params
     merge_config = MergeConfig.from_dict(data, where=str(config) if config else "sambar merge")
 
