@@ -1,0 +1,1 @@
+"""Example plug-ins for sambar-artifacts (see docs/extending.md)."""
