@@ -98,9 +98,15 @@ def finetune(
 @handle_errors
 def methods(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
+    markdown: Annotated[bool, typer.Option("--markdown", help="Print the Markdown table of docs/methods.md.")] = False,
 ) -> None:
     """List the finetuning methods, what each does, and its parameters with defaults and ranges."""
+    from sambar_artifacts.methods import methods_markdown
     from sambar_artifacts.params import params_table
+
+    if markdown:
+        typer.echo(methods_markdown())
+        return
 
     rows = []
     for name in METHODS.names():

@@ -158,3 +158,14 @@ def test_method_state_round_trips_for_resume():
     m2.start(model, {k: p.detach().clone() for k, p in model.named_parameters()}, _importance(model), _importance(model, seed=3))
     m2.load_state(tensors, scalars)
     assert all(torch.equal(m2.state_tensors()[k], v) for k, v in tensors.items())
+
+
+def test_docs_methods_table_is_the_generated_one():
+    import re
+    from pathlib import Path
+
+    from sambar_artifacts.methods import methods_markdown
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "methods.md").read_text()
+    region = re.search(r"<!-- methods-table:[^>]*-->\n(.*?)\n<!-- /methods-table -->", text, re.S)
+    assert region and region.group(1) == methods_markdown(), "regenerate with `sambar methods --markdown`"

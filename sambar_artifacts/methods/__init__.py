@@ -48,7 +48,18 @@ def get_method(name: str, **hyperparameters: Any) -> Method:
     return cls(**split_known(name, cls.params(), hyperparameters))
 
 
+def methods_markdown() -> str:
+    """The methods table of docs/methods.md, from the registry and the declarations."""
+    rows = ["| method | what it does | parameters (default, range) |", "| --- | --- | --- |"]
+    for name in METHODS.names():
+        cls = METHODS.get(name)
+        ps = "; ".join(f"`--{p.flag or n.replace('_', '-')}` {p.default!r}" + (f" ({p.range_text()})" if p.range_text() else "") for n, p in cls.params().items())
+        rows.append(f"| `{name}` | {cls.description} | {ps or '–'} |")
+    return "\n".join(rows)
+
+
 __all__ = [
+    "methods_markdown",
     "COUNT_WEIGHTED_MEAN", "METHODS", "Method", "get_method", "get_method_class",
     "SFT", "L2", "EWC", "SambarMethod", "SambarUniform", "SambarNorm", "SambarPost", "SambarNormPost", "LoRA", "Retain", "CoTrain",
 ]
