@@ -1,28 +1,97 @@
-"""The `sambar` command: a thin Typer layer over the sambar_artifacts library."""
+"""The `sambar` command: a thin Typer layer over the sambar_artifacts library.
+
+Command modules are imported only when their command runs: `sambar --help` and `--version`
+import neither torch nor the simulators. The table below is the one place that lists the
+commands; tests/test_cli_main.py checks it against what each module registers.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated
+import importlib
+from typing import Annotated, Any
 
 import typer
+from typer._click import Command, Context  # typer vendors its own click
+from typer._click.exceptions import UsageError
+from typer.core import TyperCommand, TyperGroup
 
 from sambar_artifacts import __version__
 
-from . import bench, bundles, hub, merge, sim, training
+# name -> (module, Typer attribute, short help). The short help is what `sambar --help` lists.
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "init": ("bundles", "app", "Turn a safetensors checkpoint (+ importance, + task list) into a bundle."),
+    "inspect": ("bundles", "app", "Summarize a bundle: policy, tasks and counts, importance, sizes, lineage."),
+    "verify": ("bundles", "app", "Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."),
+    "methods": ("training", "app", "List the finetuning methods, what each does, and its parameters with defaults and ranges."),
+    "fisher": ("training", "app", "Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."),
+    "finetune": ("training", "app", "Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."),
+    "pretrain": ("sim", "app", "Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."),
+    "eval": ("sim", "app", "Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."),
+    "quickstart": ("sim", "app", "The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft and sambar → evaluate → compare."),
+    "demos": ("sim", "demos_app", "Make demonstration sets."),
+    "merge": ("merge", "app", "Merge bundles: weights by METHOD, Ω̄ and task counts exactly (a shared ancestor's tasks counted once)."),
+    "push": ("hub", "app", "Verify a bundle and push it to ORG/NAME as one commit (unchanged files are not re-uploaded)."),
+    "pull": ("hub", "app", "Download a bundle, verify every file's size and sha256, and write it to DIR."),
+    "bench": ("bench", "bench_app", "Reproduce the paper's single-task and sequential tables (resumable)."),
+}
+# Typer attributes that are command groups of their own (`sambar demos generate`).
+_GROUP_ATTRS = {"demos_app", "bench_app"}
+
+
+class _Listed(TyperCommand):
+    """What `--help` shows for a command without importing its module."""
+
+    def __init__(self, name: str, short_help: str):
+        super().__init__(name, short_help=short_help, help=short_help)
+
+
+class LazyGroup(TyperGroup):
+    """A group whose commands are imported on first use (see :data:`COMMANDS`)."""
+
+    _listing = False
+
+    def list_commands(self, ctx: Context) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: Context, name: str) -> Command | None:
+        if name not in COMMANDS:
+            return None
+        module, attr, short = COMMANDS[name]
+        if self._listing:
+            return _Listed(name, short)
+        app = getattr(importlib.import_module(f"{__package__}.{module}"), attr)
+        if attr in _GROUP_ATTRS:
+            group = typer.main.get_group(app)
+            group.name = name
+            return group
+        return typer.main.get_group(app).get_command(ctx, name)
+
+    def format_help(self, ctx: Context, formatter: Any) -> None:
+        self._listing = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
+
+    def resolve_command(self, ctx: Context, args: list[str]) -> Any:
+        name = args[0] if args else ""
+        if name and name not in COMMANDS and not name.startswith("-"):
+            import difflib
+
+            close = difflib.get_close_matches(name, list(COMMANDS), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise UsageError(f"no such command {name!r}{hint}", ctx)
+        return super().resolve_command(ctx, args)
+
 
 app = typer.Typer(
     name="sambar",
+    cls=LazyGroup,
     help="Continual finetuning of robot policies without forgetting: SAMBAR bundles, training, evaluation, Hub.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-for _module in (bundles, training, sim, merge, hub):
-    for _cmd in _module.app.registered_commands:
-        app.registered_commands.append(_cmd)
-app.add_typer(sim.demos_app, name="demos")
-app.add_typer(bench.bench_app, name="bench")
 
 
 def _version(value: bool) -> None:
@@ -38,5 +107,10 @@ def _root(
     """SAMBAR: learn new tasks from a few demonstrations without forgetting the old ones."""
 
 
+def main() -> None:
+    """Entry point of the `sambar` script and `python -m sambar_cli`."""
+    app(prog_name="sambar")
+
+
 if __name__ == "__main__":  # pragma: no cover
-    app()
+    main()

@@ -1,0 +1,85 @@
+"""CLI start-up: `sambar --version` and `sambar inspect` against importing safetensors, typer and rich.
+
+Target (issue 11): each at most 2x the time of `python -c "import safetensors, typer, rich"`,
+the floor any Typer CLI that reads safetensors headers pays. The three commands run interleaved,
+round after round, in fresh processes, so machine noise hits them alike; each figure is the
+ratio of two timings of the same round, reported as min and median over rounds.
+
+    python benchmarks/bench_startup.py                 # 15 rounds
+    python benchmarks/bench_startup.py --write-docs    # also update docs/benchmarks-startup.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / "docs" / "benchmarks-startup.md"
+
+
+def _bundle(where: Path) -> Path:
+    code = (
+        "import torch, sys; from sambar_artifacts.bundle import Bundle, TaskCount, task_entry\n"
+        "sd = {f'l{i}.weight': torch.randn(256, 256) for i in range(8)}\n"
+        "Bundle.create(sd, policy={'family': 'mlp-gaussian', 'config': {}}, importance={k: v.abs() for k, v in sd.items()},"
+        " provenance={'granularity': 'batch', 'batch_size': 8, 'num_batches': 2, 'loss': 'nll', 'seed': 0},"
+        " tasks=[task_entry('reach', 'reach', 'pretrain')], task_count=TaskCount(1, 0)).save(sys.argv[1])\n"
+    )
+    path = where / "bundle"
+    subprocess.run([sys.executable, "-c", code, str(path)], check=True)
+    return path
+
+
+def _time(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--write-docs", action="store_true")
+    args = ap.parse_args()
+    sambar = [sys.executable, "-m", "sambar_cli"]
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = _bundle(Path(tmp))
+        cmds = {
+            "floor": [sys.executable, "-c", "import safetensors, typer, rich"],
+            "version": [*sambar, "--version"],
+            "inspect": [*sambar, "inspect", str(bundle)],
+        }
+        for cmd in cmds.values():  # warm the page cache and .pyc files
+            _time(cmd)
+        rows: dict[str, list[float]] = {k: [] for k in cmds}
+        for _ in range(args.rounds):
+            for k, cmd in cmds.items():
+                rows[k].append(_time(cmd))
+    load = os.getloadavg()
+    lines = [
+        f"{args.rounds} interleaved rounds, fresh processes; CPU: {cpu_model()}; load average {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f}.",
+        "",
+        "| command | median s | ratio to floor (min / median over rounds) | target |",
+        "| --- | --- | --- | --- |",
+        f"| `python -c \"import safetensors, typer, rich\"` (floor) | {statistics.median(rows['floor']):.3f} | 1 | |",
+    ]
+    for k in ("version", "inspect"):
+        ratios = [a / b for a, b in zip(rows[k], rows["floor"])]
+        lines.append(f"| `sambar {'--version' if k == 'version' else 'inspect BUNDLE'}` | {statistics.median(rows[k]):.3f} | {min(ratios):.2f} / {statistics.median(ratios):.2f} | ≤ 2 |")
+    text = "\n".join(lines)
+    print(text)
+    if args.write_docs:
+        DOC.write_text("# CLI start-up\n\nMeasured by `benchmarks/bench_startup.py` (see its docstring for the method).\n\n" + text + "\n")
+
+
+if __name__ == "__main__":
+    main()

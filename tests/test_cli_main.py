@@ -1,0 +1,59 @@
+"""The `sambar` entry: lazily imported commands, the command table, start-up without torch."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+
+from typer.testing import CliRunner
+
+from sambar_cli.main import COMMANDS, app
+
+runner = CliRunner()
+
+
+def _registered() -> dict[str, str]:
+    """Every command the command modules register -> its docstring's first line."""
+    out: dict[str, str] = {}
+    for module, attr, _ in COMMANDS.values():
+        typer_app = getattr(importlib.import_module(f"sambar_cli.{module}"), attr)
+        if typer_app.info.help and attr != "app":
+            name = next(n for n, (m, a, _) in COMMANDS.items() if (m, a) == (module, attr))
+            out[name] = typer_app.info.help
+            continue
+        for c in typer_app.registered_commands:
+            out[c.name] = (c.callback.__doc__ or "").strip().splitlines()[0]
+    return out
+
+
+def test_command_table_matches_what_the_modules_register():
+    registered = _registered()
+    assert set(registered) == set(COMMANDS), "add new commands to sambar_cli.main.COMMANDS"
+    for name, (_, _, short) in COMMANDS.items():
+        assert short == registered[name], f"{name}: short help differs from its docstring"
+
+
+def test_help_lists_every_command_and_version_works():
+    r = runner.invoke(app, ["--help"], terminal_width=200)
+    assert r.exit_code == 0
+    for name in COMMANDS:
+        assert f" {name} " in r.output
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.startswith("sambar-artifacts ")
+
+
+def test_typo_suggests_the_command():
+    r = runner.invoke(app, ["merg"])
+    assert r.exit_code == 2 and "did you mean 'merge'" in r.output
+
+
+def test_version_and_help_do_not_import_torch():
+    code = (
+        "import sys\nfrom sambar_cli.main import app\n"
+        "for args in (['--version'], ['--help']):\n"
+        "    try:\n        app(args, prog_name='sambar')\n    except SystemExit:\n        pass\n"
+        "print('TORCH', 'torch' in sys.modules)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "TORCH False" in r.stdout, r.stdout + r.stderr
