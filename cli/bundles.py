@@ -10,10 +10,11 @@ import typer
 from rich.panel import Panel
 from rich.table import Table
 
+from sambar_artifacts.atomic import output_lock
 from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES, PROVENANCE_METADATA_KEY
 from sambar_artifacts.errors import BundleError
-from sambar_artifacts.tensorio import LazyTensors, open_checkpoint
+from sambar_artifacts.tensorio import LazyTensors, json_loads_bounded, open_checkpoint, os_reason
 
 from ._common import console, handle_errors, human_bytes, parse_size
 
@@ -26,7 +27,9 @@ def _read_json_arg(text: str | None, option: str) -> dict:
     p = Path(text)
     try:
         raw = p.read_text() if p.is_file() else text
-        value = json.loads(raw)
+        value = json_loads_bounded(raw)
+    except OSError as exc:
+        raise BundleError(f"{option}: cannot read {p} ({os_reason(exc)})") from None
     except ValueError as exc:
         raise BundleError(f"{option}: not a JSON object or a JSON file ({exc})") from None
     if not isinstance(value, dict):
@@ -49,6 +52,13 @@ def init(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
 ) -> None:
     """Turn a safetensors checkpoint (+ importance, + task list) into a bundle."""
+    with output_lock(out):  # before any work: a second writer to OUT is refused at once
+        _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite)
+
+
+def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite) -> None:
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
     weights = open_checkpoint(checkpoint)
     cfg = _read_json_arg(config, "--config")
     if config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
@@ -123,6 +133,7 @@ def inspect(
         src = s["lineage"]["source"]
         head.add_row("source", f"{src['repo_id']}@{src.get('commit') or src.get('revision')}")
     head.add_row("evaluations", str(s["evaluations"]))
+    head.add_row("integrity", "not verified: sizes and headers checked, hashes and values not read (run sambar verify)")
     console.print(Panel(head, title=str(bundle), expand=False))
     if s["tasks"]:
         t = Table(title="task ledger")
@@ -138,7 +149,7 @@ def inspect(
 def verify(bundle: Annotated[Path, typer.Argument(help="Bundle directory.")]) -> None:
     """Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."""
     try:
-        b = Bundle.load(bundle)
+        b = Bundle.load(bundle, check=False)  # verify() reports every contradiction, not the first
     except BundleError as exc:
         console.print(f"[red]FAIL[/] {bundle}\n  - {exc}", highlight=False)
         raise typer.Exit(1) from None

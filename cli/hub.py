@@ -26,11 +26,12 @@ def push(
     revision: Annotated[Optional[str], typer.Option("--revision", help="Branch to push to (created from main if missing).")] = None,
     private: Annotated[bool, typer.Option("--private", help="Create the repo private.")] = False,
     message: Annotated[Optional[str], typer.Option("--message", "-m", help="Commit message.")] = None,
-    tag: Annotated[Optional[str], typer.Option("--tag", help="Also tag the commit.")] = None,
+    tag: Annotated[Optional[str], typer.Option("--tag", help="Also tag the commit (refused before committing if the tag exists).")] = None,
+    local_paths: Annotated[bool, typer.Option("--local-paths", help="Publish local paths (demo directories, checkpoint, merge inputs) as they are; by default only their last component is pushed.")] = False,
 ) -> None:
     """Verify a bundle and push it to ORG/NAME as one commit (unchanged files are not re-uploaded)."""
     hub.check_repo_id(repo_id)
-    info = hub.push_to_hub(bundle, repo_id, revision=revision, private=private, message=message, tag=tag)
+    info = hub.push_to_hub(bundle, repo_id, revision=revision, private=private, message=message, tag=tag, local_paths=local_paths)
     where = f"{repo_id}@{revision or 'main'}"
     console.print(f"pushed {bundle} to {where}: commit {info.oid}" + (f", tag {tag}" if tag else ""), highlight=False, soft_wrap=True)
     console.print(info.commit_url, highlight=False, soft_wrap=True)

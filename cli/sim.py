@@ -138,7 +138,7 @@ def eval_(
     workers: Annotated[Optional[int], typer.Option(help="Rollout worker processes (default: all cores).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the evaluation record (and gate) as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG bar chart of per-task SR.")] = None,
-    record: Annotated[bool, typer.Option(help="Record the evaluation in the bundle's manifest.")] = True,
+    record: Annotated[bool, typer.Option(help="Record the evaluation in the bundle's manifest (the --against parent is never changed).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."""
@@ -153,12 +153,9 @@ def eval_(
             parent_tasks = [t["name"] for t in parent.tasks if t["name"] in rec["per_task"]] or None
             parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes)
             if parent_rec is None:
+                # Evaluated fresh and not recorded: an evaluation never modifies the parent.
                 parent_rec = evaluate_bundle(parent, suite=suite, tasks=parent_tasks or tasks, episodes=episodes, seeds=seeds,
                                              workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1))
-                try:
-                    parent.record_evaluation(parent_rec)
-                except OSError:
-                    pass  # a read-only parent is fine: the fresh result is used either way
     finally:
         close()
     if (max_drop is not None) and against is None:

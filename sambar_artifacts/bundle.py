@@ -32,7 +32,16 @@ from .constants import (
     SPEC_VERSION,
 )
 from .errors import BundleError
-from .spec import TOOL_NAME, Manifest, compute_content_id, read_manifest, schema_errors, utc_now
+from .spec import (
+    TOOL_NAME,
+    Manifest,
+    compact_demo_ref,
+    compute_content_id,
+    read_manifest,
+    schema_errors,
+    upgrade_manifest,
+    utc_now,
+)
 from .tensorio import (
     LazyTensors,
     MemoryTensors,
@@ -40,6 +49,7 @@ from .tensorio import (
     TensorSet,
     check_index,
     files_from_index,
+    os_reason,
     sha256_file,
     write_bytes,
     write_sharded,
@@ -76,7 +86,7 @@ def task_entry(
         "name": name,
         "instruction": instruction,
         "role": role,
-        "demos": dict(demos) if demos is not None else None,
+        "demos": compact_demo_ref(dict(demos)) if demos is not None else None,
         "added_at": added_at or utc_now(),
         "method": method,
         "hyperparameters": dict(hyperparameters or {}),
@@ -134,6 +144,17 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32)
 
 
+def _refuse_bad_importance(where: Path) -> Any:
+    """A first-read check for importance tensors loaded from ``where``: NaN, Inf or negatives are refused."""
+
+    def check(name: str, t: torch.Tensor) -> None:
+        problems = check_importance_values(MemoryTensors({name: t}), where=str(where))
+        if problems:
+            raise BundleError(problems[0] + " (run sambar verify)")
+
+    return check
+
+
 def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[str, TensorInfo]) -> list[str]:
     """Problems where importance disagrees with the weights on names or shapes."""
     problems = []
@@ -178,6 +199,55 @@ def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[P
         if listed != set(files):
             raise BundleError(f"{root / index}: shards {sorted(listed)} differ from the manifest's {sorted(files)}")
     return [_safe_relpath(root, f) for f in files]
+
+
+def _ledger_problems(data: Mapping[str, Any]) -> list[str]:
+    """Contradictions between the ledger, the task count and the importance provenance."""
+    problems = []
+    names = [t["name"] for t in data["tasks"]]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        problems.append(f"task ledger: task names repeat: {dupes}")
+    for role in ROLES:
+        listed = sum(t["role"] == role for t in data["tasks"])
+        if data["task_count"][role] < listed:
+            problems.append(f"task_count: {role} is {data['task_count'][role]} but the ledger lists {listed} {role} tasks")
+    if data["importance"]:
+        tc = data["task_count"]["pretrain"] + data["task_count"]["finetune"]
+        pc = data["importance"]["provenance"]["task_count"]
+        if pc != tc:
+            problems.append(f"importance: provenance says Ω̄ averages {pc} tasks, task_count says {tc}")
+    return problems
+
+
+def _count_problems(data: Mapping[str, Any], winfo: Mapping[str, TensorInfo]) -> list[str]:
+    """The policy's parameter count and dtypes against the weight headers."""
+    problems = []
+    n = sum(i.numel for i in winfo.values())
+    if n != data["policy"]["num_parameters"]:
+        problems.append(f"policy: num_parameters is {data['policy']['num_parameters']}, the weights hold {n}")
+    if _count_dtypes(winfo) != data["policy"]["dtypes"]:
+        problems.append(f"policy: dtypes {data['policy']['dtypes']} differ from the weights' {_count_dtypes(winfo)}")
+    return problems
+
+
+def _extra_files(root: Path, listed: set[str]) -> list[str]:
+    """Files in the bundle directory that the manifest does not list (pickles first)."""
+    problems, extra = [], []
+    listed = listed | {MANIFEST_NAME}
+    try:
+        paths = sorted(root.rglob("*"))
+    except OSError as exc:
+        return [f"cannot list the bundle directory ({os_reason(exc)})"]
+    for p in paths:
+        if p.is_dir() and not p.is_symlink():
+            continue
+        rel = str(p.relative_to(root))
+        if p.suffix.lower() in PICKLE_SUFFIXES:
+            problems.append(f"{rel}: pickle file in the bundle (never loaded; remove it)")
+        elif rel not in listed:
+            extra.append(f"{rel}: file is not listed in the manifest")
+    return problems + extra
 
 
 class Bundle:
@@ -293,13 +363,22 @@ class Bundle:
         return bundle
 
     @classmethod
-    def load(cls, path: str | Path) -> "Bundle":
+    def load(cls, path: str | Path, check: bool = True) -> "Bundle":
         """Open a bundle directory lazily and run the cheap checks.
 
         Reads the manifest (schema, version), checks that every listed file is inside the
         bundle and has its recorded size, and parses the safetensors headers (truncation,
-        key/shape/dtype agreement of weights and importance). Hashes and importance values
-        are checked by :meth:`verify`.
+        key/shape/dtype agreement of weights and importance). With ``check`` it also refuses
+        what the manifest and headers contradict: task counts below the ledger, a provenance
+        count that disagrees, repeated task names, unlisted or pickle files in the directory,
+        shard indexes that disagree with their shards, parameter counts and dtypes. Hashes are
+        checked by :meth:`verify` (reading every byte would defeat lazy loading); importance
+        values are checked as each tensor is first read (NaN, Inf or negatives are refused).
+
+        Args:
+            path: The bundle directory.
+            check: Run the consistency checks (``verify`` loads with ``False`` and reports
+                every problem instead of the first).
 
         Raises:
             BundleError: With the file and the problem.
@@ -326,16 +405,29 @@ class Bundle:
             for f in ([section["index"]] if section and section["index"] else []) + (section["files"] if section else []):
                 if f not in listed:
                     raise BundleError(f"{root / MANIFEST_NAME}: {group} file {f!r} has no entry in 'files'")
+        for problem in _extra_files(root, listed) if check else []:
+            raise BundleError(f"{root}: {problem}")
+        problems = _ledger_problems(data) if check else []
+        if problems:
+            raise BundleError(f"{root / MANIFEST_NAME}: {problems[0]}")
         w = data["weights"]
         weights = None
         if w["files"]:
             weights = LazyTensors(_tensor_files(root, w["files"], w["index"]))
+            if w["index"] and check:
+                problems = check_index(root / w["index"], weights)
+                if problems:
+                    raise BundleError(f"{root}: {problems[0]}")
         elif not w["ref"]:
             raise BundleError(f"{root / MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
         importance = None
         if data["importance"]:
             imp = data["importance"]
-            importance = LazyTensors(_tensor_files(root, imp["files"], imp["index"]))
+            importance = LazyTensors(_tensor_files(root, imp["files"], imp["index"]), check=_refuse_bad_importance(root))
+            if imp["index"] and check:
+                problems = check_index(root / imp["index"], importance)
+                if problems:
+                    raise BundleError(f"{root}: {problems[0]}")
             for name in importance:
                 dt = importance.info(name).dtype
                 if dt != "F32":
@@ -344,6 +436,10 @@ class Bundle:
                 problems = agreement_problems(weights.infos(), importance.infos())
                 if problems:
                     raise BundleError(f"{root}: {problems[0]}")
+        if weights is not None and check:
+            problems = _count_problems(data, weights.infos())
+            if problems:
+                raise BundleError(f"{root / MANIFEST_NAME}: {problems[0]}")
         return cls(data, weights, importance, root)
 
     # ------------------------------------------------------------------ accessors
@@ -525,7 +621,7 @@ class Bundle:
             SambarError: ``path`` exists and ``overwrite`` is false.
         """
         path = Path(path)
-        data = copy.deepcopy(self._data)
+        data = upgrade_manifest(copy.deepcopy(self._data))
         # Saving over the directory this bundle was read from is fine: the lazy sources keep
         # reading the old files (open handles keep the old inodes) until the swap.
         with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
@@ -573,22 +669,7 @@ class Bundle:
 
     # ------------------------------------------------------------------ verification
     def _ledger_problems(self) -> list[str]:
-        data = self._data
-        problems = []
-        names = [t["name"] for t in data["tasks"]]
-        dupes = sorted({n for n in names if names.count(n) > 1})
-        if dupes:
-            problems.append(f"task ledger: task names repeat: {dupes}")
-        for role in ROLES:
-            listed = sum(t["role"] == role for t in data["tasks"])
-            if data["task_count"][role] < listed:
-                problems.append(f"task_count: {role} is {data['task_count'][role]} but the ledger lists {listed} {role} tasks")
-        if data["importance"]:
-            tc = data["task_count"]["pretrain"] + data["task_count"]["finetune"]
-            pc = data["importance"]["provenance"]["task_count"]
-            if pc != tc:
-                problems.append(f"importance: provenance says Ω̄ averages {pc} tasks, task_count says {tc}")
-        return problems
+        return _ledger_problems(self._data)
 
     def verify(self) -> list[str]:
         """Check everything and return every problem found (an empty list means the bundle is good).
@@ -621,19 +702,16 @@ class Bundle:
                 problems.append(f"{entry['path']}: size is {size} bytes, the manifest says {entry['size']}")
                 files_ok = False
                 continue
-            digest = sha256_file(p)
+            try:
+                digest = sha256_file(p)
+            except OSError as exc:
+                problems.append(f"{entry['path']}: cannot read the file ({os_reason(exc)})")
+                files_ok = False
+                continue
             if digest != entry["sha256"]:
                 problems.append(f"{entry['path']}: sha256 is {digest}, the manifest says {entry['sha256']}")
                 files_ok = False
-        listed = {f["path"] for f in data["files"]} | {MANIFEST_NAME}
-        for p in sorted(root.rglob("*")):
-            rel = str(p.relative_to(root))
-            if p.is_dir() and not p.is_symlink():
-                continue
-            if p.suffix.lower() in PICKLE_SUFFIXES:
-                problems.append(f"{rel}: pickle file in the bundle (never loaded; remove it)")
-            elif rel not in listed:
-                problems.append(f"{rel}: file is not listed in the manifest")
+        problems += _extra_files(root, {f["path"] for f in data["files"]})
         winfo: dict[str, TensorInfo] | None = None
         tensor_groups = [("weights", data["weights"])] + ([("importance", data["importance"])] if data["importance"] else [])
         for group, section in tensor_groups:
@@ -648,13 +726,12 @@ class Bundle:
                 problems += check_index(root / section["index"], lazy)
             if group == "weights":
                 winfo = lazy.infos()
-                n = sum(i.numel for i in winfo.values())
-                if n != data["policy"]["num_parameters"]:
-                    problems.append(f"policy: num_parameters is {data['policy']['num_parameters']}, the weights hold {n}")
-                if _count_dtypes(winfo) != data["policy"]["dtypes"]:
-                    problems.append(f"policy: dtypes {data['policy']['dtypes']} differ from the weights' {_count_dtypes(winfo)}")
+                problems += _count_problems(data, winfo)
             else:
-                problems += check_importance_values(lazy)
+                try:
+                    problems += check_importance_values(lazy)
+                except BundleError as exc:
+                    problems.append(str(exc))
                 if winfo is not None:
                     problems += agreement_problems(winfo, lazy.infos())
         if not data["weights"]["files"] and not data["weights"]["ref"]:
@@ -685,17 +762,26 @@ class Bundle:
             "lineage": data["lineage"],
             "evaluations": len(data["evaluations"]),
             "total_bytes": sum(sizes.values()),
+            # load checks sizes, headers and the manifest's own consistency, not hashes or values
+            "verified": False,
         }
+
+
+def card_and_manifest_bytes(data: dict[str, Any]) -> tuple[bytes, bytes]:
+    """Render the card from ``data``, list it in ``data["files"]`` (in place), and return the
+    card's and the manifest's bytes, as a save writes them."""
+    card = render_card(data).encode("utf-8")
+    data["files"] = [f for f in data["files"] if f["path"] != CARD_NAME]
+    data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
+    return card, Manifest(data).to_json().encode("utf-8")
 
 
 def _write_card_and_manifest(directory: Path, data: dict[str, Any], atomic: bool) -> None:
     """Render the card, list it in ``files``, then write the manifest last."""
     write = atomic_write_bytes if atomic else write_bytes
-    card = render_card(data).encode("utf-8")
-    data["files"] = [f for f in data["files"] if f["path"] != CARD_NAME]
+    card, manifest = card_and_manifest_bytes(data)
     write(directory / CARD_NAME, card)
-    data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
-    write(directory / MANIFEST_NAME, Manifest(data).to_json().encode("utf-8"))
+    write(directory / MANIFEST_NAME, manifest)
 
 
 
@@ -714,6 +800,10 @@ def read_task_list(path: str | Path, default_role: str = "pretrain") -> list[dic
         raw = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except FileNotFoundError:
         raise BundleError(f"{path}: no such task list") from None
+    except OSError as exc:
+        raise BundleError(f"{path}: cannot read the task list ({os_reason(exc)})") from None
+    except RecursionError:
+        raise BundleError(f"{path}: task list is nested too deeply") from None
     except (ValueError, yaml.YAMLError) as exc:
         raise BundleError(f"{path}: task list is not valid JSON/YAML ({str(exc).splitlines()[0]})") from None
     if isinstance(raw, dict):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-SPEC_VERSION = "1.0"
+SPEC_VERSION = "1.1"
 FORMAT_NAME = "sambar-bundle"
 
 MANIFEST_NAME = "sambar.json"

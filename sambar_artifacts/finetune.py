@@ -24,7 +24,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from .atomic import atomic_dir
+from .atomic import atomic_dir, locks_output
 from .bundle import Bundle, TaskCount, task_entry
 from .demos import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
@@ -329,6 +329,7 @@ def _fingerprint(*parts: Any) -> str:
     return hashlib.sha256(canonical_json([str(p) if not isinstance(p, (dict, list, int, float, str, type(None))) else p for p in parts])).hexdigest()
 
 
+@locks_output("out")  # before any work: a second writer to OUT is refused at once
 def finetune(
     bundle: Bundle | str | Path,
     demos: DemoSet | str | Path,
@@ -445,6 +446,7 @@ def fisher(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: Tra
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
 
 
+@locks_output("out")
 def pretrain(
     demos: DemoSet,
     *,

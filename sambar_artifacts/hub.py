@@ -11,8 +11,10 @@ each file and the client drops files whose sha256 (LFS) or git sha1 (small files
 LFS batch answer has no upload action for content the repo already stores.
 
 Tokens are never handled here beyond passing ``token`` through: ``None`` lets the client use
-``HF_TOKEN`` or its login cache (``hf auth login``). ``HF_HUB_OFFLINE=1`` makes pulls use the
-Hub cache only.
+``HF_TOKEN`` or its login cache (``hf auth login``). Online, every pull first asks the Hub to
+resolve the revision, so the Hub decides access even for files already in the cache (a private
+repo pulled once with a token is not pulled again without one); ``HF_HUB_OFFLINE=1`` is the only
+way to use the Hub cache alone.
 
 ``huggingface_hub`` is imported lazily, inside the functions, so that importing this module (or
 the CLI) does not freeze the client's environment-derived settings early.
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import logging
 import os
 import re
@@ -31,11 +32,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .atomic import atomic_dir
-from .bundle import Bundle, _write_card_and_manifest
-from .constants import MANIFEST_NAME
+from .atomic import atomic_dir, output_lock
+from .bundle import Bundle, _write_card_and_manifest, card_and_manifest_bytes
+from .constants import CARD_NAME, MANIFEST_NAME
 from .errors import BundleError, HubError, SambarError
-from .spec import parse_manifest
+from .spec import loads_manifest, parse_manifest, public_manifest
 from .tensorio import sha256_file
 
 if TYPE_CHECKING:
@@ -150,6 +151,46 @@ def _api(token: str | bool | None, endpoint: str | None) -> HfApi:
     return HfApi(endpoint=endpoint, token=token)
 
 
+def _offline() -> bool:
+    from huggingface_hub import constants
+
+    return bool(getattr(constants, "HF_HUB_OFFLINE", False))
+
+
+def _resolve_online(repo_id: str, revision: str | None, token: str | bool | None, endpoint: str | None,
+                    repo_type: str = "model", action: str = "pull") -> str | None:
+    """Ask the Hub which commit ``revision`` is, unless ``HF_HUB_OFFLINE`` is set (then ``None``).
+
+    Files pinned to a commit are served from the cache without a request, so without this a
+    private repo once pulled with a token could be pulled again without one. Online, the Hub
+    decides access every time; ``HF_HUB_OFFLINE=1`` is the only way to use the cache alone.
+    """
+    if _offline():
+        return None
+    with _hub_errors(repo_id, revision, action):
+        return _api(token, endpoint).repo_info(repo_id, revision=revision, repo_type=repo_type).sha
+
+
+def _git_blob_sha1(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest()
+
+
+def _same_remote(remote: Any, local: bytes | Path, sha256: str | None) -> bool:
+    """Whether a remote file (a ``RepoFile``) already holds these bytes (LFS sha256 or git blob id)."""
+    size = len(local) if isinstance(local, bytes) else local.stat().st_size
+    if getattr(remote, "size", None) != size:
+        return False
+    lfs = getattr(remote, "lfs", None)
+    if lfs is not None:
+        if sha256 is None:
+            sha256 = sha256_file(local) if isinstance(local, Path) else __import__("hashlib").sha256(local).hexdigest()
+        return getattr(lfs, "sha256", None) == sha256
+    data = local if isinstance(local, bytes) else local.read_bytes()
+    return getattr(remote, "blob_id", None) == _git_blob_sha1(data)
+
+
 # --------------------------------------------------------------------------------------------
 # push
 
@@ -175,6 +216,21 @@ def _check_pin(api: HfApi, ref: dict[str, Any]) -> None:
             raise BundleError(f"weights.ref: {repo}@{rev}: {entry['path']} has sha256 {lfs.sha256}, the pin says {entry['sha256']}")
 
 
+def _existing_commit(api: HfApi, repo_id: str, oid: str) -> CommitInfo:
+    """A ``CommitInfo`` for a commit that already exists (a push that changed nothing)."""
+    from huggingface_hub import CommitInfo
+
+    url = f"{api.endpoint.rstrip('/')}/{repo_id}/commit/{oid}"
+    try:
+        return CommitInfo(commit_url=url, commit_message="", commit_description="", oid=oid)
+    except TypeError:  # other client majors take other fields
+        info = CommitInfo.__new__(CommitInfo)
+        for k, v in {"commit_url": url, "commit_message": "", "commit_description": "", "oid": oid,
+                     "pr_url": None, "pr_revision": None, "pr_num": None}.items():
+            object.__setattr__(info, k, v)
+        return info
+
+
 def push_to_hub(
     bundle_or_path: Bundle | str | os.PathLike[str],
     repo_id: str,
@@ -185,6 +241,7 @@ def push_to_hub(
     token: str | None = None,
     *,
     endpoint: str | None = None,
+    local_paths: bool = False,
 ) -> CommitInfo:
     """Push a saved bundle to a Hub model repo as one commit.
 
@@ -193,8 +250,13 @@ def push_to_hub(
     it does not exist. The commit adds every file the manifest lists plus ``sambar.json``, deletes
     bundle files of an earlier push that this bundle no longer has (e.g. old shards), and is
     made on top of the head it was computed from, so a concurrent push makes it fail rather than
-    mix two bundles. Unchanged files are not uploaded again; when nothing changed, no commit is
-    made and the current head is returned.
+    mix two bundles. Unchanged files are not uploaded again; when nothing changed (every file
+    matches the head by sha256 or git blob id), no commit is made and the head is returned.
+
+    The published manifest leaves out ``lineage.source`` (where a local copy was pulled from)
+    and, unless ``local_paths``, reduces local paths (demo directories, init's checkpoint, merge
+    inputs) to their last component; neither is part of the content id, so the id is the same.
+    Pushing back a pulled, unchanged bundle therefore makes no commit.
 
     Args:
         bundle_or_path: A saved :class:`Bundle` or a bundle directory.
@@ -203,9 +265,11 @@ def push_to_hub(
         private: Create the repo private. An existing public repo is refused rather than
             published to (change its visibility on the Hub first).
         message: Commit message (default: names the content id and the task count).
-        tag: Also tag the commit (a tag that exists at another commit is refused).
+        tag: Also tag the commit. A tag that exists is refused before anything is committed,
+            unless it already names the head and the push changes nothing.
         token: A Hub token; ``None`` uses ``HF_TOKEN`` or the login cache.
         endpoint: Hub URL (default: the client's, ``HF_ENDPOINT``).
+        local_paths: Publish local paths as they are in the manifest.
 
     Returns:
         The client's ``CommitInfo`` (``.oid`` is the commit id, ``.commit_url`` its page).
@@ -226,7 +290,10 @@ def push_to_hub(
     if problems:
         more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
         raise BundleError(f"{root}: refusing to push a bundle that fails verify: {problems[0]}{more}")
-    data = bundle.manifest.data
+    # What is published: this bundle's manifest without where it was pulled from, and without
+    # local paths unless asked (both outside the content id), with the card rendered from it.
+    data = public_manifest(bundle.manifest.data, local_paths=local_paths)
+    card_bytes, manifest_bytes = card_and_manifest_bytes(data)
     branch = revision or "main"
     api = _api(token, endpoint)
     ref = data["weights"]["ref"]
@@ -240,28 +307,40 @@ def push_to_hub(
         if branch != "main":
             api.create_branch(repo_id, branch=branch, exist_ok=True)
         head = api.repo_info(repo_id, revision=branch).sha
-        remote = [f.path for f in api.list_repo_tree(repo_id, revision=head, recursive=True) if isinstance(f, RepoFile)]
-        local = [e["path"] for e in data["files"]] + [MANIFEST_NAME]
-        keep = set(local)
-        ops: list[Any] = [CommitOperationAdd(path_in_repo=p, path_or_fileobj=str(root / p)) for p in local]
-        ops += [CommitOperationDelete(path_in_repo=p) for p in remote if p not in keep and _BUNDLE_FILE.match(p)]
-        tc = data["task_count"]
-        default = f"SAMBAR bundle {str(data['content_id'])[:19]} ({tc['pretrain']}+{tc['finetune']} tasks)"
-        info = api.create_commit(
-            repo_id,
-            operations=ops,
-            commit_message=message or default,
-            revision=branch,
-            parent_commit=head,
+        remote = {f.path: f for f in api.list_repo_tree(repo_id, revision=head, recursive=True) if isinstance(f, RepoFile)}
+        sha = {e["path"]: e["sha256"] for e in data["files"]}
+        content: dict[str, bytes | Path] = {p: root / p for p in sha}
+        content[CARD_NAME] = card_bytes
+        content[MANIFEST_NAME] = manifest_bytes
+        stale = [p for p in remote if p not in content and _BUNDLE_FILE.match(p)]
+        unchanged = not stale and all(
+            p in remote and _same_remote(remote[p], c, sha.get(p) if p != CARD_NAME else None) for p, c in content.items()
         )
-        if info.oid == head:
+        tags = {t.name: t.target_commit for t in api.list_repo_refs(repo_id).tags} if tag else {}
+        # A tag is checked before anything is committed: an existing tag is only fine when it
+        # already names the head and this push changes nothing.
+        if tag and tag in tags and not (unchanged and tags[tag] == head):
+            raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag (nothing was pushed)")
+        if unchanged:
             logger.info("%s@%s already holds this bundle (commit %s); nothing uploaded", repo_id, branch, head)
-        if tag:
-            tags = {t.name: t.target_commit for t in api.list_repo_refs(repo_id).tags}
-            if tag not in tags:
-                api.create_tag(repo_id, tag=tag, revision=info.oid)
-            elif tags[tag] != info.oid:
-                raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag")
+            info = _existing_commit(api, repo_id, head)
+        else:
+            ops: list[Any] = [
+                CommitOperationAdd(path_in_repo=p, path_or_fileobj=c if isinstance(c, bytes) else str(c))
+                for p, c in content.items()
+            ]
+            ops += [CommitOperationDelete(path_in_repo=p) for p in stale]
+            tc = data["task_count"]
+            default = f"SAMBAR bundle {str(data['content_id'])[:19]} ({tc['pretrain']}+{tc['finetune']} tasks)"
+            info = api.create_commit(
+                repo_id,
+                operations=ops,
+                commit_message=message or default,
+                revision=branch,
+                parent_commit=head,
+            )
+        if tag and tag not in tags:
+            api.create_tag(repo_id, tag=tag, revision=info.oid)
     return info
 
 
@@ -332,18 +411,39 @@ def attach_pinned_weights(
     ref = bundle.manifest.weights_ref
     if not ref:
         return bundle
+    files = fetch_pinned_weights(ref, token, endpoint=endpoint, cache_dir=cache_dir)
+    bundle.attach_weight_files(files, where=f"weights.ref {ref['repo_id']}@{ref['revision']}")
+    return bundle
+
+
+def fetch_pinned_weights(
+    ref: dict[str, Any],
+    token: str | bool | None = None,
+    *,
+    endpoint: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> list[Path]:
+    """Download and check the files a weights reference pins; return their cached paths.
+
+    Online, the pinned repo is asked for the revision first (see :func:`_resolve_online`), so a
+    private base needs a token even when its files are cached.
+
+    Raises:
+        BundleError: A pinned file does not match its pin.
+        HubError: The pinned repo, revision or file cannot be fetched.
+    """
     repo, rev = ref["repo_id"], ref["revision"]
+    repo_type = ref.get("repo_type") or "model"
+    _resolve_online(repo, rev, token, endpoint, repo_type=repo_type, action="fetch the pinned weights")
     files: list[Path] = []
     for entry in ref["files"]:
         rel = _check_rel(entry["path"], f"weights.ref {repo}@{rev}")
         with _hub_errors(repo, rev, "fetch the pinned weights"):
-            path = _download(repo, rel, rev, token=token, endpoint=endpoint, cache_dir=cache_dir,
-                             repo_type=ref.get("repo_type") or "model")
+            path = _download(repo, rel, rev, token=token, endpoint=endpoint, cache_dir=cache_dir, repo_type=repo_type)
         _verify_download(path, entry, f"weights.ref {repo}@{rev}: {rel}")
         if rel.endswith(".safetensors"):
             files.append(Path(path))
-    bundle.attach_weight_files(files, where=f"weights.ref {repo}@{rev}")
-    return bundle
+    return files
 
 
 def pull(
@@ -358,12 +458,14 @@ def pull(
 ) -> Bundle:
     """Download a bundle from the Hub, verify every file, and write it atomically to a directory.
 
-    The revision is resolved to one commit and every file is fetched at that commit through the
-    Hub cache, then checked against the manifest's size and sha256. Only when all files match is
-    the bundle copied into a temporary directory next to the target and renamed into place, with
+    The Hub resolves the revision to one commit (and decides access: without ``HF_HUB_OFFLINE``
+    a cached private repo still needs a token) and every file is fetched at that commit through
+    the Hub cache, then checked against the manifest's size and sha256; an importance-only
+    bundle's pinned weights are fetched and checked too. Only when all of that passes is the
+    bundle copied into a temporary directory next to the target and renamed into place, with
     ``lineage.source`` set to ``{repo_id, revision, commit}``; on any failure the target is left
-    as it was (absent or empty) and a bad download is removed from the cache. An importance-only
-    bundle's pinned weights are fetched and verified too (see :func:`attach_pinned_weights`).
+    as it was (absent or empty) and a bad download is removed from the cache. The target's
+    output lock is held throughout, so two pulls into one directory do not race.
 
     Args:
         repo_id: ``ORG/NAME``, or ``ORG/NAME@REVISION`` when ``revision`` is not given.
@@ -385,34 +487,49 @@ def pull(
     if revision is None:
         repo_id, revision = parse_repo_ref(repo_id)
     check_repo_id(repo_id)
-    target = Path(local_dir) if local_dir is not None else None
+    kw: dict[str, Any] = {"token": token, "endpoint": endpoint, "cache_dir": cache_dir}
+    if local_dir is not None:
+        with output_lock(local_dir):
+            return _pull(repo_id, revision, Path(local_dir), overwrite, kw)
+    return _pull(repo_id, revision, None, overwrite, kw)
+
+
+def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bool, kw: dict[str, Any]) -> Bundle:
     if target is not None and (target.exists() or target.is_symlink()):
         if not target.is_dir():
             raise HubError(f"{target}: exists and is not a directory")
         if any(target.iterdir()) and not overwrite:
             raise HubError(f"{target}: directory is not empty (pass --overwrite to replace it)")
-    kw: dict[str, Any] = {"token": token, "endpoint": endpoint, "cache_dir": cache_dir}
+    token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
 
+    # Online, the Hub resolves the revision (and decides access) first; offline, the cache does.
+    commit = _resolve_online(repo_id, revision, token, endpoint)
     with _hub_errors(repo_id, revision, "pull"):
-        manifest_path = _download(repo_id, MANIFEST_NAME, revision, **kw)
-    # The cache keeps files under snapshots/<commit>/, so the manifest's folder names the commit
-    # the revision resolved to, online and offline alike; everything else is fetched at it.
-    commit = Path(manifest_path).parent.name
-    if not _HEX40.match(commit):
-        with _hub_errors(repo_id, revision, "pull"):
-            commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
+        manifest_path = _download(repo_id, MANIFEST_NAME, commit or revision, **kw)
+    if commit is None:
+        # The cache keeps files under snapshots/<commit>/, so the manifest's folder names the
+        # commit the revision resolved to; everything else is fetched at it.
+        commit = Path(manifest_path).parent.name
+        if not _HEX40.match(commit):
+            with _hub_errors(repo_id, revision, "pull"):
+                commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
     where = f"{repo_id}@{commit[:12]}"
     raw = Path(manifest_path).read_bytes()
-    try:
-        manifest = parse_manifest(json.loads(raw), where=f"{where}/{MANIFEST_NAME}")
-    except ValueError as exc:
-        raise BundleError(f"{where}/{MANIFEST_NAME}: not valid JSON ({_one_line(exc, 120)})") from None
+    manifest = parse_manifest(loads_manifest(raw, f"{where}/{MANIFEST_NAME}"), where=f"{where}/{MANIFEST_NAME}")
     if target is None:
         target = default_pull_dir(repo_id, commit)
         if (target / MANIFEST_NAME).is_file():
             bundle = Bundle.load(target)  # written atomically after a full check: only sizes again
             return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
+        with output_lock(target):
+            return _pull_into(repo_id, revision, commit, where, manifest, raw, target, kw)
+    return _pull_into(repo_id, revision, commit, where, manifest, raw, target, kw)
 
+
+def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, manifest: Any, raw: bytes,
+               target: Path, kw: dict[str, Any]) -> Bundle:
+    """Fetch and check every file (and any pinned weights), then write ``target`` in one rename."""
+    token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
     cached: dict[str, str] = {}
     for entry in manifest.files:
         rel = _check_rel(entry["path"], f"{where}/{MANIFEST_NAME}")
@@ -426,6 +543,9 @@ def pull(
                     raise BundleError(f"{where}: {rel} is listed in the manifest but missing from the repo") from None
                 raise
         _verify_download(cached[rel], entry, f"{where}: {rel}")
+    # Pinned weights are fetched and checked before anything is written, so a bad base leaves
+    # the target as it was.
+    pinned = fetch_pinned_weights(manifest.weights_ref, token, endpoint=endpoint, cache_dir=cache_dir) if manifest.weights_ref else []
 
     with atomic_dir(target, overwrite=target.exists(), what="pull target") as tmp:
         for rel, src in cached.items():
@@ -433,16 +553,22 @@ def pull(
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, dest)
         (tmp / MANIFEST_NAME).write_bytes(raw)
-        problems = Bundle.load(tmp).verify()
+        staged = Bundle.load(tmp)
+        if pinned:
+            staged.attach_weight_files(pinned, where=f"weights.ref {manifest.weights_ref['repo_id']}@{manifest.weights_ref['revision']}")
+        problems = staged.verify()
         if problems:
             more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
             raise BundleError(f"{where}: the pulled bundle fails verify: {problems[0]}{more}")
         data = copy.deepcopy(manifest.data)
         data["lineage"]["source"] = {"repo_id": repo_id, "revision": revision or "main", "commit": commit}
-        # lineage.source is not part of the content id: a pulled copy keeps its identity.
+        # lineage.source is not part of the content id: a pulled copy keeps its identity (and
+        # push leaves it out again, so pushing the copy back changes nothing).
         _write_card_and_manifest(tmp, data, atomic=False)
     bundle = Bundle.load(target)
-    return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
+    if pinned:
+        bundle.attach_weight_files(pinned, where=f"weights.ref {manifest.weights_ref['repo_id']}@{manifest.weights_ref['revision']}")
+    return bundle
 
 
 def from_pretrained(

@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 import torch
 from safetensors import safe_open
 
+from .atomic import locks_output
 from .bundle import Bundle, TaskCount, agreement_problems
 from .constants import DEFAULT_MAX_SHARD_BYTES
 from .errors import BundleError, SambarError
@@ -1077,6 +1078,7 @@ def plan_merge(config: MergeConfig, config_file: str | None = None) -> MergePlan
     return MergePlan(config, bundle, terms, inputs, base)
 
 
+@locks_output("out")  # before any work: a second writer to OUT is refused at once
 def merge(
     config: MergeConfig,
     out: str | Path,

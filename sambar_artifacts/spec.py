@@ -45,6 +45,7 @@ def _parse_version(text: str, where: str) -> tuple[int, int]:
 
 
 SUPPORTED = _parse_version(SPEC_VERSION, "constants")
+FIRST = (1, 0)  # the first released format; nothing older exists
 
 
 @functools.lru_cache(maxsize=1)
@@ -76,8 +77,44 @@ def schema_errors(data: Any) -> list[str]:
 
 
 def _migrate(data: dict[str, Any], major: int, minor: int) -> dict[str, Any]:
-    # Format 1.0 is the first release: nothing older exists to migrate from yet. A future 2.0
-    # reader adds a step here per older major (1.x -> 2.0), applied in order.
+    # Read side: a 1.0 manifest is read as written (its content id follows the 1.0 rule, see
+    # compute_content_id); it is brought to the current minor when saved (upgrade_manifest). A
+    # future 2.0 reader adds a step here per older major (1.x -> 2.0), applied in order.
+    return data
+
+
+def compact_demo_ref(demos: Any) -> Any:
+    """A task's demos record with the sets it was built from named by hash only (spec 1.1).
+
+    A pretraining task's demos are a subset of the joint set, whose reference used to embed every
+    task's reference: O(m) per entry, O(m²) per ledger. Each source is kept as ``{"sha256",
+    "subset"}``; the task's own set keeps its full description.
+    """
+    if not isinstance(demos, dict) or "sources" not in demos:
+        return demos
+    out = {k: v for k, v in demos.items() if k != "sources"}
+    sources = []
+    for src in demos["sources"] if isinstance(demos["sources"], list) else []:
+        if isinstance(src, dict):
+            sources.append({k: src[k] for k in ("sha256", "subset") if k in src})
+    out["sources"] = sources
+    return out
+
+
+def upgrade_manifest(data: dict[str, Any]) -> dict[str, Any]:
+    """Bring manifest data of an older minor (1.0) to the current one before it is written.
+
+    1.0 -> 1.1: demo references in the ledger name their source sets by hash only
+    (:func:`compact_demo_ref`), and the content id follows the 1.1 rule. Writing always
+    recomputes the content id, so a 1.0 bundle saved again gets a 1.1 id (its children keep
+    naming the 1.0 id as their parent's, which the 1.0 copy still carries).
+    """
+    major, minor = _parse_version(data.get("spec_version", ""), "manifest")
+    if (major, minor) < SUPPORTED:
+        data["spec_version"] = SPEC_VERSION
+    for task in data.get("tasks") or []:
+        if isinstance(task, dict) and task.get("demos"):
+            task["demos"] = compact_demo_ref(task["demos"])
     return data
 
 
@@ -97,6 +134,11 @@ def parse_manifest(data: Any, where: str = "sambar.json") -> "Manifest":
     if data.get("format") != FORMAT_NAME:
         raise BundleError(f"{where}: not a SAMBAR bundle manifest (format is {data.get('format')!r}, expected {FORMAT_NAME!r})")
     major, minor = _parse_version(data.get("spec_version", ""), where)
+    if (major, minor) < FIRST:
+        raise BundleError(
+            f"{where}: spec_version {data.get('spec_version')!r} is older than any released format "
+            f"({FIRST[0]}.{FIRST[1]} is the first); this is not a bundle this tool wrote"
+        )
     if major > SUPPORTED[0]:
         raise SpecVersionError(
             f"{where}: bundle format {major}.{minor} is newer than this reader supports "
@@ -119,18 +161,34 @@ def parse_manifest(data: Any, where: str = "sambar.json") -> "Manifest":
 
 def read_manifest(path: str | Path) -> "Manifest":
     """Read and validate ``sambar.json`` at ``path``."""
+    from .tensorio import os_reason
+
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise BundleError(f"{path}: no manifest (is this a bundle directory?)") from None
+    except IsADirectoryError:
+        raise BundleError(f"{path}: is a directory, expected the manifest file") from None
     except UnicodeDecodeError:
         raise BundleError(f"{path}: manifest is not UTF-8 text") from None
+    except OSError as exc:
+        raise BundleError(f"{path}: cannot read the manifest ({os_reason(exc)})") from None
+    return parse_manifest(loads_manifest(text, str(path)), where=str(path))
+
+
+def loads_manifest(text: str | bytes, where: str) -> Any:
+    """Decode manifest JSON text, as one-line :class:`BundleError` on bad or hostile input."""
+    from .tensorio import json_loads_bounded
+
     try:
-        data = json.loads(text)
+        return json_loads_bounded(text)
     except json.JSONDecodeError as exc:
-        raise BundleError(f"{path}: manifest is not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
-    return parse_manifest(data, where=str(path))
+        raise BundleError(f"{where}: manifest is not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except UnicodeDecodeError:
+        raise BundleError(f"{where}: manifest is not UTF-8 text") from None
+    except ValueError as exc:
+        raise BundleError(f"{where}: manifest is not valid JSON ({exc})") from None
 
 
 def canonical_json(obj: Any) -> bytes:
@@ -138,26 +196,119 @@ def canonical_json(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode()
 
 
-def compute_content_id(data: dict[str, Any]) -> str:
-    """The content id: sha256 over the tensor files' digests, the policy and the task ledger.
+# Keys of ``lineage.operation.params`` that name where inputs were on the writer's machine.
+_LOCAL_PARAMS = {"init": ("checkpoint", "importance"), "merge": ("config", "config_file")}
 
-    It covers every key except ``created_at``, ``tool``, ``files`` (only the digests of tensor
-    files enter), ``evaluations``, ``lineage.source`` and the content id itself, so recording an evaluation or
-    regenerating the model card keeps the id, while any change to weights, importance, policy,
-    ledger, counts or lineage changes it.
+
+def _without_ref(demos: Any) -> Any:
+    if not isinstance(demos, dict):
+        return demos
+    out = {k: v for k, v in demos.items() if k != "ref"}
+    if isinstance(out.get("sources"), list):
+        out["sources"] = [_without_ref(s) for s in out["sources"]]
+    return out
+
+
+def content_body(data: dict[str, Any]) -> dict[str, Any]:
+    """What the content id hashes (spec 1.1, §4): the content, not the circumstances.
+
+    Left out besides the 1.0 exclusions (``created_at``, ``tool``, ``files`` except tensor
+    digests, ``evaluations``, ``lineage.source``): each task's ``added_at``, its demos' local
+    ``ref`` paths and the wall-clock ``seconds`` of its hyperparameters; the parents' ``source``;
+    and in ``lineage.operation.params`` the ``seconds`` and the local paths of the inputs (init's
+    ``checkpoint``/``importance``, merge's ``config``/``config_file``; the inputs themselves are
+    named by content id). Two runs with the same inputs and outcome get the same id.
     """
     body = {k: v for k, v in data.items() if k not in _NON_CONTENT_KEYS}
-    # Where a copy was pulled from is not content: a pulled bundle keeps its id, so branches
-    # derived from the original and from a pulled copy still share their ancestors.
+    tasks = []
+    for t in data["tasks"]:
+        t = {k: v for k, v in t.items() if k != "added_at"}
+        if t.get("demos") is not None:
+            t["demos"] = _without_ref(t["demos"])
+        if isinstance(t.get("hyperparameters"), dict):
+            t["hyperparameters"] = {k: v for k, v in t["hyperparameters"].items() if k != "seconds"}
+        tasks.append(t)
+    body["tasks"] = tasks
+    lineage = {k: v for k, v in data["lineage"].items() if k != "source"}
+    lineage["parents"] = [{k: v for k, v in p.items() if k != "source"} for p in lineage.get("parents") or []]
+    op = dict(lineage.get("operation") or {})
+    if isinstance(op.get("params"), dict):
+        drop = {"seconds", *_LOCAL_PARAMS.get(op.get("kind"), ())}
+        op["params"] = {k: v for k, v in op["params"].items() if k not in drop}
+    lineage["operation"] = op
+    body["lineage"] = lineage
+    return body
+
+
+def _content_body_1_0(data: dict[str, Any]) -> dict[str, Any]:
+    body = {k: v for k, v in data.items() if k not in _NON_CONTENT_KEYS}
     body["lineage"] = {k: v for k, v in data["lineage"].items() if k != "source"}
+    return body
+
+
+def compute_content_id(data: dict[str, Any]) -> str:
+    """The content id: sha256 over the tensor files' digests, the policy, the ledger and the lineage.
+
+    Manifests of spec 1.0 keep the 1.0 rule (so bundles written then still verify); from 1.1 on
+    it covers :func:`content_body`. Recording an evaluation, regenerating the model card,
+    pulling a copy, or retraining identically at another time or from another directory keeps
+    the id, while any change to weights, importance, policy, ledger, counts or lineage changes it.
+    """
+    version = _parse_version(data["spec_version"], "manifest")
+    body = _content_body_1_0(data) if version <= (1, 0) else content_body(data)
     tensor_files = set(data["weights"]["files"])
     if data.get("importance"):
         tensor_files |= set(data["importance"]["files"])
     body["tensor_digests"] = sorted(
         [f["path"], f["sha256"]] for f in data["files"] if f["path"] in tensor_files
     )
-    body["spec_major"] = _parse_version(data["spec_version"], "manifest")[0]
+    body["spec_major"] = version[0]
     return "sha256:" + hashlib.sha256(canonical_json(body)).hexdigest()
+
+
+def _public_path(value: Any) -> Any:
+    """A local path reduced to its last component; URLs (``hf://...``) and non-strings unchanged."""
+    if not isinstance(value, str) or "://" in value or not value:
+        return value
+    return Path(value.rstrip("/\\")).name or value
+
+
+def public_manifest(data: dict[str, Any], local_paths: bool = False) -> dict[str, Any]:
+    """A copy of manifest data fit to publish: the same content id, nothing about this machine.
+
+    ``lineage.source`` (where this local copy was pulled from) is cleared, and unless
+    ``local_paths`` the local paths that are not content (demo ``ref`` paths, init's checkpoint
+    and importance paths, merge input paths) are reduced to their last component, so a push
+    does not publish the writer's directory layout.
+    """
+    out = copy.deepcopy(data)
+    out["lineage"]["source"] = None
+    if local_paths:
+        return out
+
+    def scrub(demos: Any) -> None:
+        if isinstance(demos, dict):
+            if "ref" in demos:
+                demos["ref"] = _public_path(demos["ref"])
+            for src in demos.get("sources") or []:
+                scrub(src)
+
+    for task in out.get("tasks") or []:
+        scrub(task.get("demos"))
+    op = out["lineage"].get("operation") or {}
+    params = op.get("params")
+    if isinstance(params, dict):
+        for key in ("checkpoint", "importance", "config_file"):
+            if key in params:
+                params[key] = _public_path(params[key])
+        cfg = params.get("config")
+        if op.get("kind") == "merge" and isinstance(cfg, dict):
+            for key in ("inputs", "ancestors"):
+                if isinstance(cfg.get(key), list):
+                    cfg[key] = [_public_path(p) for p in cfg[key]]
+            if "base" in cfg:
+                cfg["base"] = _public_path(cfg["base"])
+    return out
 
 
 class Manifest:

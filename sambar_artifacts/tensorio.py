@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import queue
+import re
 import struct
 import sys
 import threading
@@ -99,8 +100,10 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
         raise BundleError(f"{path}: file is missing") from None
     except IsADirectoryError:
         raise BundleError(f"{path}: is a directory, expected a safetensors file") from None
+    except OSError as exc:
+        raise BundleError(f"{path}: cannot read the file ({os_reason(exc)})") from None
     try:
-        header = json.loads(raw.decode("utf-8"))
+        header = json_loads_bounded(raw.decode("utf-8"))
         if not isinstance(header, dict):
             raise ValueError("not an object")
     except (UnicodeDecodeError, ValueError) as exc:
@@ -113,7 +116,9 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
     for name, entry in header.items():
         try:
             dtype, shape, (begin, end) = entry["dtype"], entry["shape"], entry["data_offsets"]
-            if dtype not in DTYPES or not all(isinstance(s, int) and s >= 0 for s in shape):
+            if dtype not in DTYPES or not isinstance(shape, list) or not all(_is_count(s) for s in shape):
+                raise ValueError
+            if not (_is_count(begin) and _is_count(end)):
                 raise ValueError
         except (KeyError, TypeError, ValueError):
             raise BundleError(f"{path}: corrupted safetensors header (bad entry for tensor {name!r})") from None
@@ -133,6 +138,44 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
             raise BundleError(f"{path}: truncated safetensors file (tensors need {pos} data bytes, file has {size - 8 - n})")
         raise BundleError(f"{path}: corrupted safetensors file ({size - 8 - n - pos} trailing bytes after the tensors)")
     return infos, meta
+
+
+def _is_count(x: Any) -> bool:
+    # bool is an int subclass; a JSON true is not an offset or a dimension
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+_JSON_STRINGS = re.compile(r'"(?:[^"\\]|\\.)*"')
+_NON_BRACKETS = re.compile(r"[^\[\]{}]+")
+MAX_JSON_DEPTH = 64  # far above any header or manifest we write; stops RecursionError on hostile input
+
+
+def json_loads_bounded(text: str | bytes, max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """``json.loads`` that refuses nesting deeper than ``max_depth`` with a ``ValueError``.
+
+    Deeply nested input would otherwise raise ``RecursionError`` here or in whatever walks the
+    value next (schema validation, deep copies). The depth is counted on the raw text, outside
+    strings, before parsing.
+    """
+    if isinstance(text, bytes):
+        text = text.decode("utf-8")
+    brackets = _NON_BRACKETS.sub("", _JSON_STRINGS.sub("", text))
+    depth = 0
+    for ch in brackets:
+        depth += 1 if ch in "[{" else -1
+        if depth > max_depth:
+            raise ValueError(f"JSON nested deeper than {max_depth} levels")
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError(f"JSON nested deeper than {max_depth} levels") from None
+
+
+def os_reason(exc: OSError) -> str:
+    """An OS error's reason in a few words (``permission denied``, ``is a directory``...)."""
+    if isinstance(exc, PermissionError):
+        return "permission denied"
+    return (exc.strerror or type(exc).__name__).lower()
 
 
 class TensorSet(Mapping[str, torch.Tensor]):
@@ -184,7 +227,11 @@ class LazyTensors(TensorSet):
     changes): clone it before modifying it in place, or later reads see the change.
     """
 
-    def __init__(self, files: Iterable[str | Path]):
+    def __init__(self, files: Iterable[str | Path], check: Callable[[str, torch.Tensor], None] | None = None):
+        """Open ``files`` (headers only). ``check(name, tensor)`` runs on each tensor the first
+        time it is read (e.g. importance values), and raises to refuse it."""
+        self._check = check
+        self._checked: set[str] = set()
         self._files = [Path(f) for f in files]
         self._where: dict[str, Path] = {}
         self._info: dict[str, TensorInfo] = {}
@@ -211,7 +258,14 @@ class LazyTensors(TensorSet):
 
     def __getitem__(self, name: str) -> torch.Tensor:
         f = self._where[name]
-        return self._handle(f).get_tensor(name)
+        try:
+            t = self._handle(f).get_tensor(name)
+        except OSError as exc:
+            raise BundleError(f"{f}: cannot read tensor {name!r} ({os_reason(exc)})") from None
+        if self._check is not None and name not in self._checked:
+            self._check(name, t)
+            self._checked.add(name)
+        return t
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._where)
@@ -229,10 +283,12 @@ class LazyTensors(TensorSet):
 def files_from_index(index_path: Path) -> list[Path]:
     """The shard files named by a Hugging Face ``*.safetensors.index.json``."""
     try:
-        index = json.loads(index_path.read_text())
+        index = json_loads_bounded(index_path.read_bytes())
         shards = sorted(set(index["weight_map"].values()))
     except FileNotFoundError:
         raise BundleError(f"{index_path}: file is missing") from None
+    except OSError as exc:
+        raise BundleError(f"{index_path}: cannot read the file ({os_reason(exc)})") from None
     except (ValueError, KeyError, TypeError, AttributeError):
         raise BundleError(f"{index_path}: not a valid safetensors index (needs a 'weight_map' object)") from None
     for s in shards:
@@ -244,7 +300,9 @@ def files_from_index(index_path: Path) -> list[Path]:
 def check_index(index_path: Path, tensors: LazyTensors) -> list[str]:
     """Problems with an index whose weight map disagrees with the shards' headers."""
     try:
-        wmap = json.loads(index_path.read_text())["weight_map"]
+        wmap = json_loads_bounded(index_path.read_bytes())["weight_map"]
+        if not isinstance(wmap, dict):
+            raise TypeError
     except (OSError, ValueError, KeyError, TypeError):
         return [f"{index_path.name}: not a valid safetensors index"]
     problems = []

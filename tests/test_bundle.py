@@ -189,7 +189,7 @@ def test_newer_major_refused_newer_minor_kept_with_warning(saved_bundle):
     data = json.loads(json.dumps(saved_bundle.manifest.data))
     data["spec_version"] = "2.0"
     _write_manifest(saved_bundle.path, data)
-    with pytest.raises(SpecVersionError, match=r"format 2\.0 is newer than this reader supports \(1\.0"):
+    with pytest.raises(SpecVersionError, match=r"format 2\.0 is newer than this reader supports \(1\.1"):
         Bundle.load(saved_bundle.path)
     data["spec_version"] = "1.7"
     data["future_field"] = {"x": 1}
@@ -266,7 +266,9 @@ def test_verify_reports_every_problem(saved_bundle):
     data = json.loads(json.dumps(saved_bundle.manifest.data))
     data["policy"]["num_parameters"] += 1
     _write_manifest(saved_bundle.path, data)
-    problems = Bundle.load(saved_bundle.path).verify()
+    with pytest.raises(BundleError, match="evil.pt: pickle file"):
+        Bundle.load(saved_bundle.path)  # load refuses the first contradiction it can see cheaply
+    problems = Bundle.load(saved_bundle.path, check=False).verify()
     assert any("stray.txt: file is not listed" in p for p in problems)
     assert any("evil.pt: pickle file" in p for p in problems)
     assert any("num_parameters" in p for p in problems)
