@@ -216,21 +216,6 @@ def _check_pin(api: HfApi, ref: dict[str, Any]) -> None:
             raise BundleError(f"weights.ref: {repo}@{rev}: {entry['path']} has sha256 {lfs.sha256}, the pin says {entry['sha256']}")
 
 
-def _existing_commit(api: HfApi, repo_id: str, oid: str) -> CommitInfo:
-    """A ``CommitInfo`` for a commit that already exists (a push that changed nothing)."""
-    from huggingface_hub import CommitInfo
-
-    url = f"{api.endpoint.rstrip('/')}/{repo_id}/commit/{oid}"
-    try:
-        return CommitInfo(commit_url=url, commit_message="", commit_description="", oid=oid)
-    except TypeError:  # other client majors take other fields
-        info = CommitInfo.__new__(CommitInfo)
-        for k, v in {"commit_url": url, "commit_message": "", "commit_description": "", "oid": oid,
-                     "pr_url": None, "pr_revision": None, "pr_num": None}.items():
-            object.__setattr__(info, k, v)
-        return info
-
-
 def push_to_hub(
     bundle_or_path: Bundle | str | os.PathLike[str],
     repo_id: str,
@@ -321,26 +306,28 @@ def push_to_hub(
         # already names the head and this push changes nothing.
         if tag and tag in tags and not (unchanged and tags[tag] == head):
             raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag (nothing was pushed)")
-        if unchanged:
+        # The commit is asked for even when nothing changed, so the Hub still checks write
+        # access; the client then uploads nothing and makes no commit (it returns the head).
+        ops: list[Any] = [
+            CommitOperationAdd(path_in_repo=p, path_or_fileobj=c if isinstance(c, bytes) else str(c))
+            for p, c in content.items()
+        ]
+        ops += [CommitOperationDelete(path_in_repo=p) for p in stale]
+        tc = data["task_count"]
+        default = f"SAMBAR bundle {str(data['content_id'])[:19]} ({tc['pretrain']}+{tc['finetune']} tasks)"
+        info = api.create_commit(
+            repo_id,
+            operations=ops,
+            commit_message=message or default,
+            revision=branch,
+            parent_commit=head,
+        )
+        if info.oid == head:
             logger.info("%s@%s already holds this bundle (commit %s); nothing uploaded", repo_id, branch, head)
-            info = _existing_commit(api, repo_id, head)
-        else:
-            ops: list[Any] = [
-                CommitOperationAdd(path_in_repo=p, path_or_fileobj=c if isinstance(c, bytes) else str(c))
-                for p, c in content.items()
-            ]
-            ops += [CommitOperationDelete(path_in_repo=p) for p in stale]
-            tc = data["task_count"]
-            default = f"SAMBAR bundle {str(data['content_id'])[:19]} ({tc['pretrain']}+{tc['finetune']} tasks)"
-            info = api.create_commit(
-                repo_id,
-                operations=ops,
-                commit_message=message or default,
-                revision=branch,
-                parent_commit=head,
-            )
         if tag and tag not in tags:
             api.create_tag(repo_id, tag=tag, revision=info.oid)
+        elif tag and tags[tag] != info.oid:  # only if the client committed what looked unchanged
+            raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag")
     return info
 
 
@@ -502,17 +489,16 @@ def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bo
             raise HubError(f"{target}: directory is not empty (pass --overwrite to replace it)")
     token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
 
-    # Online, the Hub resolves the revision (and decides access) first; offline, the cache does.
-    commit = _resolve_online(repo_id, revision, token, endpoint)
+    # Online, the Hub decides access first, even when every file is cached; offline, the cache alone.
+    _resolve_online(repo_id, revision, token, endpoint)
     with _hub_errors(repo_id, revision, "pull"):
-        manifest_path = _download(repo_id, MANIFEST_NAME, commit or revision, **kw)
-    if commit is None:
-        # The cache keeps files under snapshots/<commit>/, so the manifest's folder names the
-        # commit the revision resolved to; everything else is fetched at it.
-        commit = Path(manifest_path).parent.name
-        if not _HEX40.match(commit):
-            with _hub_errors(repo_id, revision, "pull"):
-                commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
+        manifest_path = _download(repo_id, MANIFEST_NAME, revision, **kw)
+    # The cache keeps files under snapshots/<commit>/, so the manifest's folder names the commit
+    # the revision resolved to (online and offline alike); everything else is fetched at it.
+    commit = Path(manifest_path).parent.name
+    if not _HEX40.match(commit):
+        with _hub_errors(repo_id, revision, "pull"):
+            commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
     where = f"{repo_id}@{commit[:12]}"
     raw = Path(manifest_path).read_bytes()
     manifest = parse_manifest(loads_manifest(raw, f"{where}/{MANIFEST_NAME}"), where=f"{where}/{MANIFEST_NAME}")
