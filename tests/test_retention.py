@@ -44,7 +44,7 @@ def test_demos_are_a_readable_dataset_with_instructions(toy):
 
 
 def test_pretrained_policy_reaches_expert_behaviour_on_a_task(toy):
-    r = runner.invoke(app, ["eval", str(toy / "pre"), "--episodes", "5", "--seeds", "2", "--json", "--no-progress"])
+    r = runner.invoke(app, ["eval", str(toy / "pre"), "--episodes", "5", "--seeds", "2", "--json", "--record", "--no-progress"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.output)
     per_task = out["evaluation"]["per_task"]
