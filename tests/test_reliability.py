@@ -42,6 +42,8 @@ from sambar_cli.main import app
 from .factories import synthetic_demos, tiny_importance, tiny_state_dict
 from .test_hub import kw, make_bundle
 
+pytestmark = pytest.mark.filterwarnings("ignore:Use 'content=<...>':DeprecationWarning")
+
 runner = CliRunner()
 REPO = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-c", "from sambar_cli.main import app; app()"]
@@ -291,6 +293,7 @@ def test_kill_9_during_finetune_never_leaves_a_half_bundle(world, tmp_path):
     assert Bundle.load(out).verify() == [] and _leftovers(out) == []
 
 
+@pytest.mark.filterwarnings("ignore:.*learned twice")
 def test_kill_9_during_merge_keeps_the_old_output(world, tmp_path):
     from sambar_artifacts.merge import MergeConfig, merge
 

@@ -10,7 +10,7 @@ import pytest
 
 from sambar_artifacts.constants import SPEC_VERSION
 from sambar_artifacts.errors import BundleError, SpecVersionError
-from sambar_artifacts.spec import compute_content_id, parse_manifest, schema, schema_errors
+from sambar_artifacts.spec import compute_content_id, parse_manifest, schema, schema_errors, upgrade_manifest
 
 SPEC = Path(__file__).resolve().parent.parent / "spec"
 EXAMPLES = sorted((SPEC / "examples").glob("*.json"))
@@ -71,3 +71,40 @@ def test_content_id_ignores_evaluations_but_not_the_ledger():
     assert compute_content_id(d) == data["content_id"]
     d["tasks"][0]["instruction"] = "something else"
     assert compute_content_id(d) != data["content_id"]
+
+
+def test_versions_older_than_the_first_release_are_refused():
+    data = json.loads((SPEC / "examples" / "pretrained.json").read_text())
+    for old in ("0.9", "0.0"):
+        with pytest.raises(BundleError, match="older than any released format"):
+            parse_manifest({**data, "spec_version": old})
+
+
+def test_content_id_leaves_out_circumstances_from_1_1_on():
+    data = json.loads((SPEC / "examples" / "finetuned.json").read_text())
+    d = copy.deepcopy(data)
+    d["tasks"][-1]["added_at"] = "2031-01-01T00:00:00Z"
+    d["tasks"][-1]["demos"]["ref"] = "/somewhere/else/demos"
+    d["tasks"][-1]["hyperparameters"]["seconds"] = 999.0
+    d["lineage"]["operation"]["params"]["seconds"] = 999.0
+    for p in d["lineage"]["parents"]:
+        p["source"] = {"repo_id": "org/x", "revision": "main", "commit": "0" * 40}
+    assert compute_content_id(d) == data["content_id"]
+    d["tasks"][-1]["demos"]["sha256"] = "ef" * 32  # other frames: other content
+    assert compute_content_id(d) != data["content_id"]
+
+
+def test_1_0_manifests_keep_the_1_0_rule_and_are_upgraded_when_written():
+    old = json.loads((SPEC / "examples" / "1.0" / "finetuned.json").read_text())
+    assert parse_manifest(old).spec_version == "1.0"
+    assert compute_content_id(old) == old["content_id"]  # still verifies
+    changed = copy.deepcopy(old)
+    changed["tasks"][-1]["added_at"] = "2031-01-01T00:00:00Z"
+    assert compute_content_id(changed) != old["content_id"]  # 1.0 hashed the circumstances
+    nested = copy.deepcopy(old)
+    nested["tasks"][0]["demos"]["sources"] = [{"ref": "/x/joint", "sha256": "ef" * 32, "episodes": 9, "subset": ["reach-v3"],
+                                                "sources": [{"ref": f"/x/t{i}", "sha256": str(i) * 64} for i in range(10)]}]
+    up = upgrade_manifest(nested)
+    assert up["spec_version"] == SPEC_VERSION
+    assert up["tasks"][0]["demos"]["sources"] == [{"sha256": "ef" * 32, "subset": ["reach-v3"]}]
+    assert schema_errors(up) == []
