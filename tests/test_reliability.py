@@ -577,9 +577,10 @@ def test_push_with_an_existing_tag_is_refused_before_committing(hub, hub_repo_id
     c1 = push_to_hub(tmp_path / "v1", hub_repo_id, tag="v2", token=hub.token, endpoint=hub.url)
     make_bundle(tmp_path / "v2", seed=5)
     commits = hub.commit_count(hub_repo_id)
-    with pytest.raises(HubError, match="tag 'v2' already exists.*nothing was pushed"):
+    with pytest.raises(HubError, match="tag 'v2' already exists") as exc:
         push_to_hub(tmp_path / "v2", hub_repo_id, tag="v2", token=hub.token, endpoint=hub.url)
     assert hub.commit_count(hub_repo_id) == commits and hub.head(hub_repo_id) == c1.oid
+    assert "nothing was pushed" in str(exc.value)
     # the same bundle again with its own tag is a no-op, not an error
     assert push_to_hub(tmp_path / "v1", hub_repo_id, tag="v2", token=hub.token, endpoint=hub.url).oid == c1.oid
 
