@@ -405,7 +405,7 @@ def test_yaml_config_is_read_and_recorded(lineage, tmp_path):
     assert params["config"]["parameters"]["lambda"] == [{"prefix": "", "value": [0.5, 0.5]}, {"prefix": "net.0.", "value": 0.25}]
     # the recorded config is itself a config that reproduces the merge
     again = merge(MergeConfig.from_dict(params["config"]), tmp_path / "again")
-    assert again.bundle.content_id != b.content_id  # (config_file differs) but the tensors agree:
+    assert again.bundle.content_id == b.content_id  # the same merge: config paths are not content (spec 1.1)
     assert all(torch.equal(again.bundle.weights[k], b.weights[k]) for k in b.weights)
     p, a = lineage["sd"]["P"], lineage["sd"]["A"]
     bb = lineage["sd"]["B"]
