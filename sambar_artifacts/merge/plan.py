@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..atomic import locks_output
 from ..bundle import Bundle, TaskCount, agreement_problems
 from ..constants import DEFAULT_MAX_SHARD_BYTES
 from ..errors import BundleError, SambarError
@@ -193,6 +194,7 @@ def plan_merge(config: MergeConfig, config_file: str | None = None) -> MergePlan
     return MergePlan(config, bundle, terms, inputs, base)
 
 
+@locks_output("out")  # before any work: a second writer to OUT is refused at once
 def merge(
     config: MergeConfig,
     out: str | Path,
