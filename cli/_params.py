@@ -33,13 +33,12 @@ def collect(sources: Mapping[str, Mapping[str, Param]]) -> dict[str, tuple[Param
 
 
 def _help(name: str, first: Param, owners: dict[str, Param]) -> str:
+    # One line in an 80-column help: who takes it and its default; `sambar methods` says the rest.
     defaults = {_default_text(p) for p in owners.values()}
     default = f"default {defaults.pop()}" if len(defaults) == 1 else "default " + ", ".join(f"{o} {_default_text(p)}" for o, p in owners.items())
-    rng = first.range_text()
-    names = list(owners)
-    who = " / ".join(names) if len(names) <= 2 else f"{names[0]} and {len(names) - 1} more"
-    per_input = " One number, or one per input: 0.7,0.3." if first.per_input else ""
-    return f"{who}: {first.help} ({default}{'; ' + rng if rng else ''}).{per_input}"
+    short = first.help.split(" (")[0].split("; ")[0]
+    per_input = "; or one per input: 0.7,0.3" if first.per_input else ""
+    return f"{short} ({default}{per_input})."
 
 
 def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], target: str = "method_params") -> Callable:

@@ -12,7 +12,7 @@ from rich.table import Table
 
 from sambar_artifacts.errors import SambarError
 
-from ._common import console, handle_errors
+from ._common import config_callback, console, examples, handle_errors
 from .sim import _stage_bars
 
 app = typer.Typer()
@@ -121,13 +121,25 @@ _Rho = Annotated[Optional[float], typer.Option(help="SAMBAR's ρ [0.02].")]
 _Lam = Annotated[Optional[float], typer.Option(help="λ of l2/ewc [0.02, = ρ as in the paper].")]
 _Demo = Annotated[Optional[int], typer.Option(help="Expert demos per task [50].")]
 _Quick = Annotated[bool, typer.Option(help="Small preset (5 pretraining tasks, fewer demos/steps/episodes): minutes, not hours.")]
-_Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded config.json exactly (task lists and methods come from it; numeric options still override).")]
+def _recorded(data: dict) -> bool:
+    """A config.json that a bench run wrote (rerun exactly), not a file of options."""
+    return isinstance(data.get("config"), dict) or "eval_seeds" in data
+
+
+_Cfg = Annotated[Optional[Path], typer.Option(
+    "--config", "-c", is_eager=True, callback=config_callback(passthrough=_recorded),
+    help="YAML file of options (any flag by name; the command line overrides it), or a recorded config.json to rerun exactly.",
+)]
 _MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VALUE or METHOD.KEY=VALUE (repeatable), e.g. sambar-norm.rho=0.02.")]
 _TSeed = Annotated[Optional[int], typer.Option(help="Train one policy per method with this finetuning seed and evaluate it on every seed (instead of one run per seed).")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
 
 
-@bench_app.command("sequential")
+@bench_app.command("sequential", epilog=examples(
+    "sambar bench sequential -o bench-seq --quick",
+    "sambar bench sequential -o bench-seq --config bench.yaml --seeds 3",
+    "sambar bench sequential -o rerun --config bench-seq/config.json",
+))
 @handle_errors
 def sequential(
     out: _Out,
@@ -155,7 +167,7 @@ def sequential(
     _run(out, cfg, progress)
 
 
-@bench_app.command("single")
+@bench_app.command("single", epilog=examples("sambar bench single -o bench-one --task faucet-open-v3 --quick", "sambar bench single -o bench-one --config bench.yaml"))
 @handle_errors
 def single(
     out: _Out,

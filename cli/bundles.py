@@ -16,7 +16,7 @@ from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES, PROVENANCE_METAD
 from sambar_artifacts.errors import BundleError
 from sambar_artifacts.tensorio import LazyTensors, json_loads_bounded, open_checkpoint, os_reason
 
-from ._common import console, handle_errors, human_bytes, parse_size
+from ._common import console, examples, handle_errors, human_bytes, parse_size
 
 app = typer.Typer()
 
@@ -37,7 +37,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
     return value
 
 
-@app.command("init")
+@app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors --tasks tasks.yaml -o bundle"))
 @handle_errors
 def init(
     checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, or a directory with model.safetensors or a sharded index.")],
@@ -48,7 +48,7 @@ def init(
     config: Annotated[Optional[str], typer.Option(help="Policy config as JSON text or a JSON file (default: the checkpoint's config.json).")] = None,
     pretrain_tasks: Annotated[Optional[int], typer.Option(help="m, when more pretraining tasks were learned than the task list names.")] = None,
     provenance: Annotated[Optional[str], typer.Option(help="Importance provenance as JSON (default: from the importance file's metadata).")] = None,
-    max_shard_size: Annotated[str, typer.Option(help="Shard weights above this size (e.g. 5GB).")] = str(DEFAULT_MAX_SHARD_BYTES),
+    max_shard_size: Annotated[str, typer.Option(help="Shard weights above this size (e.g. 500MB).")] = f"{DEFAULT_MAX_SHARD_BYTES // 2**30}GiB",
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
 ) -> None:
     """Turn a safetensors checkpoint (+ importance, + task list) into a bundle."""
@@ -93,7 +93,7 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
     console.print(f"[green]wrote[/] {out} ({bundle.content_id})", soft_wrap=True, highlight=False)
 
 
-@app.command("inspect")
+@app.command("inspect", epilog=examples("sambar inspect faucet", "sambar inspect faucet --json"))
 @handle_errors
 def inspect(
     bundle: Annotated[Path, typer.Argument(help="Bundle directory.")],
@@ -144,16 +144,25 @@ def inspect(
         console.print(t)
 
 
-@app.command("verify")
+@app.command("verify", epilog=examples("sambar verify faucet", "sambar verify faucet --json"))
 @handle_errors
-def verify(bundle: Annotated[Path, typer.Argument(help="Bundle directory.")]) -> None:
+def verify(
+    bundle: Annotated[Path, typer.Argument(help="Bundle directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print {ok, problems} as JSON.")] = False,
+) -> None:
     """Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."""
+    b = None
     try:
         b = Bundle.load(bundle, check=False)  # verify() reports every contradiction, not the first
+        problems = b.verify()
     except BundleError as exc:
-        console.print(f"[red]FAIL[/] {bundle}\n  - {exc}", highlight=False)
-        raise typer.Exit(1) from None
-    problems = b.verify()
+        problems = [str(exc)]
+    if as_json:
+        typer.echo(json.dumps({"bundle": str(bundle), "ok": not problems, "problems": problems,
+                               "content_id": b.content_id if b is not None else None}, indent=2))
+        if problems:
+            raise typer.Exit(1)
+        return
     if problems:
         console.print(f"[red]FAIL[/] {bundle}: {len(problems)} problem(s)", highlight=False)
         for p in problems:

@@ -13,19 +13,19 @@ import typer
 
 from sambar_artifacts import hub
 
-from ._common import console, handle_errors
+from ._common import console, examples, handle_errors
 
 app = typer.Typer()
 
 
-@app.command("push")
+@app.command("push", epilog=examples("sambar push faucet my-org/sambar-faucet --message 'faucet on top of mt10'", "sambar push faucet my-org/sambar-faucet --revision dev --tag v1"))
 @handle_errors
 def push(
     bundle: Annotated[Path, typer.Argument(help="The bundle directory to push.")],
     repo_id: Annotated[str, typer.Argument(metavar="ORG/NAME", help="The Hub model repo (created if missing).")],
     revision: Annotated[Optional[str], typer.Option("--revision", help="Branch to push to (created from main if missing).")] = None,
     private: Annotated[bool, typer.Option("--private", help="Create the repo private.")] = False,
-    message: Annotated[Optional[str], typer.Option("--message", "-m", help="Commit message.")] = None,
+    message: Annotated[Optional[str], typer.Option("--message", help="Commit message.")] = None,
     tag: Annotated[Optional[str], typer.Option("--tag", help="Also tag the commit (refused before committing if the tag exists).")] = None,
     local_paths: Annotated[bool, typer.Option("--local-paths", help="Publish local paths (demo directories, checkpoint, merge inputs) as they are; by default only their last component is pushed.")] = False,
 ) -> None:
@@ -37,11 +37,11 @@ def push(
     console.print(info.commit_url, highlight=False, soft_wrap=True)
 
 
-@app.command("pull")
+@app.command("pull", epilog=examples("sambar pull my-org/sambar-faucet", "sambar pull my-org/sambar-faucet@v1 ./faucet-v1"))
 @handle_errors
 def pull(
     repo: Annotated[str, typer.Argument(metavar="ORG/NAME[@REVISION]", help="The Hub repo, optionally at a branch, tag or commit.")],
-    directory: Annotated[Optional[Path], typer.Argument(metavar="[DIR]", help="Target directory (default: ./NAME); must be absent or empty.")] = None,
+    directory: Annotated[Optional[Path], typer.Argument(metavar="DIR", help="Target directory (default: ./NAME); must be absent or empty.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a non-empty DIR (atomically).")] = False,
 ) -> None:
     """Download a bundle, verify every file's size and sha256, and write it to DIR."""

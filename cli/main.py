@@ -38,6 +38,45 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 _GROUP_ATTRS = {"demos_app", "bench_app"}
 
 
+_METAVARS = {"path": "PATH", "int": "N", "float": "NUMBER", "str": "TEXT"}
+
+
+def tidy_help(cmd: Any) -> Any:
+    """Plain, compact help at 80 columns: click's layout, PATH/N/TEXT metavars, BUNDLE arguments.
+
+    Typer's boxed layout spends half of an 80-column screen on empty columns and ``<bool>``.
+    """
+    cmd.rich_markup_mode = None
+    for sub in getattr(cmd, "commands", {}).values():
+        tidy_help(sub)
+    for p in getattr(cmd, "params", []):
+        if p.param_type_name == "argument":
+            _plain_argument(p)
+            continue
+        if getattr(p, "is_flag", False) and p.default is False:
+            # A switch that is off by default is one flag (--overwrite), not --overwrite/--no-overwrite.
+            p.secondary_opts = []
+            p.show_default = False
+        if getattr(p, "count", False):
+            p.show_default = False
+        if p.metavar is not None:
+            continue
+        if not getattr(p, "is_flag", False) and not getattr(p, "count", False):
+            raw = p.display_type(None).strip("<>").lower()
+            inner = raw[5:-1] if raw.startswith("list[") else raw
+            if inner in _METAVARS:
+                p.metavar = _METAVARS[inner]
+    return cmd
+
+
+def _plain_argument(p: Any) -> None:
+    name = p.metavar or p.name.upper()
+    p.metavar = name
+    dots = "..." if p.nargs != 1 else ""
+    p.display_type_rich = lambda ctx=None: None  # the help says what it is; no <path> after the name
+    p._usage_display_name = lambda: f"{name}{dots}" if p.required else f"[{name}]{dots}"
+
+
 class _Listed(TyperCommand):
     """What `--help` shows for a command without importing its module."""
 
@@ -63,8 +102,9 @@ class LazyGroup(TyperGroup):
         if attr in _GROUP_ATTRS:
             group = typer.main.get_group(app)
             group.name = name
-            return group
-        return typer.main.get_group(app).get_command(ctx, name)
+            return tidy_help(group)
+        cmd = typer.main.get_group(app).get_command(ctx, name)
+        return tidy_help(cmd) if cmd is not None else None
 
     def format_help(self, ctx: Context, formatter: Any) -> None:
         self._listing = True
@@ -89,7 +129,8 @@ app = typer.Typer(
     cls=LazyGroup,
     help="Continual finetuning of robot policies without forgetting: SAMBAR bundles, training, evaluation, Hub.",
     no_args_is_help=True,
-    add_completion=False,
+    rich_markup_mode=None,  # click's compact layout (see tidy_help)
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
     pretty_exceptions_enable=False,
 )
 
@@ -103,8 +144,13 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version and exit.")] = False,
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="More detail (tracebacks on errors); also per command.")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only results and errors; also per command.")] = False,
 ) -> None:
     """SAMBAR: learn new tasks from a few demonstrations without forgetting the old ones."""
+    from ._common import state
+
+    state.verbosity = -1 if quiet else verbose
 
 
 def main() -> None:

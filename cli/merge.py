@@ -11,7 +11,7 @@ from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.merge import METHODS, MergeConfig, merge as run_merge, read_config
 
-from ._common import console, handle_errors, parse_size
+from ._common import StepProgress, console, examples, handle_errors, parse_size
 from ._params import merge_sources, method_options
 
 app = typer.Typer()
@@ -28,7 +28,11 @@ def _numbers(text: str | None, option: str) -> float | list[float] | None:
     return values[0] if len(values) == 1 else values
 
 
-@app.command("merge")
+@app.command("merge", epilog=examples(
+    "sambar merge faucet door -m fisher --ancestor pretrained -o both",
+    "sambar merge a b -m task-arithmetic --base pretrained --lambda 0.7,0.3 -o ab --dry-run",
+    "sambar merge --config merge.yaml",
+))
 @handle_errors
 @method_options(merge_sources)
 def merge(
@@ -43,6 +47,8 @@ def merge(
     drop_importance: Annotated[bool, typer.Option(help="Write the merge without Ω̄ (when some input has none).")] = False,
     max_shard_size: Annotated[Optional[str], typer.Option(help="Shard tensor files above this size (e.g. 5GB).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check the inputs and print the plan (tasks, Ω̄ terms); write nothing.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     method_params: dict | None = None,
 ) -> None:
     """Merge bundles: weights by METHOD, Ω̄ and task counts exactly (a shared ancestor's tasks counted once).
@@ -90,13 +96,19 @@ def merge(
         raise SambarError("--out: give the merged bundle's directory (or 'out' in --config)")
     shard = max_shard_size if max_shard_size is not None else options.get("max_shard_size")
     max_shard_bytes = parse_size(str(shard)) if shard is not None else DEFAULT_MAX_SHARD_BYTES
-    result = run_merge(
-        merge_config,
-        out,
-        overwrite=overwrite or bool(options.get("overwrite")),
-        max_shard_bytes=max_shard_bytes,
-        config_file=config.name if config else None,
-    )
+    overwrite = overwrite or bool(options.get("overwrite"))
+    if dry_run:
+        _print_plan(merge_config, out, overwrite)
+        return
+    with StepProgress(f"merge ({merge_config.method})", 1, enabled=progress) as bar:
+        result = run_merge(
+            merge_config,
+            out,
+            overwrite=overwrite,
+            max_shard_bytes=max_shard_bytes,
+            config_file=config.name if config else None,
+            progress=bar.advance_to,
+        )
     b = result.bundle
     tc = b.task_count
     console.print(f"[green]wrote[/] {out} ({b.content_id})", soft_wrap=True, highlight=False)
@@ -108,3 +120,25 @@ def merge(
     if stats:
         terms = " ".join(f"{'+' if t['sign'] > 0 else '−'}{t['task_count']}·Ω̄[{t['content_id'][7:19]}]" for t in stats["terms"])
         console.print(f"  Ω̄ = ({terms}) / {tc.total}" + (f"; {result.clamped} value(s) clamped to 0" if result.clamped else ""), highlight=False)
+
+
+def _print_plan(merge_config: MergeConfig, out: Path, overwrite: bool) -> None:
+    """What the merge would write, from :func:`plan_merge`, without writing it."""
+    from sambar_artifacts.merge import plan_merge
+
+    if out.exists() and not overwrite:
+        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    plan = plan_merge(merge_config)
+    b = plan.bundle
+    tc = b.task_count
+    console.print(f"[bold]dry run[/]: every check passed; {out} not written", highlight=False, soft_wrap=True)
+    console.print(f"  {merge_config.method} of {len(merge_config.inputs)} bundle(s): {', '.join(merge_config.inputs)}"
+                  + (f"; base {merge_config.base}" if merge_config.base else ""), highlight=False, soft_wrap=True)
+    params = merge_config.to_dict().get("parameters") or {}
+    if params:
+        console.print("  parameters: " + ", ".join(f"{k}={v}" for k, v in params.items()), highlight=False, soft_wrap=True)
+    console.print(f"  tasks m = {tc.pretrain} pretraining, n = {tc.finetune} finetuned: {', '.join(t['name'] for t in b.tasks)}", highlight=False, soft_wrap=True)
+    if plan.terms and b.importance is not None:
+        terms = " ".join(f"{'+' if t.sign > 0 else '−'}{t.task_count.total}·Ω̄[{t.label}]" for t in plan.terms)
+        console.print(f"  Ω̄ = ({terms}) / {tc.total}", highlight=False, soft_wrap=True)
+    console.print(f"  {len(list(b.weights))} weight tensors", highlight=False)

@@ -17,7 +17,7 @@ from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
 from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
 from sambar_artifacts.sim import cached_demos, get_suite
 
-from ._common import StepProgress, console, err_console, handle_errors
+from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, err_console, examples, handle_errors, note, percent, save_resolved_config
 
 app = typer.Typer()
 demos_app = typer.Typer(help="Make demonstration sets.", no_args_is_help=True)
@@ -42,11 +42,11 @@ def _stage_bars(enabled: bool):
     return stage, close
 
 
-@demos_app.command("generate")
+@demos_app.command("generate", epilog=examples("sambar demos generate --tasks reach-v3,push-v3 --episodes 20 -o demos/two"))
 @handle_errors
 def demos_generate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (LeRobotDataset v3).")],
-    task: Annotated[list[str], typer.Option("--task", help="Task name (repeat or comma-separate for several).")],
+    task: Annotated[list[str], typer.Option("--tasks", "--task", help="Comma-separated task names or a set (mt10); repeatable.")],
     suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
     episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 50,
     seed: Annotated[int, typer.Option(help="Demo seed (demo goals never overlap evaluation goals).")] = 0,
@@ -73,11 +73,17 @@ def demos_generate(
     console.print(f"[green]wrote[/] {out}", highlight=False)
 
 
-@app.command("pretrain")
+@app.command("pretrain", epilog=examples(
+    "sambar pretrain --tasks mt10 -o pretrained",
+    "sambar pretrain --data demos/two --tasks reach-v3 -o reach-only",
+    "sambar pretrain --config pretrain.yaml --steps 2000",
+))
 @handle_errors
 def pretrain(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", "-o", help="The pretrained bundle's directory.")],
-    tasks: Annotated[str, typer.Option(help="mt10, all, or comma-separated task names.")] = "mt10",
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML file of options (any flag by name); the command line overrides it.")] = None,
+    tasks: Annotated[Optional[str], typer.Option(help="mt10, all, or comma-separated task names [mt10; with --data: every task in it].")] = None,
     suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
     data: Annotated[Optional[Path], typer.Option(help="Use this demo set instead of generating demos.")] = None,
     episodes: Annotated[int, typer.Option(help="Demo episodes per task to generate.")] = 50,
@@ -88,19 +94,25 @@ def pretrain(
     hidden: Annotated[str, typer.Option(help="Hidden layer widths of the built-in policy.")] = "256,256",
     fisher_batches: Annotated[int, typer.Option(help="N_B per task for Ω̄₀.")] = 50,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
+    log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."""
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_log_to(log_to)
     s = get_suite(suite)
+    wanted = s.resolve_tasks(tasks) if tasks is not None else None
     stage, close = _stage_bars(progress)
+    logger = MetricsLogger(log_to, out, ctx.params)
     try:
         if data is not None:
             demos = load_demos(data)
+            if wanted is not None:
+                demos = demos.subset(wanted)  # every asked-for task must be in the data
         else:
-            names = s.resolve_tasks(tasks)
+            names = wanted or s.resolve_tasks("mt10")
             sets = []
             cache = out.parent / f"{out.name}.demos"
             for t in names:
@@ -110,11 +122,14 @@ def pretrain(
         cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
         bundle = run_pretrain(
             demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]},
-            progress=lambda st, n, m: bar(st, n),
+            progress=lambda st, n, m: (bar(st, n), logger(st, n, m)),
         )
     finally:
         close()
+        logger.close()
+    saved = save_resolved_config(out.parent / f"{out.name}.config.yaml", ctx.params)
     console.print(f"[green]wrote[/] {out}: {bundle.task_count.pretrain} pretraining tasks with Ω̄₀ ({bundle.content_id})", highlight=False, soft_wrap=True)
+    note(f"options in {saved} (rerun with --config {saved})")
 
 
 def _pct(m: dict | None) -> str:
@@ -123,7 +138,10 @@ def _pct(m: dict | None) -> str:
     return f"{100 * m['mean']:.1f}" + (f" ± {100 * m['ci']:.1f}" if m.get("ci") is not None else "")
 
 
-@app.command("eval")
+@app.command("eval", epilog=examples(
+    "sambar eval faucet --episodes 10 --seeds 5 --plot faucet.png",
+    "sambar eval faucet --against pretrained --max-drop 10 --min-finetune-sr 80",
+))
 @handle_errors
 def eval_(
     bundle: Annotated[Path, typer.Argument(help="Bundle to evaluate.")],
@@ -132,9 +150,9 @@ def eval_(
     episodes: Annotated[int, typer.Option(help="Episodes per task and seed.")] = 10,
     seeds: Annotated[int, typer.Option(help="Evaluation seeds (0..N-1).")] = 5,
     against: Annotated[Optional[Path], typer.Option(help="Parent bundle: report per-task drops against its recorded (or a fresh) evaluation.")] = None,
-    max_drop: Annotated[Optional[float], typer.Option(help="Fail (exit 1) if any parent task drops more than this many points.")] = None,
-    min_pretrain_sr: Annotated[Optional[float], typer.Option(help="Fail if Pretrain SR is below this fraction.")] = None,
-    min_finetune_sr: Annotated[Optional[float], typer.Option(help="Fail if Finetune SR is below this fraction.")] = None,
+    max_drop: Annotated[Optional[float], typer.Option(help="Fail (exit 1) if any parent task drops more than this many points (%).")] = None,
+    min_pretrain_sr: Annotated[Optional[float], typer.Option(help="Fail if Pretrain SR is below this percentage (0–100).")] = None,
+    min_finetune_sr: Annotated[Optional[float], typer.Option(help="Fail if Finetune SR is below this percentage (0–100).")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Rollout worker processes (default: all cores).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the evaluation record (and gate) as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG bar chart of per-task SR.")] = None,
@@ -142,14 +160,23 @@ def eval_(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."""
+    # Every argument is checked before the (long) evaluation starts.
+    if max_drop is not None and against is None:
+        raise SambarError("--max-drop needs --against PARENT")
+    if max_drop is not None and not max_drop >= 0:
+        raise SambarError(f"--max-drop: percentage points >= 0, got {max_drop:g}")
+    min_pre, min_ft = percent(min_pretrain_sr, "--min-pretrain-sr"), percent(min_finetune_sr, "--min-finetune-sr")
     b = Bundle.load(bundle)
+    parent_bundle = Bundle.load(against) if against is not None else None
+    if tasks not in ("all", "pretrain", "finetune"):
+        get_suite(suite).resolve_tasks(tasks)  # a typo fails now, not after the simulator started
     stage, close = _stage_bars(progress and not as_json)
     parent_rec = None
     try:
         rec = evaluate_bundle(b, suite=suite, tasks=tasks, episodes=episodes, seeds=seeds, workers=workers, record=record,
                               progress=stage(f"evaluate {bundle.name}", 1))
-        if against is not None:
-            parent = Bundle.load(against)
+        if parent_bundle is not None:
+            parent = parent_bundle
             parent_tasks = [t["name"] for t in parent.tasks if t["name"] in rec["per_task"]] or None
             parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes)
             if parent_rec is None:
@@ -158,11 +185,10 @@ def eval_(
                                              workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1))
     finally:
         close()
-    if (max_drop is not None) and against is None:
-        raise SambarError("--max-drop needs --against PARENT")
-    broken = check_retention(rec, parent_rec, max_drop=max_drop, min_pretrain_sr=min_pretrain_sr, min_finetune_sr=min_finetune_sr)
+    broken = check_retention(rec, parent_rec, max_drop=max_drop, min_pretrain_sr=min_pre, min_finetune_sr=min_ft)
     if plot is not None:
-        plot_task_success(rec, plot, title=f"{bundle.name} ({suite}, {episodes} episodes × {len(rec['seeds'])} seeds)")
+        plot_task_success(rec, plot, title=f"{bundle.name} ({suite}, {episodes} episodes × {len(rec['seeds'])} seeds)",
+                          parent=parent_rec, parent_label=against.name if against is not None else "parent")
     if as_json:
         typer.echo(json.dumps({"evaluation": rec, "parent": parent_rec, "gate": {"passed": not broken, "violations": broken}}, indent=2))
     else:
@@ -188,7 +214,7 @@ def eval_(
         raise typer.Exit(1)
 
 
-@app.command("quickstart")
+@app.command("quickstart", epilog=examples("sambar quickstart", "sambar quickstart -o qs --new-task door-unlock-v3 --seeds 3"))
 @handle_errors
 def quickstart(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (bundles, demos, summary table and plot).")] = Path("quickstart-out"),

@@ -11,15 +11,20 @@ import typer
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.methods import METHODS
 
-from ._common import StepProgress, console, handle_errors
+from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, examples, fail, handle_errors, note, save_resolved_config
 from ._params import finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "One of: " + ", ".join(METHODS.names()) + " (`sambar methods` describes each)."
+_METHOD_HELP = "Finetuning method (`sambar methods` lists each with its parameters)."
+_FINETUNE_EXAMPLES = examples(
+    "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
+    "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
+    "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
+) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
 
 
-@app.command("fisher")
+@app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
 @handle_errors
 def fisher(
     bundle: Annotated[Path, typer.Argument(help="Bundle whose policy the importance is for.")],
@@ -30,6 +35,7 @@ def fisher(
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     from safetensors.torch import save
@@ -41,23 +47,35 @@ def fisher(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    omega, prov = estimate_fisher(bundle, data, cfg)
+    with StepProgress(f"importance of {data.name}", batches, enabled=progress) as bar:
+        omega, prov = estimate_fisher(bundle, data, cfg, progress=lambda done: bar.advance_to(done, batches))
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
     console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
 
 
-@app.command("finetune")
+def _resume_command() -> str:
+    """The command line that continues this run: the same arguments, with --resume."""
+    import shlex
+    import sys
+
+    args = [a for a in sys.argv[1:] if a not in ("--restart", "--resume", "--no-resume", "--dry-run")]
+    return shlex.join(["sambar", *args, "--resume"])
+
+
+@app.command("finetune", epilog=_FINETUNE_EXAMPLES)
 @handle_errors
 @method_options(finetuning_sources)
 def finetune(
+    ctx: typer.Context,
     bundle: Annotated[Path, typer.Argument(help="The bundle to continue from (θ*, Ω̄, task count).")],
     data: Annotated[Path, typer.Option("--data", help="The new task's demonstrations (LeRobotDataset v3 directory).")],
-    task: Annotated[str, typer.Option("--task", help="Name of the new task in the ledger.")],
+    task: Annotated[str, typer.Option("--task", help="Name of the new task; must be the demo set's task.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The new bundle's directory.")],
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML file of options (any flag by name); the command line overrides it.")] = None,
     instruction: Annotated[Optional[str], typer.Option(help="The task's language instruction (default: the demo set's).")] = None,
-    method: Annotated[str, typer.Option(help=_METHOD_HELP)] = "sambar",
+    method: Annotated[str, typer.Option("--method", "-m", help=_METHOD_HELP)] = "sambar",
     steps: Annotated[int, typer.Option(help="Optimizer steps K.")] = 3000,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
@@ -68,33 +86,64 @@ def finetune(
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Save a resumable checkpoint (OUT.ckpt) every N steps.")] = 0,
-    resume: Annotated[bool, typer.Option(help="Continue an interrupted run from OUT.ckpt.")] = False,
-    allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from OUT.ckpt.")] = False,
+    restart: Annotated[bool, typer.Option("--restart", help="Discard OUT.ckpt and start again.")] = False,
+    allow_repeat: Annotated[bool, typer.Option("--allow-repeat", help="Learn a task already in the ledger again.")] = False,
+    allow_task_mismatch: Annotated[bool, typer.Option("--allow-task-mismatch", help="Accept a --task that is not the demo set's task.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output bundle.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check everything and print the resolved plan; train nothing.")] = False,
+    log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
-    from sambar_artifacts.finetune import TrainConfig, finetune as run_finetune
+    from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step, finetune as run_finetune, plan_finetune
     from sambar_artifacts.methods import get_method_class
     from sambar_artifacts.params import split_known
 
+    # Every argument is checked before anything is drawn or trained.
+    check_log_to(log_to)
     # Keep only what this method declares: --rho means nothing to sft, and saying so beats ignoring it.
     params = split_known(method, get_method_class(method).params(), method_params or {})
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
     )
-    with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:
-        child = run_finetune(
-            bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
-            config=cfg, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=bar,
-        )
+    kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
+                  allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch)
+    plan = plan_finetune(bundle, data, **kwargs)
+    if dry_run:
+        import yaml
+
+        console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
+        typer.echo(yaml.safe_dump(plan, sort_keys=False, allow_unicode=True).rstrip())
+        return
+    logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
+    ckpt = checkpoint_path(out)
+
+    def report(step: int, total: int, metrics: dict) -> None:
+        bar(step, total, metrics)
+        logger(step, total, metrics)
+
+    try:
+        with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:
+            child = run_finetune(bundle, data, **kwargs, progress=report)
+    except KeyboardInterrupt:
+        at = checkpoint_step(ckpt)
+        if at is None:
+            hint = "no checkpoint was saved (pass --checkpoint-every N to make a run resumable)"
+        else:
+            hint = f"checkpoint {ckpt} is at step {at} of {steps}; resume with:\n  {_resume_command()}"
+        raise fail(f"interrupted; {hint}", 130) from None
+    finally:
+        logger.close()
+    saved = save_resolved_config(out.parent / f"{out.name}.config.yaml", {**ctx.params, "method_params": params})
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)
+    note(f"options in {saved} (rerun with --config {saved})")
 
 
-@app.command("methods")
+@app.command("methods", epilog=examples("sambar methods", "sambar methods --json"))
 @handle_errors
 def methods(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,

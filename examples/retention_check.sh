@@ -13,9 +13,9 @@ task=${3:?new task name}
 out=${4:-candidate}
 sambar=${SAMBAR:-sambar}
 
-"$sambar" finetune "$parent" --data "$demos" --task "$task" --method sambar --rho 0.2 --steps "${STEPS:-3000}" --out "$out" --overwrite --no-progress
+"$sambar" finetune "$parent" --data "$demos" --task "$task" --method sambar --steps "${STEPS:-3000}" --out "$out" --overwrite --no-progress
 "$sambar" verify "$out"
 # Per-task drop against the parent's recorded evaluation (run fresh when it has none).
 "$sambar" eval "$out" --suite metaworld --episodes "${EPISODES:-10}" --seeds "${SEEDS:-3}" \
-    --against "$parent" --max-drop "${MAX_DROP:-10}" --min-finetune-sr "${MIN_FINETUNE_SR:-0.5}" \
+    --against "$parent" --max-drop "${MAX_DROP:-10}" --min-finetune-sr "${MIN_FINETUNE_SR:-50}" \
     --plot "$out.png" --no-progress

@@ -478,14 +478,84 @@ def result_record(
 # chart
 
 
+def _per_task(evaluation: Any, confidence: float) -> tuple[list[str], list[float], list[float], list[str]]:
+    if isinstance(evaluation, Mapping) and "per_task" in evaluation:
+        per = evaluation["per_task"]
+        tasks = list(per)
+        means = [100 * float(per[t]["sr"]) for t in tasks]
+        cis = [100 * float(per[t]["ci"]) if per[t].get("ci") is not None else 0.0 for t in tasks]
+        return tasks, means, cis, list(evaluation.get("finetune_tasks", []))
+    summary = task_summary(evaluation, confidence)
+    tasks = list(summary)
+    return tasks, [100 * summary[t].mean for t in tasks], [100 * summary[t].ci if summary[t].ci is not None else 0.0 for t in tasks], []
+
+
+def _clipped(means: Sequence[float], cis: Sequence[float]) -> list[list[float]]:
+    # Error bars are clipped to the feasible 0..100 % range (a t interval over few seeds can exceed it).
+    return [[min(c, m) for m, c in zip(means, cis)], [min(c, 100 - m) for m, c in zip(means, cis)]]
+
+
+def task_success_figure(
+    evaluation: Any,
+    title: str | None = None,
+    finetune_tasks: Sequence[str] | None = None,
+    confidence: float = 0.95,
+    parent: Any = None,
+    parent_label: str = "parent",
+) -> Any:
+    """The matplotlib figure of :func:`plot_task_success` (for tests and notebooks)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    tasks, means, cis, recorded_ft = _per_task(evaluation, confidence)
+    if finetune_tasks is None:
+        finetune_tasks = recorded_ft
+    ft = set(finetune_tasks or [])
+    colors = ["#d95f02" if t in ft else "#1b9e77" for t in tasks]
+    width = 0.8 if parent is None else 0.4
+    fig = Figure(figsize=(max(4.0, (0.55 if parent is None else 0.8) * len(tasks) + 2.5), 4.0), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    xs = list(range(len(tasks)))
+    handles = []
+    if parent is not None:
+        # The parent beside the child, task by task (a task the parent lacks has no grey bar).
+        p_tasks, p_means, p_cis, _ = _per_task(parent, confidence)
+        pm = dict(zip(p_tasks, p_means))
+        pc = dict(zip(p_tasks, p_cis))
+        have = [i for i, t in enumerate(tasks) if t in pm]
+        pmeans = [pm[tasks[i]] for i in have]
+        ax.bar([xs[i] - width / 2 for i in have], pmeans, width, yerr=_clipped(pmeans, [pc[tasks[i]] for i in have]),
+               capsize=2, color="#bbbbbb", edgecolor="black", linewidth=0.5)
+        handles.append(Patch(color="#bbbbbb", label=parent_label))
+    ax.bar([x + (width / 2 if parent is not None else 0) for x in xs], means, width, yerr=_clipped(means, cis), capsize=3,
+           color=colors, edgecolor="black", linewidth=0.5)
+    ax.set_xticks(xs)
+    ax.set_xticklabels(tasks, rotation=45, ha="right", fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%)")
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+    if ft or parent is not None:
+        handles += [Patch(color="#1b9e77", label="pretrain"), Patch(color="#d95f02", label="finetune")]
+        # Outside the axes, right of them: a legend inside would cover a bar at 100 %.
+        ax.legend(handles=handles, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    fig.tight_layout()
+    return fig
+
+
 def plot_task_success(
     evaluation: Any,
     path: str | Path,
     title: str | None = None,
     finetune_tasks: Sequence[str] | None = None,
     confidence: float = 0.95,
+    parent: Any = None,
+    parent_label: str = "parent",
 ) -> Path:
-    """Write a PNG bar chart of per-task SR (percent) with CI error bars.
+    """Write a PNG bar chart of per-task SR (percent) with CI error bars (clipped to 0–100 %).
 
     Args:
         evaluation: A :func:`result_record` or ``results[task][seed]``.
@@ -493,48 +563,13 @@ def plot_task_success(
         title: Chart title.
         finetune_tasks: Drawn in a second colour (default: the record's ``finetune_tasks``).
         confidence: Used when ``evaluation`` is raw results.
+        parent: The parent's evaluation (same forms), drawn in grey beside each task's bar.
+        parent_label: Its legend entry.
 
     Returns:
         The PNG path.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    if isinstance(evaluation, Mapping) and "per_task" in evaluation:
-        per = evaluation["per_task"]
-        tasks = list(per)
-        means = [100 * float(per[t]["sr"]) for t in tasks]
-        cis = [100 * float(per[t]["ci"]) if per[t].get("ci") is not None else 0.0 for t in tasks]
-        if finetune_tasks is None:
-            finetune_tasks = evaluation.get("finetune_tasks", [])
-    else:
-        summary = task_summary(evaluation, confidence)
-        tasks = list(summary)
-        means = [100 * summary[t].mean for t in tasks]
-        cis = [100 * summary[t].ci if summary[t].ci is not None else 0.0 for t in tasks]
-    ft = set(finetune_tasks or [])
-    colors = ["#d95f02" if t in ft else "#1b9e77" for t in tasks]
-    fig = Figure(figsize=(max(4.0, 0.55 * len(tasks) + 1.5), 4.0), dpi=120)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    # Error bars are clipped to the feasible 0..100 % range (a t interval over few seeds can exceed it).
-    yerr = [[min(c, m) for m, c in zip(means, cis)], [min(c, 100 - m) for m, c in zip(means, cis)]]
-    ax.bar(range(len(tasks)), means, yerr=yerr, capsize=3, color=colors, edgecolor="black", linewidth=0.5)
-    ax.set_xticks(range(len(tasks)))
-    ax.set_xticklabels(tasks, rotation=45, ha="right", fontsize=8)
-    ax.set_ylim(0, 105)
-    ax.set_ylabel("success rate (%)")
-    ax.grid(axis="y", alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=10)
-    if ft:
-        from matplotlib.patches import Patch
-
-        ax.legend(
-            handles=[Patch(color="#1b9e77", label="pretrain"), Patch(color="#d95f02", label="finetune")],
-            fontsize=8, loc="upper right",
-        )
-    fig.tight_layout()
+    fig = task_success_figure(evaluation, title, finetune_tasks, confidence, parent, parent_label)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")

@@ -15,7 +15,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -125,11 +125,11 @@ def importance_batches(data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> li
     return [next(sampler) for _ in range(cfg.fisher_batches)]
 
 
-def task_importance(family: PolicyFamily, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
+def task_importance(family: PolicyFamily, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: TrainConfig, progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
     """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        return estimate_importance(model, family.loss, importance_batches(data, cfg), granularity=cfg.granularity)
+        return estimate_importance(model, family.loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress)
 
 
 def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
@@ -155,16 +155,57 @@ def _generator_state(g: torch.Generator) -> list[int]:
     return g.get_state().tolist()
 
 
-def _save_checkpoint(path: Path, step: int, fingerprint: str, model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
+def _fields_and_hash(fingerprint: str | Mapping[str, Any]) -> tuple[dict[str, Any] | None, str]:
+    if isinstance(fingerprint, Mapping):
+        fields = {k: _jsonable(v) for k, v in fingerprint.items()}
+        return fields, hashlib.sha256(canonical_json(fields)).hexdigest()
+    return None, fingerprint
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
+
+
+def fingerprint_differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """``"lr: checkpoint 0.0001, this run 0.0003"`` for every field that differs."""
+    out = []
+    for key in dict.fromkeys([*recorded, *current]):
+        a, b = recorded.get(key, "(absent)"), current.get(key, "(absent)")
+        if a != b:
+            out.append(f"{key}: checkpoint {a!r}, this run {b!r}" if isinstance(a, str) or isinstance(b, str) else f"{key}: checkpoint {a}, this run {b}")
+    return out
+
+
+def checkpoint_path(out: str | Path) -> Path:
+    """Where :func:`finetune` keeps the resumable checkpoint of ``out``: ``OUT.ckpt/`` beside it."""
+    out = Path(out)
+    return out.parent / f"{out.name}.ckpt"
+
+
+def checkpoint_step(path: str | Path) -> int | None:
+    """The step a checkpoint directory was saved at (``None``: no readable checkpoint there)."""
+    try:
+        return int(json.loads((Path(path) / _CKPT_JSON).read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     osd = opt.state_dict()
     for i, st in osd["state"].items():
         for key, val in st.items():
             tensors[f"opt.{i}.{key}"] = val.detach().clone().contiguous() if torch.is_tensor(val) else torch.tensor(val)
     tensors.update({f"method.{k}": v.detach().contiguous() for k, v in method.state_tensors().items()})
+    fields, digest = _fields_and_hash(fingerprint)
     meta = {
         "step": step,
-        "fingerprint": fingerprint,
+        "fingerprint": digest,
+        "fields": fields,  # what the fingerprint covers, so a mismatch can say what differs
         "param_groups": osd["param_groups"],
         "opt_keys": {str(i): sorted(st) for i, st in osd["state"].items()},
         "generator": _generator_state(sampler.generator),
@@ -177,14 +218,17 @@ def _save_checkpoint(path: Path, step: int, fingerprint: str, model: nn.Module, 
         (tmp / _CKPT_JSON).write_text(json.dumps(meta))
 
 
-def _load_checkpoint(path: Path, fingerprint: str, model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+def _load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
     try:
         meta = json.loads((path / _CKPT_JSON).read_text())
         tensors = load_file(str(path / _CKPT_TENSORS))
     except (OSError, ValueError) as exc:
         raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
-    if meta["fingerprint"] != fingerprint:
-        raise TrainingError(f"{path}: checkpoint is from a run with other inputs or hyperparameters; remove it or rerun without --resume")
+    fields, digest = _fields_and_hash(fingerprint)
+    if meta["fingerprint"] != digest:
+        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
+        what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
+        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
     state = {int(i): {key: tensors[f"opt.{i}.{key}"] for key in keys} for i, keys in meta["opt_keys"].items()}
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
@@ -212,7 +256,7 @@ def train_stage(
     method: Method,
     cfg: TrainConfig,
     *,
-    fingerprint: str = "",
+    fingerprint: str | Mapping[str, Any] = "",
     checkpoint_dir: Path | None = None,
     resume: bool = False,
     metrics_path: Path | None = None,
@@ -325,8 +369,130 @@ def check_demos_fit(family: PolicyFamily, config: dict[str, Any], demos: DemoSet
         raise DemoError(f"{where}: the demo set is empty")
 
 
-def _fingerprint(*parts: Any) -> str:
-    return hashlib.sha256(canonical_json([str(p) if not isinstance(p, (dict, list, int, float, str, type(None))) else p for p in parts])).hexdigest()
+def _named_tasks(demos: DemoSet) -> list[str] | None:
+    """The demo set's task names, or ``None`` when it has none of its own (names = instructions)."""
+    names = list(dict.fromkeys(demos.task_names))
+    return None if demos.task_names == demos.instructions else names
+
+
+def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = False) -> None:
+    """Refuse a task name that the demo set's own task names contradict.
+
+    A LeRobot dataset written elsewhere carries only instructions, so nothing is checked there.
+
+    Raises:
+        DemoError: ``task`` is not among the set's task names (unless ``allow_task_mismatch``).
+    """
+    names = _named_tasks(demos)
+    if names is None or task in names or allow_task_mismatch:
+        return
+    import difflib
+
+    where = demos.path or "demos"
+    close = difflib.get_close_matches(task, names, n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise DemoError(
+        f"task {task!r} is not the task of {where} (it holds {', '.join(names)}); {hint}"
+        "pass allow_task_mismatch=True (--allow-task-mismatch) if the name is right"
+    )
+
+
+@dataclass
+class _Prepared:
+    parent: Bundle
+    demo_set: DemoSet
+    replay_set: DemoSet | None
+    method: Method
+    instruction: str
+    out: Path
+    ckpt: Path
+    fields: dict[str, Any]
+
+
+def _prepare(bundle, demos, *, task, out, instruction, method, method_params, config, replay, allow_repeat, overwrite, resume, restart, allow_task_mismatch) -> _Prepared:
+    """Every check of :func:`finetune`, cheapest first, before any training or importance work."""
+    if resume and restart:
+        raise TrainingError("resume and restart exclude each other (--resume continues OUT.ckpt, --restart discards it)")
+    m = get_method(method, **dict(method_params or {}))  # unknown name → "did you mean"; bad values → their range
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    ckpt = checkpoint_path(out)
+    step = checkpoint_step(ckpt)
+    if resume and step is None:
+        raise TrainingError(f"--resume: no checkpoint at {ckpt}")
+    if step is not None and not (resume or restart):
+        raise TrainingError(f"{ckpt}: a checkpoint of an interrupted run (step {step}) exists; pass --resume to continue it or --restart to discard it")
+    parent = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
+    if task in {t["name"] for t in parent.tasks} and not allow_repeat:
+        raise SambarError(f"--task: {task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
+    if m.needs_importance and parent.importance is None:
+        raise TrainingError(f"--method {method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
+    if m.needs_replay and replay is None:
+        raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
+    demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
+    check_task_matches(task, demo_set, allow_task_mismatch)
+    if instruction is None:
+        if len(set(demo_set.instructions)) != 1:
+            raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
+        instruction = demo_set.instructions[0]
+    family = get_family(parent.policy["family"])
+    check_demos_fit(family, parent.policy["config"], demo_set)
+    replay_set = None
+    if m.needs_replay:
+        replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
+        check_demos_fit(family, parent.policy["config"], replay_set)
+    config_fields = dataclasses.asdict(config)
+    hyper = m.hyperparameters()
+    fields = {
+        "bundle": parent.content_id, "demos": demo_set.sha256, "task": task, "instruction": instruction, "method": method,
+        **{(k if k not in config_fields else f"method.{k}"): v for k, v in hyper.items()},
+        **config_fields, "replay": replay_set.sha256 if replay_set else None,
+    }
+    return _Prepared(parent, demo_set, replay_set, m, instruction, out, ckpt, fields)
+
+
+def plan_finetune(
+    bundle: Bundle | str | Path,
+    demos: DemoSet | str | Path,
+    *,
+    task: str,
+    out: str | Path,
+    instruction: str | None = None,
+    method: str = "sambar",
+    method_params: Mapping[str, Any] | None = None,
+    config: TrainConfig = TrainConfig(),
+    replay: DemoSet | str | Path | None = None,
+    allow_repeat: bool = False,
+    overwrite: bool = False,
+    resume: bool = False,
+    restart: bool = False,
+    allow_task_mismatch: bool = False,
+) -> dict[str, Any]:
+    """What :func:`finetune` with these arguments would do, after all its checks, without training.
+
+    Returns:
+        A JSON-able plan: the parent and its task count, the demo set, the resolved method
+        hyperparameters (declared defaults filled in), the optimization config and the paths
+        it would write.
+    """
+    p = _prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params,
+                 config=config, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,
+                 allow_task_mismatch=allow_task_mismatch)
+    tc = p.parent.task_count
+    return {
+        "bundle": {"path": str(p.parent.path), "content_id": p.parent.content_id, "tasks": f"{tc.pretrain} + {tc.finetune}"},
+        "demos": {"path": str(p.demo_set.path or ""), "tasks": list(dict.fromkeys(p.demo_set.task_names)),
+                  "episodes": p.demo_set.num_episodes, "frames": p.demo_set.num_frames},
+        "task": {"name": task, "instruction": p.instruction},
+        "method": {"name": method, **_jsonable(p.method.hyperparameters())},
+        "config": dataclasses.asdict(config),
+        "replay": str(replay) if p.replay_set is not None and not isinstance(replay, DemoSet) else None,
+        "writes": {"bundle": str(p.out), "metrics": str(p.out.parent / f"{p.out.name}.metrics.jsonl"),
+                   "checkpoint": str(p.ckpt) if (config.checkpoint_every or resume) else None},
+        "resume_from_step": checkpoint_step(p.ckpt) if resume else None,
+        "result_tasks": f"{tc.pretrain} + {tc.finetune + 1}",
+    }
 
 
 @locks_output("out")  # before any work: a second writer to OUT is refused at once
@@ -344,14 +510,19 @@ def finetune(
     allow_repeat: bool = False,
     overwrite: bool = False,
     resume: bool = False,
+    restart: bool = False,
+    allow_task_mismatch: bool = False,
     progress: ProgressFn | None = None,
 ) -> Bundle:
     """Learn one new task into a bundle: Ωᵢ, the method's training stage, Ω̄ update (eq. 11).
 
+    Every argument is checked (see :func:`plan_finetune`) before any work starts.
+
     Args:
         bundle: The parent bundle (θ*ᵢ₋₁, Ω̄ᵢ₋₁, m+i−1 tasks).
         demos: The new task's demonstrations (a :class:`DemoSet` or a LeRobot v3 directory).
-        task: Name of the new task in the ledger.
+        task: Name of the new task in the ledger; must be the demo set's task when the set
+            names its tasks.
         out: Directory of the new bundle. Metrics go to ``OUT.metrics.jsonl`` and checkpoints
             to ``OUT.ckpt/`` beside it.
         instruction: The task's language instruction (default: the demo set's, if it has one).
@@ -361,38 +532,26 @@ def finetune(
         replay: Earlier tasks' demos, for ``cotrain`` only.
         allow_repeat: Accept a task name already in the ledger.
         overwrite: Replace an existing ``out``.
-        resume: Continue from ``OUT.ckpt/``.
+        resume: Continue from ``OUT.ckpt/`` (its recorded settings must match these).
+        restart: Discard an existing ``OUT.ckpt/`` and start from step 0 (without ``resume`` or
+            ``restart`` an existing checkpoint is refused, never silently overwritten).
+        allow_task_mismatch: Accept a ``task`` that is not the demo set's named task.
         progress: Called as ``progress(step, total, metrics)``.
 
     Returns:
         The saved new bundle: weights θ*ᵢ, Ω̄ᵢ, the task appended (count m+i), lineage → parent.
     """
-    parent = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-    demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
-    if task in {t["name"] for t in parent.tasks} and not allow_repeat:
-        raise SambarError(f"--task: {task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
-    if instruction is None:
-        if len(set(demo_set.instructions)) != 1:
-            raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
-        instruction = demo_set.instructions[0]
-    m = get_method(method, **dict(method_params or {}))
-    if m.needs_importance and parent.importance is None:
-        raise TrainingError(f"--method {method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
-    replay_set = None
-    if m.needs_replay:
-        if replay is None:
-            raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
-        replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
+    p = _prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params,
+                 config=config, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,
+                 allow_task_mismatch=allow_task_mismatch)
+    parent, demo_set, replay_set, m, instruction, out, ckpt = p.parent, p.demo_set, p.replay_set, p.method, p.instruction, p.out, p.ckpt
+    if restart and ckpt.exists():
+        shutil.rmtree(ckpt)
     family, model = load_policy(parent)
-    check_demos_fit(family, parent.policy["config"], demo_set)
     torch.manual_seed(config.seed)
     data = family.dataset(model, demo_set.observations, demo_set.actions, _frame_instructions(demo_set))
     replay_data = None
     if replay_set is not None:
-        check_demos_fit(family, parent.policy["config"], replay_set)
         replay_data = family.dataset(model, replay_set.observations, replay_set.actions, _frame_instructions(replay_set))
     prior = parent.importance.to_dict() if parent.importance is not None else None
     omega = task_importance(family, model, data, config) if prior is not None else None
@@ -401,13 +560,11 @@ def finetune(
     anchor = {k: p.detach().clone() for k, p in train_model.named_parameters() if p.requires_grad}
     m.start(train_model, anchor, prior, omega)
 
-    fingerprint = _fingerprint(parent.content_id, demo_set.sha256, task, instruction, method, m.hyperparameters(), dataclasses.asdict(config), replay_set.sha256 if replay_set else None)
     sampler = Sampler(data, config.batch_size, config.seed, replay_data)
-    ckpt = out.parent / f"{out.name}.ckpt"
     out.parent.mkdir(parents=True, exist_ok=True)
     result = train_stage(
         train_model, family.loss, sampler, m, config,
-        fingerprint=fingerprint, checkpoint_dir=ckpt if (config.checkpoint_every or resume) else None, resume=resume,
+        fingerprint=p.fields, checkpoint_dir=ckpt if (config.checkpoint_every or resume) else None, resume=resume,
         metrics_path=out.parent / f"{out.name}.metrics.jsonl", progress=progress,
     )
     kept = m.finish(train_model)
@@ -433,14 +590,16 @@ def finetune(
     return child
 
 
-def fisher(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig()) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``)."""
+def fisher(
+    bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig(), progress: Callable[[int], None] | None = None
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``); ``progress(done)`` per minibatch."""
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
     family, model = load_policy(b)
     check_demos_fit(family, b.policy["config"], demo_set)
     data = family.dataset(model, demo_set.observations, demo_set.actions, _frame_instructions(demo_set))
-    omega = task_importance(family, model, data, config)
+    omega = task_importance(family, model, data, config, progress)
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
 
 
@@ -452,6 +611,7 @@ def pretrain(
     family_name: str = "mlp-gaussian",
     policy_config: Mapping[str, Any] | None = None,
     config: TrainConfig = TrainConfig(steps=6000, lr=1e-3),
+    tasks: Sequence[str] | None = None,
     overwrite: bool = False,
     progress: ProgressFn | None = None,
     importance_progress: Callable[[int, int], None] | None = None,
@@ -461,10 +621,15 @@ def pretrain(
     This is "the importance released with the pretrained model": each task's Ω is estimated as
     in :func:`finetune` (N_B minibatches of that task's demos at the final weights), and m is
     recorded so the first finetuning weights Ω̄₀ by m (eq. 11).
+
+    ``tasks`` picks the pretraining tasks from ``demos`` (default: every task it holds); a task
+    the demo set lacks is an error, never silently dropped.
     """
     out = Path(out)
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    if tasks is not None:
+        demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks
     family = get_family(family_name)
     cfg = family.default_config(demos.obs_dim, demos.act_dim, **dict(policy_config or {}))
     torch.manual_seed(config.seed)

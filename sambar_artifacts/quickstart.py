@@ -36,7 +36,7 @@ class QuickstartConfig:
     pretrain: TrainConfig = TrainConfig(steps=6000, lr=1e-3, batch_size=128, fisher_batches=50)
     finetune: TrainConfig = TrainConfig(steps=3000, lr=1e-4, batch_size=64, fisher_batches=50)
     sambar_steps: int = 3000
-    rho: float = 0.2
+    rho: float = 0.02  # the sambar method's declared default (methods/sambar.py); tests keep them equal
     eval_episodes: int = 10
     eval_seeds: int = 3
     methods: tuple[str, ...] = ("sft", "sambar")
@@ -144,7 +144,9 @@ def _plot(summary: dict[str, Any], path: Path, new_task: str) -> None:
             m = summary["results"][name][key]
             vals.append(100 * m["mean"])
             errs.append(100 * (m.get("ci") or 0.0))
-        ax.bar([j + i * width for j in range(len(metrics))], vals, width, yerr=errs, capsize=3, label=name)
+        # Error bars clipped to the feasible 0..100 % (a t interval over few seeds can exceed it).
+        yerr = [[min(e, v) for v, e in zip(vals, errs)], [min(e, 100 - v) for v, e in zip(vals, errs)]]
+        ax.bar([j + i * width for j in range(len(metrics))], vals, width, yerr=yerr, capsize=3, label=name)
     ax.set_xticks([j + width * (len(names) - 1) / 2 for j in range(len(metrics))], [label for _, label in metrics])
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)

@@ -322,7 +322,7 @@ def test_cli_push_and_pull_and_tokens_never_shown(hub, hub_repo_id, tmp_path, mo
     make_bundle(tmp_path / "b")
     monkeypatch.setenv("HF_TOKEN", hub.token)  # the only way the CLI gets a token
     runner = CliRunner()
-    res = runner.invoke(hub_cli, ["push", str(tmp_path / "b"), hub_repo_id, "--tag", "v1", "-m", "from the CLI"])
+    res = runner.invoke(hub_cli, ["push", str(tmp_path / "b"), hub_repo_id, "--tag", "v1", "--message", "from the CLI"])
     assert res.exit_code == 0, res.output
     assert f"to {hub_repo_id}@main: commit {hub.head(hub_repo_id)}, tag v1" in res.stdout
     res = runner.invoke(hub_cli, ["pull", f"{hub_repo_id}@v1", str(tmp_path / "out")])

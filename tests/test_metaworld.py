@@ -50,7 +50,7 @@ def test_resolve_tasks():
     assert len(mw.resolve_tasks("all")) == 50
     assert mw.resolve_tasks("push-v3, reach-v3,push-v3") == ["push-v3", "reach-v3"]
     assert mw.resolve_tasks(["MT10", "hammer-v3"])[-1] == "hammer-v3"
-    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) pick-place-v2; valid: mt10, mt50, all or assembly-v3"):
+    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) 'pick-place-v2' \(did you mean 'pick-place-v3'\?\); task sets: mt10"):
         mw.resolve_tasks("reach-v3,pick-place-v2")
 
 

@@ -88,9 +88,9 @@ def test_example_retention_check_script_runs(toy, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert Bundle.load(out).task_count.finetune == 1 and (tmp_path / "candidate.png").exists()
     # a gate argument out of range fails the job with a one-line message naming it
-    env["MIN_FINETUNE_SR"] = "1.01"
+    env["MIN_FINETUNE_SR"] = "101"
     r = subprocess.run(["bash", str(script), str(toy / "pre"), str(toy / "new"), "drawer-close-v3", str(out)], env=env, capture_output=True, text=True)
-    assert r.returncode == 1 and "min_finetune_sr" in (r.stdout + r.stderr)
+    assert r.returncode == 1 and "--min-finetune-sr" in (r.stdout + r.stderr)
 
 
 def test_merging_two_branches_and_evaluating_the_result(toy, tmp_path):

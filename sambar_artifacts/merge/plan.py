@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -202,6 +203,7 @@ def merge(
     overwrite: bool = False,
     max_shard_bytes: int = DEFAULT_MAX_SHARD_BYTES,
     config_file: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> MergeResult:
     """Merge bundles and write the result atomically with :meth:`Bundle.save`.
 
@@ -211,6 +213,7 @@ def merge(
         overwrite: Replace an existing ``out`` (atomically).
         max_shard_bytes: Shard the output's tensor files above this size.
         config_file: The config file's name, recorded in the lineage next to the config.
+        progress: Called as ``progress(done, total)`` after each merged weight tensor.
 
     Returns:
         The written bundle (reloaded from disk) and the plan it came from.
@@ -222,6 +225,8 @@ def merge(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
     plan = plan_merge(config, config_file)
+    if progress is not None and isinstance(plan.bundle.weights, MergedWeights):
+        plan.bundle.weights.progress = progress
     plan.bundle.save(out, overwrite=overwrite, max_shard_bytes=max_shard_bytes)
     clamped = sum(plan.importance.clamped.values()) if plan.importance is not None else 0
     return MergeResult(out, Bundle.load(out), plan, clamped)

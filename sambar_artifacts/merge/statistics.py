@@ -124,9 +124,12 @@ def _statistics_terms(
             if nearest is None:
                 missing = [a for a in shared if a not in pool]
                 if missing and (need_importance or shared[0] not in known_counts or shared[0] in pool):
+                    from .locate import find_bundles
+
+                    where = find_bundles([missing[0]], labels).get(missing[0])
+                    how = f"pass --ancestor {where}" if where else "pass that bundle with --ancestor PATH (not found beside the inputs nor in the Hub cache)"
                     raise SambarError(
-                        f"{label} and {seen[missing[0]]} share the ancestor {missing[0]}; its tasks must be counted once: "
-                        "pass that bundle with --ancestor PATH"
+                        f"{label} and {seen[missing[0]]} share the ancestor {missing[0]}; its tasks must be counted once: {how}"
                     )
                 if not missing:
                     raise SambarError(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 
 import torch
 
@@ -31,6 +31,8 @@ class MergedWeights(TensorSet):
         self._base = base
         self._imps = list(importances)
         self._infos = dict(sorted(infos.items()))
+        self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
+        self._done: set[str] = set()
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._infos)
@@ -55,6 +57,7 @@ class MergedWeights(TensorSet):
                 (out if rows is None else out[rows]).copy_(part)
             del part
             _release_freed_memory()
+            self._tick(name)
             return out
         imps = None
         if self._method.uses_importance and all(i is not None and name in i for i in self._imps):
@@ -68,7 +71,13 @@ class MergedWeights(TensorSet):
             (out if rows is None else out[rows]).copy_(merged)
         del xs, base, merged
         _release_freed_memory()
+        self._tick(name)
         return out
+
+    def _tick(self, name: str) -> None:
+        self._done.add(name)
+        if self.progress is not None:
+            self.progress(len(self._done), len(self._infos))
 
 
 

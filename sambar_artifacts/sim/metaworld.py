@@ -156,10 +156,13 @@ def resolve_tasks(spec: str | Sequence[str]) -> list[str]:
         else:
             unknown.append(name)
     if unknown:
-        raise SambarError(
-            f"unknown Meta-World task(s) {', '.join(unknown)}; valid: {', '.join(TASK_SETS)} or "
-            f"{', '.join(TASKS)}"
-        )
+        import difflib
+
+        hints = []
+        for name in unknown:
+            close = difflib.get_close_matches(name, [*TASK_SETS, *TASKS], n=1)
+            hints.append(f"{name!r} (did you mean {close[0]!r}?)" if close else repr(name))
+        raise SambarError(f"unknown Meta-World task(s) {', '.join(hints)}; task sets: {', '.join(TASK_SETS)}")
     if not out:
         raise SambarError(f"empty Meta-World task list {spec!r}")
     return list(dict.fromkeys(out))
