@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -20,6 +21,8 @@ from ._common import StepProgress, console, handle_errors
 
 app = typer.Typer()
 
+_STRATEGY_HELP = "none (one process), or under torchrun: ddp (replicated) or fsdp (FSDP2, sharded weights, optimizer and SAMBAR state)."
+_PRECISION_HELP = "fp32, or bf16 (ddp: autocast; fsdp: MixedPrecisionPolicy); importance stays float32."
 _METHOD_HELP = "; ".join(f"{name}: {cls.description}" for name, cls in METHODS.items())
 
 
@@ -34,12 +37,16 @@ def fisher(
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
+    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    omega, prov = estimate_fisher(bundle, data, cfg)
+    omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision)
+    if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
+        return
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
@@ -74,6 +81,8 @@ def finetune(
     allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
+    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
     cfg = TrainConfig(
@@ -81,10 +90,14 @@ def finetune(
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
     )
     params = {"rho": rho, "eps": eps, "lam": lam, "fisher": ewc_fisher, "alpha": alpha}
-    with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:
+    main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
+    with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
         child = run_finetune(
             bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
             config=cfg, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=bar,
+            strategy=strategy, precision=precision,
         )
+    if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
+        return
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)

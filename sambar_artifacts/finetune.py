@@ -344,7 +344,9 @@ def finetune(
     overwrite: bool = False,
     resume: bool = False,
     progress: ProgressFn | None = None,
-) -> Bundle:
+    strategy: str = "none",
+    precision: str = "fp32",
+) -> Bundle | None:
     """Learn one new task into a bundle: Ωᵢ, the method's training stage, Ω̄ update (eq. 11).
 
     Args:
@@ -362,10 +364,22 @@ def finetune(
         overwrite: Replace an existing ``out``.
         resume: Continue from ``OUT.ckpt/``.
         progress: Called as ``progress(step, total, metrics)``.
+        strategy: ``none`` (this process), or ``ddp`` / ``fsdp`` on every rank of a torchrun job
+            (:mod:`sambar_artifacts.distributed`).
+        precision: ``fp32``, or ``bf16`` (``ddp`` / ``fsdp`` only).
 
     Returns:
-        The saved new bundle: weights θ*ᵢ, Ω̄ᵢ, the task appended (count m+i), lineage → parent.
+        The saved new bundle: weights θ*ᵢ, Ω̄ᵢ, the task appended (count m+i), lineage → parent
+        (``None`` on the ranks other than 0 of a distributed run).
     """
+    if strategy != "none" or precision != "fp32":
+        from . import distributed
+
+        distributed.check_strategy(strategy, precision)
+        return distributed.finetune_distributed(
+            bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params, config=config,
+            replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=progress, strategy=strategy, precision=precision,
+        )
     parent = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
     out = Path(out)
@@ -434,8 +448,17 @@ def finetune(
     return child
 
 
-def fisher(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig()) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``)."""
+def fisher(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig(), strategy: str = "none", precision: str = "fp32") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``).
+
+    With ``strategy`` ``ddp`` / ``fsdp`` (every rank of a torchrun job), Ω is whole on rank 0 and
+    empty on the other ranks.
+    """
+    if strategy != "none" or precision != "fp32":
+        from . import distributed
+
+        distributed.check_strategy(strategy, precision)
+        return distributed.fisher_distributed(bundle, demos, config, strategy=strategy, precision=precision)
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
     family, model = load_policy(b)

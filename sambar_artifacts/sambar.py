@@ -80,6 +80,11 @@ def _compiled(name: str) -> Callable[..., None]:
     return fn
 
 
+def _is_subclass(p: torch.Tensor) -> bool:
+    """True for tensor subclasses such as DTensor (FSDP2's sharded parameters): their state is sharded like them."""
+    return type(p.detach()) is not torch.Tensor
+
+
 class Sambar:
     """The SAMBAR constraint for one finetuning stage, as two hooks for any training loop.
 
@@ -169,12 +174,13 @@ class Sambar:
         device = next(iter(self._params.values())).device if self._params else torch.device("cpu")
         small, self._fusable, self._whole = [], set(), []
         for k, p in self._params.items():
-            if p.dtype == torch.float32 and 0 < p.numel() <= _GROUP and p.device == device:
+            # A tensor subclass (an FSDP2 DTensor shard) cannot share the plain scratch buffer.
+            if p.dtype == torch.float32 and 0 < p.numel() <= _GROUP and p.device == device and not _is_subclass(p):
                 small.append(k)
                 continue
             self._whole.append(k)
             states = [p, self._u[k], self._anchor[k]] + ([self._q[k]] if self._q is not None else [])
-            if self.fused and p.dtype == torch.float32 and p.numel() > 1 and all(t.is_contiguous() for t in states):
+            if self.fused and not _is_subclass(p) and p.dtype == torch.float32 and p.numel() > 1 and all(t.is_contiguous() for t in states):
                 self._fusable.add(k)
         # One scratch buffer, not one per tensor: a group's drifts, or the largest unfused parameter.
         groups: list[list[str]] = []
@@ -187,7 +193,7 @@ class Sambar:
             groups[-1].append(k)
             used += n
         size = max([sum(self._params[k].numel() for k in g) for g in groups]
-                   + [self._params[k].numel() for k in self._whole if k not in self._fusable], default=0)
+                   + [self._params[k].numel() for k in self._whole if k not in self._fusable and not _is_subclass(self._params[k])], default=0)
         self._scratch = torch.empty(size, dtype=torch.float32, device=device)
         self._groups: list[list[tuple[str, torch.Tensor]]] = []
         for g in groups:
@@ -218,7 +224,7 @@ class Sambar:
     # ------------------------------------------------------------------ hooks
     def _drift(self, k: str, p: torch.Tensor) -> torch.Tensor:
         """θ − θ* in the shared scratch buffer (valid until the next call); fresh where it does not fit (fused)."""
-        if p.numel() > self._scratch.numel():
+        if p.numel() > self._scratch.numel() or _is_subclass(p):
             return torch.sub(p.detach().float(), self._anchor[k])
         s = self._scratch[: p.numel()].view(p.shape)
         return torch.sub(p.detach(), self._anchor[k], out=s)

@@ -1,0 +1,242 @@
+"""DDP and FSDP2 on 2 gloo ranks against one process: Fisher, SAMBAR steps, DCP resume, a killed rank.
+
+The ranks are real processes spawned by the tests (``torch.multiprocessing`` for the library
+checks; ``python -m sambar_cli`` with torchrun's environment for the kill test). One spawn does
+all library checks and writes its results as safetensors; the tests compare them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from sambar_artifacts import distributed as D
+from sambar_artifacts import finetune as ft
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.demos import load_demos, write_demos
+from sambar_artifacts.errors import TrainingError
+from sambar_artifacts.methods import get_method
+
+from .factories import synthetic_demos
+
+# Odd sizes on purpose: uneven minibatch slices (4 + 5) and an uneven deal of Fisher batches (3 + 2).
+FISHER = dict(fisher_batches=5, fisher_batch_size=9, batch_size=9, seed=2)
+TRAIN = dict(steps=8, batch_size=9, fisher_batches=3, lr=1e-2, seed=3, checkpoint_every=5, log_every=4)
+SAMBAR = {"rho": 0.5}
+TOL = 1e-6  # relative, ‖a − b‖ / ‖b‖ per tensor
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rel(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    assert set(a) == set(b)
+    return max(float((a[k].double() - b[k].double()).norm() / b[k].double().norm().clamp_min(1e-30)) for k in b)
+
+
+def _stage_state(st: D.DistStage, env: D.DistEnv) -> dict[str, torch.Tensor]:
+    """θ and the method's tensors (u, θ*, q), whole, on rank 0."""
+    out = {f"w.{k}": v for k, v in D.full_state_on_main(st.model, env).items()}
+    out.update({f"m.{k}": v for k, v in D.gather_to_main(st.method.state_tensors(), env).items()})
+    return out
+
+
+def _worker(rank: int, world: int, port: int, root: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo")
+    root_p = Path(root)
+    parent, demos = Bundle.load(root_p / "pre"), load_demos(root_p / "new-demos")
+    for strategy in ("ddp", "fsdp"):
+        for gran in ("batch", "sample"):
+            omega, prov = D.fisher_distributed(parent, demos, ft.TrainConfig(granularity=gran, **FISHER), strategy=strategy)
+            if rank == 0:
+                save_file(omega, str(root_p / f"fisher-{strategy}-{gran}.safetensors"))
+                (root_p / f"fisher-{strategy}-{gran}.json").write_text(json.dumps(prov))
+            else:
+                assert omega == {}
+    cfg = ft.TrainConfig(**TRAIN)
+    for strategy in ("ddp", "fsdp"):
+        env = D.init(strategy)
+        for resume in (False, True):
+            st = D.prepare_finetune(parent, demos, task="c-v3", instruction=None, method="sambar", method_params=SAMBAR, config=cfg, env=env)
+            D.train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, env, fingerprint=st.fingerprint, checkpoint_dir=root_p / f"ck-{strategy}", resume=resume)
+            state = _stage_state(st, env)
+            if rank == 0:
+                save_file(state, str(root_p / f"{'resumed' if resume else 'final'}-{strategy}.safetensors"))
+    dist.destroy_process_group()
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A pretrained bundle, a new task's demos, and the results of one 2-rank spawn."""
+    root = tmp_path_factory.mktemp("dist")
+    pre = synthetic_demos({"a-v3": "do task a", "b-v3": "do task b"}, episodes=2, length=12)
+    new = synthetic_demos({"c-v3": "do task c"}, episodes=2, length=12, seed=7)
+    write_demos(root / "new-demos", list(new.episodes()))
+    ft.pretrain(pre, out=root / "pre", config=ft.TrainConfig(steps=30, lr=1e-3, fisher_batches=2, batch_size=16), policy_config={"hidden": [16, 16]})
+    torch.multiprocessing.spawn(_worker, args=(2, _free_port(), str(root)), nprocs=2, join=True)
+    return root
+
+
+def _single_stage(root: Path) -> dict[str, torch.Tensor]:
+    """SAMBAR in one process with the combined (global) minibatch: the reference."""
+    cfg = ft.TrainConfig(**TRAIN)
+    parent, demos = Bundle.load(root / "pre"), load_demos(root / "new-demos")
+    family, model = ft.load_policy(parent)
+    torch.manual_seed(cfg.seed)
+    data = family.dataset(model, demos.observations, demos.actions, ft._frame_instructions(demos))
+    omega = ft.task_importance(family, model, data, cfg)
+    m = get_method("sambar", **SAMBAR)
+    m.start(model, {k: p.detach().clone() for k, p in model.named_parameters() if p.requires_grad}, parent.importance.to_dict(), omega)
+    ft.train_stage(model, family.loss, ft.Sampler(data, cfg.batch_size, cfg.seed), m, cfg)
+    out = {f"w.{k}": v.detach().clone() for k, v in model.state_dict().items()}
+    out.update({f"m.{k}": v.detach().clone() for k, v in m.state_tensors().items()})
+    return out
+
+
+@pytest.mark.parametrize("gran", ["batch", "sample"])
+def test_fisher_under_ddp_and_fsdp_equals_one_process(world, gran):
+    single, _ = ft.fisher(world / "pre", world / "new-demos", ft.TrainConfig(granularity=gran, **FISHER))
+    for strategy in ("ddp", "fsdp"):
+        omega = load_file(str(world / f"fisher-{strategy}-{gran}.safetensors"))
+        assert all(v.dtype == torch.float32 for v in omega.values())
+        assert _rel(omega, single) <= TOL, (strategy, gran, _rel(omega, single))
+        prov = json.loads((world / f"fisher-{strategy}-{gran}.json").read_text())
+        assert prov["distributed"] == {"strategy": strategy, "world_size": 2, "nnodes": 1, "backend": "gloo", "precision": "fp32"}
+        assert prov["granularity"] == gran and prov["num_batches"] == 5 and prov["batch_size"] == 9
+
+
+def test_squaring_the_averaged_gradient_would_be_wrong(world):
+    """The check above can fail: Ω from averaged gradients of different minibatches is far off."""
+    cfg = ft.TrainConfig(**FISHER)
+    parent, demos = Bundle.load(world / "pre"), load_demos(world / "new-demos")
+    family, model = ft.load_policy(parent)
+    data = family.dataset(model, demos.observations, demos.actions, ft._frame_instructions(demos))
+    batches = ft.importance_batches(data, cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    acc = [torch.zeros_like(p) for p in params]
+    for a, b in zip(batches[0::2], batches[1::2]):  # what DDP would hand back for two ranks
+        ga = torch.autograd.grad(family.loss(model, a), params)
+        gb = torch.autograd.grad(family.loss(model, b), params)
+        for t, x, y in zip(acc, ga, gb):
+            t.add_(((x + y) / 2).square())
+    good = load_file(str(world / "fisher-ddp-batch.safetensors"))
+    wrong = {k: t / 2 for (k, _), t in zip([(k, p) for k, p in model.named_parameters() if p.requires_grad], acc)}
+    assert _rel(wrong, good) > 0.1
+
+
+def test_sambar_steps_under_ddp_equal_one_process_and_fsdp_equals_ddp(world):
+    single = _single_stage(world)
+    ddp = load_file(str(world / "final-ddp.safetensors"))
+    fsdp = load_file(str(world / "final-fsdp.safetensors"))
+    assert any(k.startswith("m.u.") for k in ddp) and any(k.startswith("m.anchor.") for k in ddp) and any(k.startswith("m.q.") for k in ddp)
+    weights = [k for k in single if k.startswith("w.")]
+    start = Bundle.load(world / "pre").state_dict()
+    assert max(float((single[k] - start[k[2:]]).abs().max()) for k in weights) > 1e-3  # it trained
+    for name, got in (("ddp", ddp), ("fsdp", fsdp)):
+        theta = {k: got[k] for k in weights}
+        u = {k: got[k] for k in got if k.startswith("m.u.")}
+        assert _rel(theta, {k: single[k] for k in weights}) <= TOL, name
+        assert _rel(u, {k: single[k] for k in u}) <= 1e-5, (name, _rel(u, {k: single[k] for k in u}))
+    assert _rel(fsdp, ddp) <= 1e-5
+
+
+def test_dcp_resume_is_bitwise_and_survives_a_change_of_world_size(world, monkeypatch):
+    for strategy in ("ddp", "fsdp"):
+        final = load_file(str(world / f"final-{strategy}.safetensors"))
+        resumed = load_file(str(world / f"resumed-{strategy}.safetensors"))
+        assert set(final) == set(resumed)
+        assert all(torch.equal(final[k], resumed[k]) for k in final), strategy
+        meta = json.loads((world / f"ck-{strategy}" / "state.json").read_text())
+        assert meta["step"] == 5 and meta["distributed"]["world_size"] == 2
+    # The 2-rank FSDP2 checkpoint, resumed by one rank (resharded by DCP).
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
+    monkeypatch.setenv("MASTER_PORT", str(_free_port()))
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    env = D.init("fsdp")
+    try:
+        cfg = ft.TrainConfig(**TRAIN)
+        st = D.prepare_finetune(Bundle.load(world / "pre"), load_demos(world / "new-demos"), task="c-v3", instruction=None, method="sambar", method_params=SAMBAR, config=cfg, env=env)
+        ck = world / "ck-fsdp-copy"
+        shutil.copytree(world / "ck-fsdp", ck)
+        D.train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, env, fingerprint=st.fingerprint, checkpoint_dir=ck, resume=True)
+        one = _stage_state(st, env)
+    finally:
+        D.shutdown(env)
+    assert _rel(one, load_file(str(world / "final-fsdp.safetensors"))) <= 1e-5
+
+
+def test_strategy_errors_are_one_line():
+    with pytest.raises(TrainingError, match="strategy must be one of"):
+        D.check_strategy("zero3")
+    with pytest.raises(TrainingError, match="precision='bf16' needs strategy"):
+        D.check_strategy("none", "bf16")
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")}
+    r = subprocess.run([sys.executable, "-c", "from sambar_artifacts.distributed import init; init('ddp')"], env=env, capture_output=True, text=True)
+    assert r.returncode != 0 and "needs the torchrun environment" in r.stderr and "torchrun --nproc-per-node" in r.stderr
+
+
+def _launch(args: list[str], port: int, world: int = 2) -> list[subprocess.Popen]:
+    procs = []
+    for rank in range(world):
+        env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank), "WORLD_SIZE": str(world),
+               "LOCAL_RANK": str(rank), "LOCAL_WORLD_SIZE": str(world)}
+        procs.append(subprocess.Popen([sys.executable, "-m", "sambar_cli", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    return procs
+
+
+def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(world, tmp_path):
+    out = tmp_path / "ft"
+    shutil.copytree(world / "pre", out)  # a previous bundle at the output path
+    before = Bundle.load(out).content_id
+    ckpt = tmp_path / "ft.ckpt"
+    args = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--steps", "1500",
+            "--batch-size", "8", "--fisher-batches", "2", "--checkpoint-every", "50", "--log-every", "50", "--out", str(out),
+            "--overwrite", "--no-progress", "--strategy", "ddp"]
+    procs = _launch(args, _free_port())
+    try:
+        deadline = time.monotonic() + 240
+        while not (ckpt / "state.json").exists():
+            assert time.monotonic() < deadline and all(p.poll() is None for p in procs), [p.communicate()[1][-2000:] for p in procs if p.poll() is not None]
+            time.sleep(0.02)
+        os.kill(procs[1].pid, signal.SIGKILL)
+        procs[1].wait()
+        try:
+            procs[0].wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            procs[0].kill()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.communicate()
+    assert procs[0].returncode != 0  # it did not finish: the survivor saw its peer die
+    assert Bundle.load(out).content_id == before and Bundle.load(out).verify() == []
+    meta = json.loads((ckpt / "state.json").read_text())
+    assert meta["step"] % 50 == 0 and meta["step"] < 1500 and list((ckpt / "shards").glob("*.safetensors"))
+    procs = _launch([*args, "--resume"], _free_port())
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    child = Bundle.load(out)
+    assert child.content_id != before and child.verify() == []
+    assert child.manifest.importance_provenance["distributed"] == {"strategy": "ddp", "world_size": 2, "nnodes": 1, "backend": "gloo", "precision": "fp32"}
+    steps = [json.loads(line)["step"] for line in (tmp_path / "ft.metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(50, 1501, 50))  # the resumed run continued the log where the checkpoint was
+    assert not ckpt.exists()
