@@ -83,15 +83,21 @@ def _worker(rank: int, world: int, port: int, root: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """A pretrained bundle, a new task's demos, and the results of one 2-rank spawn."""
+def inputs(tmp_path_factory):
+    """A pretrained bundle (with Ω̄) and a new task's demos on disk."""
     root = tmp_path_factory.mktemp("dist")
     pre = synthetic_demos({"a-v3": "do task a", "b-v3": "do task b"}, episodes=2, length=12)
     new = synthetic_demos({"c-v3": "do task c"}, episodes=2, length=12, seed=7)
     write_demos(root / "new-demos", list(new.episodes()))
     ft.pretrain(pre, out=root / "pre", config=ft.TrainConfig(steps=30, lr=1e-3, fisher_batches=2, batch_size=16), policy_config={"hidden": [16, 16]})
-    torch.multiprocessing.spawn(_worker, args=(2, _free_port(), str(root)), nprocs=2, join=True)
     return root
+
+
+@pytest.fixture(scope="module")
+def world(inputs):
+    """``inputs`` plus the results of one 2-rank spawn (every library check)."""
+    torch.multiprocessing.spawn(_worker, args=(2, _free_port(), str(inputs)), nprocs=2, join=True)
+    return inputs
 
 
 def _single_stage(root: Path) -> dict[str, torch.Tensor]:
@@ -202,13 +208,14 @@ def _launch(args: list[str], port: int, world: int = 2) -> list[subprocess.Popen
     return procs
 
 
-def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(world, tmp_path):
+def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(inputs, tmp_path):
+    world = inputs
     out = tmp_path / "ft"
     shutil.copytree(world / "pre", out)  # a previous bundle at the output path
     before = Bundle.load(out).content_id
     ckpt = tmp_path / "ft.ckpt"
-    args = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--steps", "1500",
-            "--batch-size", "8", "--fisher-batches", "2", "--checkpoint-every", "50", "--log-every", "50", "--out", str(out),
+    args = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--steps", "600",
+            "--batch-size", "8", "--fisher-batches", "2", "--checkpoint-every", "25", "--out", str(out),
             "--overwrite", "--no-progress", "--strategy", "ddp"]
     procs = _launch(args, _free_port())
     try:
@@ -230,7 +237,7 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(w
     assert procs[0].returncode != 0  # it did not finish: the survivor saw its peer die
     assert Bundle.load(out).content_id == before and Bundle.load(out).verify() == []
     meta = json.loads((ckpt / "state.json").read_text())
-    assert meta["step"] % 50 == 0 and meta["step"] < 1500 and list((ckpt / "shards").glob("*.safetensors"))
+    assert meta["step"] % 25 == 0 and meta["step"] < 600 and list((ckpt / "shards").glob("*.safetensors"))
     procs = _launch([*args, "--resume"], _free_port())
     outs = [p.communicate(timeout=600) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
@@ -238,5 +245,5 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(w
     assert child.content_id != before and child.verify() == []
     assert child.manifest.importance_provenance["distributed"] == {"strategy": "ddp", "world_size": 2, "nnodes": 1, "backend": "gloo", "precision": "fp32"}
     steps = [json.loads(line)["step"] for line in (tmp_path / "ft.metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(50, 1501, 50))  # the resumed run continued the log where the checkpoint was
+    assert steps == list(range(50, 601, 50))  # the resumed run continued the log where the checkpoint was
     assert not ckpt.exists()
