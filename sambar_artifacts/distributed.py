@@ -85,7 +85,7 @@ class DistEnv:
         nnodes: Number of nodes (world size / local world size).
         device: ``cuda:<local_rank>`` with NCCL, ``cpu`` with gloo.
         backend: ``nccl`` or ``gloo``.
-        precision: ``fp32``, or ``bf16`` (FSDP2 ``MixedPrecisionPolicy``; autocast under DDP).
+        precision: ``fp32``, or ``bf16`` (FSDP2 ``MixedPrecisionPolicy`` plus autocast; autocast under DDP).
         owns_group: This module initialised the process group (and destroys it).
     """
 
@@ -203,7 +203,9 @@ def rank_batches(batches: Sequence[Batch], env: DistEnv) -> list[Batch]:
 
 
 def _autocast(env: DistEnv) -> contextlib.AbstractContextManager[Any]:
-    if env.precision == "bf16" and env.strategy == "ddp":
+    # Under FSDP2 too: parameters arrive in bf16, but a model may mix them with fp32 buffers
+    # (normalization statistics), which autocast reconciles.
+    if env.precision == "bf16":
         return torch.autocast(device_type=env.device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
@@ -363,7 +365,8 @@ def importance_sharded(model: nn.Module, loss_fn: LossFn, batches: Sequence[Batc
     model.zero_grad(set_to_none=True)
     for i, batch in enumerate(batches):
         local, scale = split_batch(batch, env)
-        loss = loss_fn(model, local)
+        with _autocast(env):
+            loss = loss_fn(model, local)
         value = _global_loss(loss.detach() * scale, env)
         if not math.isfinite(value):
             raise TrainingError(f"importance: loss is {value} on batch {i}; cannot estimate importance")
