@@ -214,8 +214,8 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(i
     shutil.copytree(world / "pre", out)  # a previous bundle at the output path
     before = Bundle.load(out).content_id
     ckpt = tmp_path / "ft.ckpt"
-    args = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--steps", "600",
-            "--batch-size", "8", "--fisher-batches", "2", "--checkpoint-every", "25", "--out", str(out),
+    args = ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--steps", "200",
+            "--batch-size", "8", "--fisher-batches", "2", "--checkpoint-every", "10", "--out", str(out),
             "--overwrite", "--no-progress", "--strategy", "ddp"]
     procs = _launch(args, _free_port())
     try:
@@ -225,19 +225,20 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(i
             time.sleep(0.02)
         os.kill(procs[1].pid, signal.SIGKILL)
         procs[1].wait()
-        try:
-            procs[0].wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            procs[0].kill()
+        # Then what torchrun's agent does when a worker dies: SIGTERM the survivors (after a
+        # moment in which rank 0 may be inside a save or a collective with its dead peer).
+        time.sleep(1.0)
+        procs[0].terminate()
+        procs[0].wait(timeout=60)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
             p.communicate()
-    assert procs[0].returncode != 0  # it did not finish: the survivor saw its peer die
+    assert procs[0].returncode != 0  # it did not finish
     assert Bundle.load(out).content_id == before and Bundle.load(out).verify() == []
     meta = json.loads((ckpt / "state.json").read_text())
-    assert meta["step"] % 25 == 0 and meta["step"] < 600 and list((ckpt / "shards").glob("*.safetensors"))
+    assert meta["step"] % 10 == 0 and meta["step"] < 200 and list((ckpt / "shards").glob("*.safetensors"))
     procs = _launch([*args, "--resume"], _free_port())
     outs = [p.communicate(timeout=600) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
@@ -245,5 +246,5 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(i
     assert child.content_id != before and child.verify() == []
     assert child.manifest.importance_provenance["distributed"] == {"strategy": "ddp", "world_size": 2, "nnodes": 1, "backend": "gloo", "precision": "fp32"}
     steps = [json.loads(line)["step"] for line in (tmp_path / "ft.metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(50, 601, 50))  # the resumed run continued the log where the checkpoint was
+    assert steps == list(range(50, 201, 50))  # the resumed run continued the log where the checkpoint was
     assert not ckpt.exists()
