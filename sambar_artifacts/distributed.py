@@ -58,7 +58,7 @@ from torch import nn
 
 from .atomic import atomic_dir
 from .errors import SambarError, TrainingError
-from .importance import _accumulate_per_sample, _check_finite, accumulate_importance
+from .importance import _accumulate_per_sample, _check_finite
 
 STRATEGIES = ("none", "ddp", "fsdp")
 PRECISIONS = ("fp32", "bf16")
