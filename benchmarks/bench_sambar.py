@@ -93,17 +93,22 @@ def build(name: str, seed: int = 0):
     """(model, loss_fn, make_batch(rng) -> batch) for a model name."""
     torch.manual_seed(seed)
     if name == "mlp-gaussian":
-        from sambar_artifacts.policies import get_family
+        from sambar_artifacts.data import DemoSet
+        from sambar_artifacts.policies import FeatureType, PolicyFeature, get_family
 
         family = get_family("mlp-gaussian")
-        model = family.build(family.default_config(39, 4))
+        features = {"observation.state": PolicyFeature(FeatureType.STATE, (39,)), "action": PolicyFeature(FeatureType.ACTION, (4,))}
+        model = family.build(family.default_config(features))
         words = ["reach", "push", "pick", "place", "open", "close", "drawer", "door", "window", "button", "the", "red", "puck"]
 
         def make_batch(rng: np.random.Generator):
             obs = rng.standard_normal((BATCH, 39)).astype(np.float32)
             act = rng.uniform(-1, 1, (BATCH, 4)).astype(np.float32)
             instr = [" ".join(rng.choice(words, 4)) for _ in range(BATCH)]
-            return family.dataset(model, obs, act, instr)
+            table = list(dict.fromkeys(instr))
+            # One frame per episode: the batch is every frame of a tiny demo set.
+            demo = DemoSet(obs, act, np.arange(BATCH), np.array([table.index(s) for s in instr]), table)
+            return family.batches(model, demo)[torch.arange(BATCH)]
 
         return model, family.loss, make_batch
     if name == "mlp-21m":

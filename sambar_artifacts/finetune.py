@@ -26,11 +26,13 @@ from torch import nn
 
 from .atomic import atomic_dir
 from .bundle import Bundle, TaskCount, task_entry
-from .demos import DemoSet, load_demos
+from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
 from .importance import accumulate_importance, estimate_importance
 from .methods import Method, get_method
-from .policies import PolicyFamily, get_family
+from .policies import FrameBatches, PolicyFamily, PolicyFeature, build_policy, get_family
+from .policies import check_demos_fit as _check_features
+from .policies.base import feature_type_of
 from .spec import canonical_json
 
 ProgressFn = Callable[[int, int, dict[str, float]], None]
@@ -86,46 +88,44 @@ class TrainConfig:
 # --------------------------------------------------------------------------- data
 
 
-def _frame_instructions(demos: DemoSet) -> list[str]:
-    return [demos.instructions[i] for i in demos.task_index.tolist()]
-
-
 class Sampler:
-    """Minibatches drawn uniformly with replacement from frame tensors, from a seeded generator.
+    """Minibatches of frames drawn uniformly with replacement, from a seeded generator.
 
-    With ``replay``, half of each batch comes from the replay tensors (co-training).
+    ``data`` is the family's :class:`FrameBatches` (episode-aware samples, indexed by frame).
+    With ``replay``, half of each batch comes from the replay samples (co-training).
     """
 
-    def __init__(self, data: Mapping[str, torch.Tensor], batch_size: int, seed: int, replay: Mapping[str, torch.Tensor] | None = None):
+    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None):
         self.data = data
         self.replay = replay
         self.batch_size = batch_size
         self.generator = torch.Generator().manual_seed(seed)
-        self.n = len(next(iter(data.values())))
+        self.n = len(data)
         if self.n == 0:
             raise DemoError("the demo set has no frames")
 
     def __next__(self) -> dict[str, torch.Tensor]:
         if self.replay is None:
             idx = torch.randint(self.n, (self.batch_size,), generator=self.generator)
-            return {k: v[idx] for k, v in self.data.items()}
+            return self.data[idx]
         half = self.batch_size // 2
-        m = len(next(iter(self.replay.values())))
+        m = len(self.replay)
         a = torch.randint(self.n, (self.batch_size - half,), generator=self.generator)
         b = torch.randint(m, (half,), generator=self.generator)
-        return {k: torch.cat([self.data[k][a], self.replay[k][b]]) for k in self.data}
+        first, second = self.data[a], self.replay[b]
+        return {k: torch.cat([first[k], second[k]]) for k in first}
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         return self
 
 
-def importance_batches(data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> list[dict[str, torch.Tensor]]:
+def importance_batches(data: FrameBatches, cfg: TrainConfig) -> list[dict[str, torch.Tensor]]:
     """The N_B minibatches IMPORTANCE(θ, D) draws, from their own seeded stream."""
     sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003)
     return [next(sampler) for _ in range(cfg.fisher_batches)]
 
 
-def task_importance(family: PolicyFamily, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
+def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig) -> dict[str, torch.Tensor]:
     """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
@@ -295,34 +295,42 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
 # --------------------------------------------------------------------------- bundle level
 
 
-def load_policy(bundle: Bundle) -> tuple[PolicyFamily, nn.Module]:
+def load_policy(bundle: Bundle, *, trust_remote_code: bool = False) -> tuple[PolicyFamily, nn.Module]:
     """Rebuild a bundle's policy module and load its weights (strictly).
 
     Parameters without an importance entry are frozen when the bundle has importance (SPEC §2).
+
+    Args:
+        bundle: A loaded bundle.
+        trust_remote_code: Allow a ``policy.family`` of the form ``"module:factory"`` that is
+            neither built in nor installed (importing it runs code named by the bundle).
     """
-    family = get_family(bundle.policy["family"])
-    model = family.build(bundle.policy["config"])
+    family = get_family(bundle.policy["family"], trust_remote_code=trust_remote_code)
+    model = build_policy(family, bundle.policy["config"])
     state = bundle.state_dict()
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise SambarError(f"{bundle.path}: weights do not fit the {family.name} policy (missing {missing[:3]}, unexpected {unexpected[:3]})")
-    if bundle.importance is not None:
-        covered = set(bundle.importance)
-        for k, p in model.named_parameters():
-            p.requires_grad_(k in covered)
+    covered = set(bundle.importance) if bundle.importance is not None else set(family.trainable(model))
+    for k, p in model.named_parameters():
+        p.requires_grad_(k in covered)
     return family, model
 
 
 def check_demos_fit(family: PolicyFamily, config: dict[str, Any], demos: DemoSet) -> None:
-    """Refuse demos whose state/action sizes do not match the policy."""
-    obs_dim, act_dim = family.io_dims(config)
-    where = demos.path or "demos"
-    if demos.obs_dim != obs_dim:
-        raise DemoError(f"{where}: observation size {demos.obs_dim} does not match the policy's {obs_dim}")
-    if demos.act_dim != act_dim:
-        raise DemoError(f"{where}: action size {demos.act_dim} does not match the policy's {act_dim}")
-    if demos.num_frames == 0:
-        raise DemoError(f"{where}: the demo set is empty")
+    """Refuse demos that lack a feature the policy reads or whose shapes do not match it."""
+    _check_features(family, config, demos)
+
+
+def demo_features(demos: DemoSet) -> dict[str, PolicyFeature]:
+    """A demo set's data features as policy features (images as ``(C, H, W)``)."""
+    out = {}
+    for key in demos.feature_keys:
+        shape = tuple(demos.features[key]["shape"])
+        if demos.features[key]["dtype"] in ("image", "video"):
+            shape = (shape[2], shape[0], shape[1])
+        out[key] = PolicyFeature(feature_type_of(key), shape)
+    return out
 
 
 def _fingerprint(*parts: Any) -> str:
@@ -344,6 +352,7 @@ def finetune(
     overwrite: bool = False,
     resume: bool = False,
     progress: ProgressFn | None = None,
+    trust_remote_code: bool = False,
 ) -> Bundle:
     """Learn one new task into a bundle: Ωᵢ, the method's training stage, Ω̄ update (eq. 11).
 
@@ -362,6 +371,7 @@ def finetune(
         overwrite: Replace an existing ``out``.
         resume: Continue from ``OUT.ckpt/``.
         progress: Called as ``progress(step, total, metrics)``.
+        trust_remote_code: Allow a ``"module:factory"`` policy family named by the bundle.
 
     Returns:
         The saved new bundle: weights θ*ᵢ, Ω̄ᵢ, the task appended (count m+i), lineage → parent.
@@ -385,14 +395,14 @@ def finetune(
         if replay is None:
             raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
         replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
-    family, model = load_policy(parent)
+    family, model = load_policy(parent, trust_remote_code=trust_remote_code)
     check_demos_fit(family, parent.policy["config"], demo_set)
     torch.manual_seed(config.seed)
-    data = family.dataset(model, demo_set.observations, demo_set.actions, _frame_instructions(demo_set))
+    data = family.batches(model, demo_set)
     replay_data = None
     if replay_set is not None:
         check_demos_fit(family, parent.policy["config"], replay_set)
-        replay_data = family.dataset(model, replay_set.observations, replay_set.actions, _frame_instructions(replay_set))
+        replay_data = family.batches(model, replay_set)
     prior = parent.importance.to_dict() if parent.importance is not None else None
     omega = task_importance(family, model, data, config) if prior is not None else None
     # The method may train another module (LoRA: the policy wrapped with adapters).
@@ -434,13 +444,18 @@ def finetune(
     return child
 
 
-def fisher(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig()) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``)."""
+def fisher(
+    bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig = TrainConfig(), *, trust_remote_code: bool = False
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Ω of a demo set for a bundle's policy, and its provenance (for ``sambar fisher``).
+
+    ``trust_remote_code`` allows a ``"module:factory"`` policy family named by the bundle.
+    """
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-    family, model = load_policy(b)
+    family, model = load_policy(b, trust_remote_code=trust_remote_code)
     check_demos_fit(family, b.policy["config"], demo_set)
-    data = family.dataset(model, demo_set.observations, demo_set.actions, _frame_instructions(demo_set))
+    data = family.batches(model, demo_set)
     omega = task_importance(family, model, data, config)
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
 
@@ -455,22 +470,28 @@ def pretrain(
     overwrite: bool = False,
     progress: ProgressFn | None = None,
     importance_progress: Callable[[int, int], None] | None = None,
+    trust_remote_code: bool = False,
 ) -> Bundle:
     """Multi-task BC of a new policy on m tasks, then Ω̄₀ = the mean of the per-task importances.
 
     This is "the importance released with the pretrained model": each task's Ω is estimated as
     in :func:`finetune` (N_B minibatches of that task's demos at the final weights), and m is
-    recorded so the first finetuning weights Ω̄₀ by m (eq. 11).
+    recorded so the first finetuning weights Ω̄₀ by m (eq. 11). The family's ``trainable``
+    parameters train; the others are frozen and get no importance. ``trust_remote_code``
+    allows a ``"module:factory"`` ``family_name``.
     """
     out = Path(out)
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
-    family = get_family(family_name)
-    cfg = family.default_config(demos.obs_dim, demos.act_dim, **dict(policy_config or {}))
+    family = get_family(family_name, trust_remote_code=trust_remote_code)
+    cfg = family.default_config(demo_features(demos), **dict(policy_config or {}))
     torch.manual_seed(config.seed)
-    model = family.build(cfg)
-    family.fit_normalization(model, demos.observations, demos.actions)
-    data = family.dataset(model, demos.observations, demos.actions, _frame_instructions(demos))
+    model = build_policy(family, cfg)
+    trainable = family.trainable(model)
+    for k, p in model.named_parameters():
+        p.requires_grad_(k in trainable)  # frozen modules get no importance
+    family.fit_normalization(model, demos)
+    data = family.batches(model, demos)
     sampler = Sampler(data, config.batch_size, config.seed)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = train_stage(model, family.loss, sampler, get_method("sft"), config, metrics_path=out.parent / f"{out.name}.metrics.jsonl", progress=progress)
@@ -478,7 +499,7 @@ def pretrain(
     per_task: list[dict[str, torch.Tensor]] = []
     for i, name in enumerate(names):
         sub = demos.subset([name])
-        sub_data = family.dataset(model, sub.observations, sub.actions, _frame_instructions(sub))
+        sub_data = family.batches(model, sub)
         per_task.append(task_importance(family, model, sub_data, config))
         if importance_progress:
             importance_progress(i + 1, len(names))

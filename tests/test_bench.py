@@ -16,18 +16,19 @@ from typer.testing import CliRunner
 from sambar_artifacts.bench import parse_method
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.methods import METHODS, get_method
-from sambar_artifacts.policies import get_family
+from sambar_artifacts.policies import FeatureType, PolicyFeature, get_family
 
 
 def _model():
     fam = get_family("mlp-gaussian")
     torch.manual_seed(0)
-    return fam, fam.build(fam.default_config(39, 4))
+    features = {"observation.state": PolicyFeature(FeatureType.STATE, (39,)), "action": PolicyFeature(FeatureType.ACTION, (4,))}
+    return fam, fam.build(fam.default_config(features))
 
 
 def _batch():
     g = torch.Generator().manual_seed(1)
-    return {"obs": torch.randn(16, 39, generator=g), "text": torch.randn(16, 64, generator=g), "action": torch.randn(16, 4, generator=g)}
+    return {"observation.state": torch.randn(16, 39, generator=g), "text": torch.randn(16, 64, generator=g), "action": torch.randn(16, 4, generator=g)}
 
 
 def test_parse_method():

@@ -11,14 +11,29 @@ import functools
 import hashlib
 import math
 import re
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from ..errors import SambarError
-from . import PolicyFamily
+from .base import (
+    ACTION,
+    OBS_STATE,
+    Actor,
+    FeatureType,
+    FrameBatches,
+    PolicyFamily,
+    PolicyFeature,
+    TensorFrames,
+    features_from_json,
+    features_to_json,
+)
+
+if TYPE_CHECKING:
+    from ..data import DemoSet
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -64,28 +79,64 @@ class MLPGaussian(nn.Module):
         return self.mean(h), self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
 
 
+def _dims(config: Mapping[str, Any]) -> tuple[int, int]:
+    """(state size, action size) of a config; bundles written before the typed features carry obs_dim/act_dim."""
+    if "obs_dim" in config or "act_dim" in config:
+        return int(config["obs_dim"]), int(config["act_dim"])
+    inputs = features_from_json(config["input_features"], "policy config input_features")
+    outputs = features_from_json(config["output_features"], "policy config output_features")
+    return inputs[OBS_STATE].shape[0], outputs[ACTION].shape[0]
+
+
+class MLPGaussianActor(Actor):
+    """The mean action of each observation (no per-slot state, so reset is a no-op)."""
+
+    def __init__(self, family: MLPGaussianFamily, model: MLPGaussian, num_envs: int):
+        super().__init__(num_envs)
+        self.family, self.model = family, model
+
+    @torch.no_grad()
+    def select_action(self, observation: Mapping[str, np.ndarray], instructions: Sequence[str], env_indices: Sequence[int] | None = None) -> np.ndarray:
+        obs = torch.from_numpy(np.array(observation[OBS_STATE], dtype=np.float32))  # a copy: rollout buffers may be read-only
+        mean, _ = self.model(obs, self.family._text(self.model, list(instructions)))
+        return mean.clamp(-1.0, 1.0).numpy()
+
+
 class MLPGaussianFamily(PolicyFamily):
-    """``mlp-gaussian``: the embedded default's policy (Meta-World state, 4-D actions)."""
+    """``mlp-gaussian``: the embedded default's policy (``observation.state`` in, ``action`` out)."""
 
     name = "mlp-gaussian"
     loss_name = "gaussian-nll"
 
-    def default_config(self, obs_dim: int, act_dim: int, **overrides: Any) -> dict[str, Any]:
-        cfg = {"obs_dim": obs_dim, "act_dim": act_dim, "text_dim": 64, "text_scale": 4.0, "hidden": [256, 256]}
+    def default_config(self, features: Mapping[str, PolicyFeature], **overrides: Any) -> dict[str, Any]:
+        state, action = features.get(OBS_STATE), features.get(ACTION)
+        if state is None or action is None or len(state.shape) != 1 or len(action.shape) != 1:
+            raise SambarError(f"mlp-gaussian needs a vector {OBS_STATE!r} and {ACTION!r}, got features {sorted(features)}")
+        cfg = {
+            "input_features": features_to_json({OBS_STATE: PolicyFeature(FeatureType.STATE, state.shape)}),
+            "output_features": features_to_json({ACTION: PolicyFeature(FeatureType.ACTION, action.shape)}),
+            "text_dim": 64,
+            "text_scale": 4.0,
+            "hidden": [256, 256],
+        }
         cfg.update(overrides)
         return cfg
 
     def build(self, config: dict[str, Any]) -> nn.Module:
         try:
-            model = MLPGaussian(int(config["obs_dim"]), int(config["act_dim"]), int(config.get("text_dim", 64)), tuple(int(h) for h in config.get("hidden", (256, 256))))
+            obs_dim, act_dim = _dims(config)
+            model = MLPGaussian(obs_dim, act_dim, int(config.get("text_dim", 64)), tuple(int(h) for h in config.get("hidden", (256, 256))))
             model.text_dim = int(config.get("text_dim", 64))
             model.text_scale = float(config.get("text_scale", 4.0))
             return model
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SambarError(f"policy config for mlp-gaussian is invalid ({exc!r}); it needs obs_dim, act_dim, text_dim, hidden") from None
+        except (KeyError, TypeError, ValueError, SambarError) as exc:
+            raise SambarError(f"policy config for mlp-gaussian is invalid ({exc!r}); it needs input_features[{OBS_STATE!r}], output_features['action'], text_dim, hidden") from None
 
-    def io_dims(self, config: dict[str, Any]) -> tuple[int, int]:
-        return int(config["obs_dim"]), int(config["act_dim"])
+    def input_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        return {OBS_STATE: PolicyFeature(FeatureType.STATE, (_dims(config)[0],))}
+
+    def output_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        return {ACTION: PolicyFeature(FeatureType.ACTION, (_dims(config)[1],))}
 
     def _text(self, model: MLPGaussian, instructions: list[str]) -> torch.Tensor:
         dim = model.text_dim
@@ -94,27 +145,28 @@ class MLPGaussianFamily(PolicyFamily):
         # Unit-norm embeddings are small next to standardized state; scale to a comparable range.
         return torch.from_numpy(np.stack(rows)) * model.text_scale if rows else torch.zeros(0, dim)
 
-    def dataset(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray, instructions: list[str]) -> dict[str, torch.Tensor]:
-        return {
-            "obs": torch.tensor(np.asarray(observations), dtype=torch.float32),  # copies: demo arrays may be read-only
-            "text": self._text(model, instructions),
-            "action": torch.tensor(np.asarray(actions), dtype=torch.float32),
-        }
+    def batches(self, model: nn.Module, demos: DemoSet, *, device: str | torch.device = "cpu") -> FrameBatches:
+        # Current frame only (delta_indices {}): small enough to hold every frame's tensors.
+        return TensorFrames({
+            OBS_STATE: torch.tensor(demos.observations, dtype=torch.float32, device=device),  # copies: demo arrays may be read-only
+            "text": self._text(model, demos.frame_instructions()).to(device),
+            ACTION: torch.tensor(demos.actions, dtype=torch.float32, device=device),
+        })
 
     def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        mean, log_std = model(batch["obs"], batch["text"])
-        z = (batch["action"] - mean) * torch.exp(-log_std)
-        nll = 0.5 * z.square() + log_std + 0.5 * math.log(2 * math.pi)
-        return nll.sum(-1).mean()
+        return self.per_sample_loss(model, batch).mean()
 
-    def fit_normalization(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray) -> None:
-        obs = torch.tensor(np.asarray(observations), dtype=torch.float32)
+    def per_sample_loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        mean, log_std = model(batch[OBS_STATE], batch["text"])
+        z = (batch[ACTION] - mean) * torch.exp(-log_std)
+        nll = 0.5 * z.square() + log_std + 0.5 * math.log(2 * math.pi)
+        return nll.sum(-1)
+
+    def fit_normalization(self, model: nn.Module, demos: DemoSet) -> None:
+        obs = torch.tensor(demos.observations, dtype=torch.float32)
         with torch.no_grad():
             model.obs_mean.copy_(obs.mean(0))
             model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
 
-    @torch.no_grad()
-    def act(self, model: nn.Module, observations: np.ndarray, instructions: list[str]) -> np.ndarray:
-        obs = torch.from_numpy(np.array(observations, dtype=np.float32))  # a copy: rollout buffers may be read-only
-        mean, _ = model(obs, self._text(model, list(instructions)))
-        return mean.clamp(-1.0, 1.0).numpy()
+    def actor(self, model: nn.Module, num_envs: int) -> Actor:
+        return MLPGaussianActor(self, model, num_envs)
