@@ -8,7 +8,6 @@ optimizer, method state, RNG, step) and resumes bit-identically.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -30,7 +29,7 @@ from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
 from .importance import accumulate_importance, estimate_importance
 from .methods import Method, get_method
-from .policies import FrameBatches, PolicyFamily, PolicyFeature, build_policy, get_family
+from .policies import FrameBatches, PolicyFamily, PolicyFeature, build_policy, get_family, load_policy, threads_for
 from .policies import check_demos_fit as _check_features
 from .policies.base import feature_type_of
 from .spec import canonical_json
@@ -228,19 +227,6 @@ def train_stage(
         return _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress)
 
 
-@contextlib.contextmanager
-def threads_for(model: nn.Module, threads: int | None) -> Iterator[None]:
-    """Set torch's intra-op threads for a model's size for the duration of a block."""
-    before = torch.get_num_threads()
-    if threads is None:
-        threads = 1 if sum(p.numel() for p in model.parameters()) < 2_000_000 else before
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress) -> StageResult:
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, lines = 0, 0
@@ -293,28 +279,6 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
 
 
 # --------------------------------------------------------------------------- bundle level
-
-
-def load_policy(bundle: Bundle, *, trust_remote_code: bool = False) -> tuple[PolicyFamily, nn.Module]:
-    """Rebuild a bundle's policy module and load its weights (strictly).
-
-    Parameters without an importance entry are frozen when the bundle has importance (SPEC §2).
-
-    Args:
-        bundle: A loaded bundle.
-        trust_remote_code: Allow a ``policy.family`` of the form ``"module:factory"`` that is
-            neither built in nor installed (importing it runs code named by the bundle).
-    """
-    family = get_family(bundle.policy["family"], trust_remote_code=trust_remote_code)
-    model = build_policy(family, bundle.policy["config"])
-    state = bundle.state_dict()
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise SambarError(f"{bundle.path}: weights do not fit the {family.name} policy (missing {missing[:3]}, unexpected {unexpected[:3]})")
-    covered = set(bundle.importance) if bundle.importance is not None else set(family.trainable(model))
-    for k, p in model.named_parameters():
-        p.requires_grad_(k in covered)
-    return family, model
 
 
 def check_demos_fit(family: PolicyFamily, config: dict[str, Any], demos: DemoSet) -> None:

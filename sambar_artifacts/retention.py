@@ -6,16 +6,15 @@ the math, and the record goes into the bundle's manifest.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
-
-import numpy as np
 
 from .bundle import Bundle
 from .errors import SambarError
 from .evaluate import result_record, retention_gate
-from .finetune import load_policy, threads_for
-from .sim import get_suite
+from .policies import check_suite_fit, load_policy, threads_for
+from .sim import evaluate, get_suite
 
 
 def select_tasks(bundle: Bundle, spec: str | Sequence[str], suite: Any) -> list[str]:
@@ -40,6 +39,7 @@ def evaluate_bundle(
     record: bool = True,
     progress: Callable[[int, int], None] | None = None,
     finetune_tasks: Sequence[str] | None = None,
+    trust_remote_code: bool = False,
 ) -> dict[str, Any]:
     """Roll out a bundle's policy and compute per-task SR, Pretrain / Finetune / Weighted Avg SR.
 
@@ -58,6 +58,7 @@ def evaluate_bundle(
         progress: ``progress(done_episodes, total_episodes)``.
         finetune_tasks: Count these as finetuning tasks instead of the ledger's (to compare a
             parent that has not learned a task yet with its children on equal terms).
+        trust_remote_code: Allow a ``"module:factory"`` policy family named by the bundle.
 
     Returns:
         The evaluation record (see :func:`sambar_artifacts.evaluate.result_record`).
@@ -67,20 +68,18 @@ def evaluate_bundle(
     """
     s = get_suite(suite)
     names = select_tasks(bundle, tasks, s)
-    family, model = load_policy(bundle)
-    obs_dim, act_dim = family.io_dims(bundle.policy["config"])
-    problem = s.check_policy_dims(obs_dim, act_dim)
+    family, model = load_policy(bundle, trust_remote_code=trust_remote_code)
+    config = bundle.policy["config"]
+    render = any(f.type.value == "VISUAL" for f in family.input_features(config).values())
+    problem = check_suite_fit(family, config, s.features(render))
     if problem:
         raise SambarError(f"{bundle.path}: policy cannot act in {suite}: {problem}")
     ledger = {t["name"]: t for t in bundle.tasks}
-    rename = {s.INSTRUCTIONS[n]: ledger[n]["instruction"] for n in names if n in ledger and ledger[n]["instruction"]}
+    told = {n: ledger[n]["instruction"] for n in names if n in ledger and ledger[n]["instruction"]}
     model.eval()
-
-    def act(obs: np.ndarray, instructions: list[str]) -> np.ndarray:
-        return family.act(model, obs, [rename.get(i, i) for i in instructions])
-
     with threads_for(model, None):
-        rollouts = s.evaluate(act, names, episodes, seeds, **({"workers": workers} if workers else {}), progress=progress)
+        rollouts = evaluate(s, functools.partial(family.actor, model), names, seeds, episodes, instructions=told,
+                            workers=workers, progress=progress, render=render)
     if finetune_tasks is None:
         finetune_tasks = [n for n in names if n in ledger and ledger[n]["role"] == "finetune"]
     finetune_tasks = [n for n in names if n in set(finetune_tasks)]

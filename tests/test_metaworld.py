@@ -50,7 +50,7 @@ def test_resolve_tasks():
     assert len(mw.resolve_tasks("all")) == 50
     assert mw.resolve_tasks("push-v3, reach-v3,push-v3") == ["push-v3", "reach-v3"]
     assert mw.resolve_tasks(["MT10", "hammer-v3"])[-1] == "hammer-v3"
-    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) pick-place-v2; valid: mt10, mt50, all or assembly-v3"):
+    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) pick-place-v2 \(did you mean 'pick-place-v3'\?\); valid: mt10, mt50, all or assembly-v3"):
         mw.resolve_tasks("reach-v3,pick-place-v2")
 
 
@@ -64,9 +64,12 @@ def test_policy_dims():
 
 def test_suite_registry():
     assert "metaworld" in list_suites()
-    assert get_suite("metaworld") is mw
-    with pytest.raises(SambarError, match="unknown simulator suite 'libero'; available: metaworld"):
-        get_suite("libero")
+    suite = get_suite("metaworld")
+    assert isinstance(suite, mw.MetaWorldSuite) and get_suite("metaworld") is suite
+    with pytest.raises(SambarError, match="unknown suite 'metaworl'; did you mean 'metaworld'"):
+        get_suite("metaworl")
+    with pytest.raises(SambarError, match="unknown Meta-World task.*reech-v3 .did you mean 'reach-v3'"):
+        suite.resolve_tasks("reech-v3")
 
 
 def test_env_dims_and_cached_model_identical_to_compiled():
@@ -186,7 +189,7 @@ def test_evaluate_accepts_torch_and_restores_threads():
 @pytest.mark.parametrize(
     "bad, match",
     [
-        (lambda obs, instr: np.zeros((len(obs), 3)), r"act_fn returned actions of shape \(1, 3\), expected \(1, 4\)"),
+        (lambda obs, instr: np.zeros((len(obs), 3)), r"returned actions of shape \(1, 3\), expected \(1, 4\)"),
         (lambda obs, instr: np.full((len(obs), 4), np.nan), "NaN"),
     ],
 )

@@ -27,11 +27,12 @@ from .base import (
     check_demos_fit,
     check_suite_fit,
 )
+from .loading import load_policy, threads_for
 from .registry import FAMILIES, build_policy, get_family, list_families
 
 __all__ = [
     "ACTION", "OBS_ENV_STATE", "OBS_IMAGES", "OBS_STATE",
     "FAMILIES", "ActionQueue", "Actor", "ChunkingActor", "FeatureType", "FrameBatches", "PolicyFamily",
     "PolicyFeature", "TensorFrames", "WindowFrames", "build_policy", "check_demos_fit", "check_suite_fit",
-    "get_family", "list_families",
+    "get_family", "list_families", "load_policy", "threads_for",
 ]

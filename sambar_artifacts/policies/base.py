@@ -21,12 +21,13 @@ from enum import Enum
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
-import torch
-from torch import nn
 
 from ..errors import DemoError, SambarError
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # torch is imported where tensors are made, so importing the contract stays cheap
+    import torch
+    from torch import nn
+
     from ..data import DemoSet
 
 OBS_STATE = "observation.state"
@@ -102,6 +103,8 @@ def features_from_json(data: Any, where: str) -> dict[str, PolicyFeature]:
 
 def image_to_tensor(images: np.ndarray) -> torch.Tensor:
     """uint8 ``(..., H, W, C)`` → float32 ``(..., C, H, W)`` in [0, 1]."""
+    import torch
+
     t = torch.from_numpy(np.ascontiguousarray(images))
     return t.movedim(-1, -3).to(torch.float32).div_(255.0)
 
@@ -151,6 +154,8 @@ class WindowFrames(FrameBatches):
     """
 
     def __init__(self, demos: DemoSet, keys: Sequence[str], deltas: Mapping[str, Sequence[int]] | None = None, *, device: str | torch.device = "cpu"):
+        import torch
+
         self.demos = demos
         self.keys = list(keys)
         self.deltas = {k: list(v) for k, v in (deltas or {}).items()}
@@ -163,6 +168,8 @@ class WindowFrames(FrameBatches):
         return self.demos.num_frames
 
     def __getitem__(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        import torch
+
         frames = np.asarray(idx.cpu().numpy() if torch.is_tensor(idx) else idx, dtype=np.int64)
         out: dict[str, torch.Tensor] = {}
         for key in dict.fromkeys([*self.keys, *self.deltas]):

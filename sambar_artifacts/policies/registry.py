@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-from torch import nn
+from typing import TYPE_CHECKING, Any
 
 from ..constants import POLICY_ENTRY_POINT_GROUP
 from ..errors import RegistryError, SambarError
 from ..registry import Registry
 from .base import PolicyFamily
+
+if TYPE_CHECKING:
+    from torch import nn
 
 FAMILIES: Registry[Any] = Registry("policy family", POLICY_ENTRY_POINT_GROUP)
 FAMILIES.add_lazy("mlp-gaussian", "sambar_artifacts.policies.builtin:MLPGaussianFamily")
@@ -45,6 +46,8 @@ def get_family(name: str, trust_remote_code: bool = False) -> PolicyFamily:
 
 def build_policy(family: PolicyFamily, config: dict[str, Any]) -> nn.Module:
     """``family.build(config)`` with the config attached as ``model.sambar_config`` (read by the default :meth:`PolicyFamily.batches`)."""
+    from torch import nn
+
     model = family.build(config)
     if not isinstance(model, nn.Module):
         raise SambarError(f"policy family {family.name!r}: build() returned {type(model).__name__}, not an nn.Module")
