@@ -15,7 +15,7 @@ from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
 from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
 from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
-from sambar_artifacts.sim import cached_demos, get_suite
+from sambar_artifacts.sim import cached_demos, get_suite, record_demos
 
 from ._common import StepProgress, console, err_console, handle_errors
 
@@ -62,7 +62,7 @@ def demos_generate(
     stage, close = _stage_bars(progress)
     try:
         for t in tasks:
-            eps, st = s.generate_demos(t, episodes, seed, progress=stage(f"demos {t}", episodes))
+            eps, st = record_demos(s, t, episodes, seed, progress=stage(f"demos {t}", episodes))
             all_eps += eps
             stats.append({k: v for k, v in st.items() if k != "goals"})
     finally:
@@ -90,6 +90,8 @@ def pretrain(
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    family: Annotated[str, typer.Option(help="Policy family of the new policy.")] = "mlp-gaussian",
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."""
     if out.exists() and not overwrite:
@@ -110,6 +112,7 @@ def pretrain(
         cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
         bundle = run_pretrain(
             demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]},
+            family_name=family, trust_remote_code=trust_remote_code,
             progress=lambda st, n, m: bar(st, n),
         )
     finally:
@@ -140,6 +143,7 @@ def eval_(
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG bar chart of per-task SR.")] = None,
     record: Annotated[bool, typer.Option(help="Record the evaluation in the bundle's manifest.")] = True,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."""
     b = Bundle.load(bundle)
@@ -147,14 +151,15 @@ def eval_(
     parent_rec = None
     try:
         rec = evaluate_bundle(b, suite=suite, tasks=tasks, episodes=episodes, seeds=seeds, workers=workers, record=record,
-                              progress=stage(f"evaluate {bundle.name}", 1))
+                              progress=stage(f"evaluate {bundle.name}", 1), trust_remote_code=trust_remote_code)
         if against is not None:
             parent = Bundle.load(against)
             parent_tasks = [t["name"] for t in parent.tasks if t["name"] in rec["per_task"]] or None
             parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes)
             if parent_rec is None:
                 parent_rec = evaluate_bundle(parent, suite=suite, tasks=parent_tasks or tasks, episodes=episodes, seeds=seeds,
-                                             workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1))
+                                             workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1),
+                                             trust_remote_code=trust_remote_code)
                 try:
                     parent.record_evaluation(parent_rec)
                 except OSError:

@@ -34,12 +34,13 @@ def fisher(
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    omega, prov = estimate_fisher(bundle, data, cfg)
+    omega, prov = estimate_fisher(bundle, data, cfg, trust_remote_code=trust_remote_code)
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
@@ -74,6 +75,7 @@ def finetune(
     allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
     cfg = TrainConfig(
@@ -85,6 +87,7 @@ def finetune(
         child = run_finetune(
             bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
             config=cfg, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=bar,
+            trust_remote_code=trust_remote_code,
         )
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)

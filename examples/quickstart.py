@@ -12,7 +12,7 @@ from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.demos import concat_demos, load_demos, write_demos
 from sambar_artifacts.finetune import TrainConfig, finetune, pretrain
 from sambar_artifacts.retention import evaluate_bundle
-from sambar_artifacts.sim import get_suite
+from sambar_artifacts.sim import get_suite, record_demos
 
 
 def main() -> None:
@@ -30,7 +30,7 @@ def main() -> None:
     for task in [*pretrain_tasks, new_task]:
         path = args.out / "demos" / task
         if not path.exists():
-            episodes, stats = suite.generate_demos(task, args.episodes, seed=0)
+            episodes, stats = record_demos(suite, task, args.episodes, seed=0)
             write_demos(path, episodes)
             print(f"{task}: kept {stats['kept']} of {stats['attempted']} expert episodes")
         sets[task] = load_demos(path)

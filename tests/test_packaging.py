@@ -19,7 +19,7 @@ def test_wheel_contains_library_cli_and_spec(tmp_path):
     assert r.returncode == 0, r.stderr
     (wheel,) = tmp_path.glob("sambar_artifacts-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for required in ("sambar_artifacts/bundle.py", "sambar_artifacts/policies/builtin.py", "sambar_artifacts/sim/metaworld.py",
+    for required in ("sambar_artifacts/bundle.py", "sambar_artifacts/policies/builtin.py", "sambar_artifacts/sim/metaworld/suite.py", "sambar_artifacts/data/read.py",
                      "sambar_cli/main.py", "sambar_spec/manifest.schema.json", "sambar_spec/SPEC.md", "sambar_spec/examples/finetuned.json"):
         assert required in names, required
     assert not any(n.startswith(("cli/", "spec/", "tests/")) for n in names)  # no generic top-level names
