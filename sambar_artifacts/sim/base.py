@@ -80,8 +80,11 @@ class Suite:
     def available(self, render: bool = False) -> None:
         """Raise (with an install hint) when the simulator, or its renderer, is not usable here."""
 
-    def __reduce__(self) -> Any:  # suites travel to worker processes by name
-        return (get_suite, (self.name,))
+    def __reduce__(self) -> Any:
+        # Registered suites travel to worker processes by name; others by their class.
+        if self.name in SUITES:
+            return (get_suite, (self.name,))
+        return (type(self), ())
 
 
 SUITES: Registry[Any] = Registry("suite", SUITE_ENTRY_POINT_GROUP)
