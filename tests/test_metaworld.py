@@ -218,3 +218,27 @@ def test_script_without_main_guard_does_not_rerun_in_workers(tmp_path: Path):
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("START") == 1 and "RESULT [True]" in out.stdout
+
+
+def test_render_gives_images_or_a_clear_error():
+    from sambar_artifacts.policies import Actor
+    from sambar_artifacts.sim import evaluate
+
+    class ShapeActor(Actor):
+        shapes: set = set()
+
+        def select_action(self, observation, instructions, env_indices=None):
+            ShapeActor.shapes.add(observation["observation.images.corner"].shape[1:])
+            return np.zeros((len(instructions), mw.ACT_DIM), np.float32)
+
+    suite = get_suite("metaworld")
+    assert "observation.images.corner" in suite.features(render=True) and len(suite.features()) == 2
+    try:
+        mw.check_rendering()
+    except SambarError as exc:  # no GPU EGL / no libosmesa on this machine
+        assert "MUJOCO_GL=egl" in str(exc) and "\n" not in str(exc)
+        with pytest.raises(SambarError, match="MUJOCO_GL=osmesa"):
+            evaluate(suite, ShapeActor, "reach-v3", seeds=[0], episodes=1, workers=1, render=True)
+        return
+    evaluate(suite, ShapeActor, "reach-v3", seeds=[0], episodes=1, workers=1, render=True)
+    assert ShapeActor.shapes == {(128, 128, 3)}
