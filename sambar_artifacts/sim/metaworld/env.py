@@ -30,6 +30,7 @@ backend: ``MUJOCO_GL=egl`` (a GPU) or ``MUJOCO_GL=osmesa`` (software; the libosm
 from __future__ import annotations
 
 import copy
+import functools
 import warnings
 import zlib
 from typing import Any
@@ -150,17 +151,42 @@ def sample_goals(task: str, stream: int | str, seed: int, episodes: int) -> np.n
 
 
 
-def check_rendering() -> None:
-    """Raise with :data:`RENDER_HINT` when MuJoCo cannot render offscreen in this process."""
-    try:
-        import mujoco
+_PROBE = """
+import mujoco
+m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom type='sphere' size='.1'/></worldbody></mujoco>")
+r = mujoco.Renderer(m, 8, 8)
+r.update_scene(mujoco.MjData(m))
+r.render()
+"""
 
-        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom type='sphere' size='.1'/></worldbody></mujoco>")
-        with mujoco.Renderer(model, 8, 8) as r:
-            r.update_scene(mujoco.MjData(model))
-            r.render()
-    except Exception as exc:  # GL backends fail in many ways (EGLError, AttributeError, ...)
-        raise SambarError(f"{RENDER_HINT}; it failed here ({type(exc).__name__}: {str(exc)[:120] or 'no message'})") from None
+
+def check_rendering() -> None:
+    """Raise with :data:`RENDER_HINT` when MuJoCo cannot render offscreen here.
+
+    Probed in a subprocess: a missing GL backend can abort the whole process (GLFW without a
+    display), which must not take the caller down.
+    """
+    import os
+
+    problem = _render_problem(os.environ.get("MUJOCO_GL"))
+    if problem:
+        raise SambarError(f"{RENDER_HINT}; {problem}")
+
+
+@functools.lru_cache(maxsize=4)
+def _render_problem(backend: str | None) -> str | None:
+    import subprocess
+    import sys
+
+    if backend not in ("egl", "osmesa"):
+        return f"MUJOCO_GL is {backend!r}"
+    try:
+        out = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:
+        return f"MUJOCO_GL={backend} did not render within 30 s"
+    if out.returncode != 0:
+        return f"MUJOCO_GL={backend} failed here ({(out.stderr.strip().splitlines() or ['no message'])[-1][:160]})"
+    return None
 
 
 class MetaWorldEnv:
