@@ -35,6 +35,7 @@ def fisher(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     from safetensors.torch import save
@@ -46,7 +47,7 @@ def fisher(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision)
+    omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code)
     if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
         return
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
@@ -81,6 +82,7 @@ def finetune(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
@@ -99,7 +101,7 @@ def finetune(
         child = run_finetune(
             bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
             config=cfg, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=bar,
-            strategy=strategy, precision=precision,
+            strategy=strategy, precision=precision, trust_remote_code=trust_remote_code,
         )
     if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
         return

@@ -569,7 +569,7 @@ class DistStage:
     fingerprint: str
 
 
-def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str | None, method: str, method_params: Mapping[str, Any] | None, config: Any, env: DistEnv, replay: Any = None, allow_repeat: bool = False) -> DistStage:
+def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str | None, method: str, method_params: Mapping[str, Any] | None, config: Any, env: DistEnv, replay: Any = None, allow_repeat: bool = False, trust_remote_code: bool = False) -> DistStage:
     """Checks, Ωᵢ (exact, see the module docstring), the wrapped model and the ``start``-ed method on this rank."""
     from . import finetune as ft
     from .demos import DemoSet, load_demos
@@ -596,14 +596,14 @@ def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str 
         if replay is None:
             raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
         replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
-    family, model = ft.load_policy(parent)
+    family, model = ft.load_policy(parent, trust_remote_code=trust_remote_code)
     ft.check_demos_fit(family, parent.policy["config"], demo_set)
     torch.manual_seed(cfg.seed)
-    data = family.dataset(model, demo_set.observations, demo_set.actions, ft._frame_instructions(demo_set))
+    data = family.batches(model, demo_set)
     replay_data = None
     if replay_set is not None:
         ft.check_demos_fit(family, parent.policy["config"], replay_set)
-        replay_data = family.dataset(model, replay_set.observations, replay_set.actions, ft._frame_instructions(replay_set))
+        replay_data = family.batches(model, replay_set)
     prior_full = parent.importance.to_dict() if parent.importance is not None else None
     sharded_fisher = env.strategy == "fsdp" and cfg.granularity == "batch"
     omega = None
@@ -642,6 +642,7 @@ def finetune_distributed(
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
     strategy: str = "ddp",
     precision: str = "fp32",
+    trust_remote_code: bool = False,
 ) -> Any:
     """:func:`sambar_artifacts.finetune.finetune` on every rank of a torchrun job.
 
@@ -660,7 +661,7 @@ def finetune_distributed(
         out = Path(out)
         if out.exists() and not overwrite:
             raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
-        st = prepare_finetune(parent, demo_set, task=task, instruction=instruction, method=method, method_params=method_params, config=cfg, env=env, replay=replay, allow_repeat=allow_repeat)
+        st = prepare_finetune(parent, demo_set, task=task, instruction=instruction, method=method, method_params=method_params, config=cfg, env=env, replay=replay, allow_repeat=allow_repeat, trust_remote_code=trust_remote_code)
         m, family = st.method, st.family
         ckpt = out.parent / f"{out.name}.ckpt"
         if env.is_main:
@@ -709,7 +710,7 @@ def _fisher_on_wrapped(family: Any, wrapped: nn.Module, data: Mapping[str, torch
         return importance_replicated(inner(wrapped), family.loss, batches, env, cfg.granularity)
 
 
-def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy: str = "ddp", precision: str = "fp32") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy: str = "ddp", precision: str = "fp32", trust_remote_code: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """:func:`sambar_artifacts.finetune.fisher` on every rank of a torchrun job.
 
     Returns:
@@ -724,9 +725,9 @@ def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy:
         cfg = config or ft.TrainConfig()
         b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
         demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-        family, model = ft.load_policy(b)
+        family, model = ft.load_policy(b, trust_remote_code=trust_remote_code)
         ft.check_demos_fit(family, b.policy["config"], demo_set)
-        data = family.dataset(model, demo_set.observations, demo_set.actions, ft._frame_instructions(demo_set))
+        data = family.batches(model, demo_set)
         if env.strategy == "fsdp" and cfg.granularity == "batch":
             omega = _fisher_on_wrapped(family, wrap(model, env), data, cfg, env)
         else:

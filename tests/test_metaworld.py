@@ -50,7 +50,7 @@ def test_resolve_tasks():
     assert len(mw.resolve_tasks("all")) == 50
     assert mw.resolve_tasks("push-v3, reach-v3,push-v3") == ["push-v3", "reach-v3"]
     assert mw.resolve_tasks(["MT10", "hammer-v3"])[-1] == "hammer-v3"
-    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) pick-place-v2; valid: mt10, mt50, all or assembly-v3"):
+    with pytest.raises(SambarError, match=r"unknown Meta-World task\(s\) pick-place-v2 \(did you mean 'pick-place-v3'\?\); valid: mt10, mt50, all or assembly-v3"):
         mw.resolve_tasks("reach-v3,pick-place-v2")
 
 
@@ -64,9 +64,12 @@ def test_policy_dims():
 
 def test_suite_registry():
     assert "metaworld" in list_suites()
-    assert get_suite("metaworld") is mw
-    with pytest.raises(SambarError, match="unknown simulator suite 'libero'; available: metaworld"):
-        get_suite("libero")
+    suite = get_suite("metaworld")
+    assert isinstance(suite, mw.MetaWorldSuite) and get_suite("metaworld") is suite
+    with pytest.raises(SambarError, match="unknown suite 'metaworl'; did you mean 'metaworld'"):
+        get_suite("metaworl")
+    with pytest.raises(SambarError, match="unknown Meta-World task.*reech-v3 .did you mean 'reach-v3'"):
+        suite.resolve_tasks("reech-v3")
 
 
 def test_env_dims_and_cached_model_identical_to_compiled():
@@ -186,7 +189,7 @@ def test_evaluate_accepts_torch_and_restores_threads():
 @pytest.mark.parametrize(
     "bad, match",
     [
-        (lambda obs, instr: np.zeros((len(obs), 3)), r"act_fn returned actions of shape \(1, 3\), expected \(1, 4\)"),
+        (lambda obs, instr: np.zeros((len(obs), 3)), r"returned actions of shape \(1, 3\), expected \(1, 4\)"),
         (lambda obs, instr: np.full((len(obs), 4), np.nan), "NaN"),
     ],
 )
@@ -215,3 +218,27 @@ def test_script_without_main_guard_does_not_rerun_in_workers(tmp_path: Path):
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("START") == 1 and "RESULT [True]" in out.stdout
+
+
+def test_render_gives_images_or_a_clear_error():
+    from sambar_artifacts.policies import Actor
+    from sambar_artifacts.sim import evaluate
+
+    class ShapeActor(Actor):
+        shapes: set = set()
+
+        def select_action(self, observation, instructions, env_indices=None):
+            ShapeActor.shapes.add(observation["observation.images.corner"].shape[1:])
+            return np.zeros((len(instructions), mw.ACT_DIM), np.float32)
+
+    suite = get_suite("metaworld")
+    assert "observation.images.corner" in suite.features(render=True) and len(suite.features()) == 2
+    try:
+        mw.check_rendering()
+    except SambarError as exc:  # no GPU EGL / no libosmesa on this machine
+        assert "MUJOCO_GL=egl" in str(exc) and "\n" not in str(exc)
+        with pytest.raises(SambarError, match="MUJOCO_GL=osmesa"):
+            evaluate(suite, ShapeActor, "reach-v3", seeds=[0], episodes=1, workers=1, render=True)
+        return
+    evaluate(suite, ShapeActor, "reach-v3", seeds=[0], episodes=1, workers=1, render=True)
+    assert ShapeActor.shapes == {(128, 128, 3)}
