@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -22,6 +23,8 @@ _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
     "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
 ) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
+_STRATEGY_HELP = "none (one process), or under torchrun: ddp (replicated) or fsdp (FSDP2, sharded weights, optimizer and SAMBAR state)."
+_PRECISION_HELP = "fp32, or bf16 (ddp: autocast; fsdp: MixedPrecisionPolicy); importance stays float32."
 
 
 @app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
@@ -35,6 +38,9 @@ def fisher(
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
+    strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
+    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
@@ -47,8 +53,12 @@ def fisher(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    with StepProgress(f"importance of {data.name}", batches, enabled=progress) as bar:
-        omega, prov = estimate_fisher(bundle, data, cfg, progress=lambda done: bar.advance_to(done, batches))
+    main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
+    with StepProgress(f"importance of {data.name}", batches, enabled=progress and main) as bar:
+        omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code,
+                                      progress=lambda done: bar.advance_to(done, batches))
+    if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
+        return
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
@@ -94,6 +104,9 @@ def finetune(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Check everything and print the resolved plan; train nothing.")] = False,
     log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
+    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
@@ -110,14 +123,17 @@ def finetune(
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
     )
     kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
-                  allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch)
-    plan = plan_finetune(bundle, data, **kwargs)
-    if dry_run:
-        import yaml
+                  allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
+                  trust_remote_code=trust_remote_code)
+    main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
+    if strategy == "none":  # the distributed path checks on every rank itself
+        plan = plan_finetune(bundle, data, **kwargs)
+        if dry_run:
+            import yaml
 
-        console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
-        typer.echo(yaml.safe_dump(plan, sort_keys=False, allow_unicode=True).rstrip())
-        return
+            console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
+            typer.echo(yaml.safe_dump(plan, sort_keys=False, allow_unicode=True).rstrip())
+            return
     logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
     ckpt = checkpoint_path(out)
 
@@ -126,8 +142,8 @@ def finetune(
         logger(step, total, metrics)
 
     try:
-        with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:
-            child = run_finetune(bundle, data, **kwargs, progress=report)
+        with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
+            child = run_finetune(bundle, data, **kwargs, progress=report, strategy=strategy, precision=precision)
     except KeyboardInterrupt:
         at = checkpoint_step(ckpt)
         if at is None:
@@ -137,6 +153,8 @@ def finetune(
         raise fail(f"interrupted; {hint}", 130) from None
     finally:
         logger.close()
+    if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
+        return
     saved = save_resolved_config(out.parent / f"{out.name}.config.yaml", {**ctx.params, "method_params": params})
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)

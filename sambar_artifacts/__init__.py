@@ -1,12 +1,13 @@
 """sambar-artifacts: continual finetuning of robot policies without forgetting.
 
 The public face, one README page (names resolve lazily, so ``import sambar_artifacts`` stays
-cheap and does not import torch)::
+cheap and does not import torch; names that are also submodules, ``finetune`` and ``merge``, are
+reached through them)::
 
     Bundle                        load / save / verify / derive a bundle
-    fisher, finetune, pretrain    Ω of a demo set; one SAMBAR (or baseline) stage; BC + Ω̄₀
+    fisher, pretrain              Ω of a demo set; BC + Ω̄₀ (one stage: sambar_artifacts.finetune.finetune)
     estimate_importance, accumulate_importance, Sambar   the pieces, for your own training loop
-    merge, MergeConfig            merge bundles (weights by method, statistics exactly)
+    MergeConfig                   merge bundles (sambar_artifacts.merge.merge; statistics exactly)
     push, pull                    the Hugging Face Hub
     evaluate_bundle, check_retention   success rates in simulation and the retention gate
     get_method, get_family, get_suite  the plug-in registries (docs/extending.md)
@@ -24,13 +25,11 @@ _EXPORTS = {
     "TaskCount": "bundle",
     "task_entry": "bundle",
     "fisher": "finetune",
-    "finetune": "finetune",
     "pretrain": "finetune",
     "TrainConfig": "finetune",
     "estimate_importance": "importance",
     "accumulate_importance": "importance",
     "Sambar": "sambar",
-    "merge": "merge",
     "MergeConfig": "merge",
     "push": ("hub", "push_to_hub"),
     "pull": ("hub", "pull"),
