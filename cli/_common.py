@@ -221,7 +221,7 @@ def save_resolved_config(path: Path, params: Mapping[str, Any]) -> Path:
     skip = {"config", "_verbose", "_quiet", "dry_run", "progress", "overwrite", "resume", "restart"}
     data: dict[str, Any] = {}
     for k, v in params.items():
-        if k in skip or v is None:
+        if k in skip or v is None or k.startswith("param_"):  # method parameters come as one dict
             continue
         if isinstance(v, Path):
             v = str(v)
@@ -352,14 +352,16 @@ class StepProgress:
 
         class _Fit(Progress):
             def get_renderables(self_inner):  # noqa: N805
-                yield owner._render()
+                yield owner._render(self_inner)
 
         self._progress = _Fit(console=err_console, transient=False, auto_refresh=True)
         self._task = self._progress.add_task(self.description, total=self.total)
         self._progress.start()
 
-    def _render(self) -> Text:
-        task = self._progress.tasks[0]
+    def _render(self, progress: Any) -> Text:
+        if not progress.tasks:
+            return Text()
+        task = progress.tasks[0]
         done, total = int(task.completed), int(task.total or 0)
         desc, bar, stats = fit_line(self.description, done, total, _eta(task.time_remaining), self._stats, err_console.width)
         filled = int(round(bar * done / total)) if total else 0

@@ -164,7 +164,7 @@ def verify(
             raise typer.Exit(1)
         return
     if problems:
-        console.print(f"[red]FAIL[/] {bundle}: {len(problems)} problem(s)", highlight=False)
+        console.print(f"[red]FAIL[/] {bundle}: {len(problems)} problem(s)", highlight=False, soft_wrap=True)
         for p in problems:
             console.print(f"  - {p}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)

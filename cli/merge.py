@@ -140,5 +140,5 @@ def _print_plan(merge_config: MergeConfig, out: Path, overwrite: bool) -> None:
     console.print(f"  tasks m = {tc.pretrain} pretraining, n = {tc.finetune} finetuned: {', '.join(t['name'] for t in b.tasks)}", highlight=False, soft_wrap=True)
     if plan.terms and b.importance is not None:
         terms = " ".join(f"{'+' if t.sign > 0 else '−'}{t.task_count.total}·Ω̄[{t.label}]" for t in plan.terms)
-        console.print(f"  Ω̄ = ({terms}) / {tc.total}", highlight=False, soft_wrap=True)
+        console.print(f"  Ω̄ = ({terms}) / {tc.total}", highlight=False, soft_wrap=True, markup=False)
     console.print(f"  {len(list(b.weights))} weight tensors", highlight=False)

@@ -392,8 +392,12 @@ class Bundle:
             raise BundleError(f"{root}: no such bundle directory")
         manifest = read_manifest(root / MANIFEST_NAME)
         data = manifest.data
+        # Without ``check`` (verify) only the tensor files must be readable; verify() lists the rest.
+        tensor_files = {f for g in ("weights", "importance") if data.get(g) for f in [data[g].get("index"), *data[g].get("files", [])] if f}
         for entry in data["files"]:
             p = _safe_relpath(root, entry["path"])
+            if not check and entry["path"] not in tensor_files:
+                continue
             if not p.is_file():
                 raise BundleError(f"{p}: file listed in the manifest is missing")
             size = p.stat().st_size
