@@ -56,7 +56,7 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
             extra.append(inspect.Parameter(_PREFIX + name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[typ], option]))
         extra.append(inspect.Parameter(
             _PREFIX + "_assignments", inspect.Parameter.KEYWORD_ONLY, default=None,
-            annotation=Annotated[Optional[list[str]], typer.Option("--param", help="KEY=VALUE for a plug-in method's parameter (repeatable).", show_default=False, rich_help_panel="Method parameters")],
+            annotation=Annotated[Optional[list[str]], typer.Option("--param", help="A plug-in method's KEY=VALUE (repeatable).", show_default=False, rich_help_panel="Method parameters")],
         ))
         kept = [p for p in sig.parameters.values() if p.name != target]
 

@@ -37,7 +37,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
     return value
 
 
-@app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors --tasks tasks.yaml -o bundle"))
+@app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors -o bundle", "sambar init ckpt-dir --tasks tasks.yaml --family mlp-gaussian -o bundle"))
 @handle_errors
 def init(
     checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, or a directory with model.safetensors or a sharded index.")],
@@ -148,7 +148,7 @@ def inspect(
 @handle_errors
 def verify(
     bundle: Annotated[Path, typer.Argument(help="Bundle directory.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print {ok, problems} as JSON.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the problems as JSON.")] = False,
 ) -> None:
     """Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."""
     b = None

@@ -30,7 +30,7 @@ def _numbers(text: str | None, option: str) -> float | list[float] | None:
 
 @app.command("merge", epilog=examples(
     "sambar merge faucet door -m fisher --ancestor pretrained -o both",
-    "sambar merge a b -m task-arithmetic --base pretrained --lambda 0.7,0.3 -o ab --dry-run",
+    "sambar merge a b -m ties --base pre --lambda 0.7,0.3 -o ab --dry-run",
     "sambar merge --config merge.yaml",
 ))
 @handle_errors

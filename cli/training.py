@@ -17,14 +17,14 @@ from ._params import finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "Finetuning method (`sambar methods` lists each with its parameters)."
+_METHOD_HELP = "Finetuning method (see `sambar methods`)."
 _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
     "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
 ) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
-_STRATEGY_HELP = "none (one process), or under torchrun: ddp (replicated) or fsdp (FSDP2, sharded weights, optimizer and SAMBAR state)."
-_PRECISION_HELP = "fp32, or bf16 (ddp: autocast; fsdp: MixedPrecisionPolicy); importance stays float32."
+_STRATEGY_HELP = "none, or under torchrun: ddp or fsdp."
+_PRECISION_HELP = "fp32, or bf16 (ddp/fsdp)."
 
 
 @app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
@@ -40,7 +40,7 @@ def fisher(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
-    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
@@ -80,33 +80,33 @@ def _resume_command() -> str:
 def finetune(
     ctx: typer.Context,
     bundle: Annotated[Path, typer.Argument(help="The bundle to continue from (θ*, Ω̄, task count).")],
-    data: Annotated[Path, typer.Option("--data", help="The new task's demonstrations (LeRobotDataset v3 directory).")],
-    task: Annotated[str, typer.Option("--task", help="Name of the new task; must be the demo set's task.")],
+    data: Annotated[Path, typer.Option("--data", help="The new task's demos (LeRobot v3).")],
+    task: Annotated[str, typer.Option("--task", help="The new task: the demo set's task.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The new bundle's directory.")],
-    config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML file of options (any flag by name); the command line overrides it.")] = None,
-    instruction: Annotated[Optional[str], typer.Option(help="The task's language instruction (default: the demo set's).")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML options file; flags override it.")] = None,
+    instruction: Annotated[Optional[str], typer.Option(help="Language instruction [the demo set's].")] = None,
     method: Annotated[str, typer.Option("--method", "-m", help=_METHOD_HELP)] = "sambar",
     steps: Annotated[int, typer.Option(help="Optimizer steps K.")] = 3000,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 0.0,
     fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
-    granularity: Annotated[str, typer.Option(help="Importance granularity: batch or sample.")] = "batch",
+    granularity: Annotated[str, typer.Option(help="Ω granularity: batch or sample.")] = "batch",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Save a resumable checkpoint (OUT.ckpt) every N steps.")] = 0,
+    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint OUT.ckpt every N steps.")] = 0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from OUT.ckpt.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Discard OUT.ckpt and start again.")] = False,
     allow_repeat: Annotated[bool, typer.Option("--allow-repeat", help="Learn a task already in the ledger again.")] = False,
     allow_task_mismatch: Annotated[bool, typer.Option("--allow-task-mismatch", help="Accept a --task that is not the demo set's task.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output bundle.")] = False,
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check everything and print the resolved plan; train nothing.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check everything, print the plan, train nothing.")] = False,
     log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
-    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
