@@ -85,7 +85,7 @@ def pretrain(
     steps: Annotated[int, typer.Option(help="BC optimizer steps.")] = 6000,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 128,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-3,
-    hidden: Annotated[str, typer.Option(help="Hidden layer widths of the built-in policy.")] = "256,256",
+    hidden: Annotated[Optional[str], typer.Option(help="Hidden layer widths, e.g. 256,256 (default: the family's).")] = None,
     fisher_batches: Annotated[int, typer.Option(help="N_B per task for Ω̄₀.")] = 50,
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
@@ -111,7 +111,7 @@ def pretrain(
         bar = stage("pretrain (multi-task BC)", steps)
         cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
         bundle = run_pretrain(
-            demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]},
+            demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]} if hidden else None,
             family_name=family, trust_remote_code=trust_remote_code,
             progress=lambda st, n, m: bar(st, n),
         )

@@ -106,7 +106,7 @@ def _single_stage(root: Path) -> dict[str, torch.Tensor]:
     parent, demos = Bundle.load(root / "pre"), load_demos(root / "new-demos")
     family, model = ft.load_policy(parent)
     torch.manual_seed(cfg.seed)
-    data = family.dataset(model, demos.observations, demos.actions, ft._frame_instructions(demos))
+    data = family.batches(model, demos)
     omega = ft.task_importance(family, model, data, cfg)
     m = get_method("sambar", **SAMBAR)
     m.start(model, {k: p.detach().clone() for k, p in model.named_parameters() if p.requires_grad}, parent.importance.to_dict(), omega)
@@ -133,7 +133,7 @@ def test_squaring_the_averaged_gradient_would_be_wrong(world):
     cfg = ft.TrainConfig(**FISHER)
     parent, demos = Bundle.load(world / "pre"), load_demos(world / "new-demos")
     family, model = ft.load_policy(parent)
-    data = family.dataset(model, demos.observations, demos.actions, ft._frame_instructions(demos))
+    data = family.batches(model, demos)
     batches = ft.importance_batches(data, cfg)
     params = [p for p in model.parameters() if p.requires_grad]
     acc = [torch.zeros_like(p) for p in params]

@@ -76,3 +76,27 @@ def test_without_the_plugin_the_name_is_unknown(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sambar_cli.main", "merge", *map(str, paths), "--method", "median", "--out", str(tmp_path / "m")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "unknown merge method 'median'" in r.stderr and not (tmp_path / "m").exists()
+
+
+def test_plugin_family_and_suite_run_the_whole_path_with_the_plugin_method(plugin_path, tmp_path):
+    """demos → pretrain (plug-in family on the plug-in suite) → finetune (plug-in method) → eval."""
+    steps = [
+        ("pretrain", "--suite", "point-reach", "--tasks", "reach-left,reach-right", "--episodes", "6", "--steps", "60",
+         "--fisher-batches", "2", "--family", "small-gaussian", "--out", str(tmp_path / "pre"), "--no-progress"),
+        ("demos", "generate", "--suite", "point-reach", "--task", "reach-up", "--episodes", "6", "--out", str(tmp_path / "up")),
+        ("finetune", str(tmp_path / "pre"), "--data", str(tmp_path / "up"), "--task", "reach-up", "--method", "shrink",
+         "--kappa", "0.05", "--steps", "40", "--fisher-batches", "2", "--out", str(tmp_path / "ft"), "--no-progress"),
+        ("eval", str(tmp_path / "ft"), "--suite", "point-reach", "--tasks", "all", "--episodes", "2", "--seeds", "1", "--json"),
+    ]
+    outputs = []
+    for args in steps:
+        r = _run(plugin_path, *args)
+        assert r.returncode == 0, (args[0], r.stdout + r.stderr)
+        outputs.append(r.stdout)
+    pre, ft = Bundle.load(tmp_path / "pre"), Bundle.load(tmp_path / "ft")
+    assert pre.policy["family"] == "small-gaussian" and pre.policy["config"]["hidden"] == [32]
+    op = ft.lineage["operation"]
+    assert op["method"] == "shrink" and op["params"]["method"] == {"kappa": 0.05}
+    assert ft.verify() == []
+    record = json.loads(outputs[-1][outputs[-1].index("{"):])["evaluation"]
+    assert set(record["per_task"]) == {"reach-left", "reach-right", "reach-up"}
