@@ -6,14 +6,17 @@ importance is part of that total):
 1. save   -- ``Bundle.save`` (writes, sha256-hashes and fsyncs every file, fsyncs the directory,
              renames it into place) vs. one ``open/write/fsync`` of a file of the same total size
              from an in-memory buffer holding the same bytes. Ratio = raw / save (goal >= 0.8).
-2. load   -- page cache warm: ``Bundle.load`` then every weight and importance tensor vs.
-             ``open(f, 'rb').read()`` of every file of the bundle. Ratio = raw / load (goal >= 0.9).
+2. load   -- page cache warm: ``Bundle.load`` then every weight and importance tensor with every
+             byte read (a sum over each tensor) vs. ``open(f, 'rb').read()`` of every file of the
+             bundle. Ratio = raw / load (goal >= 0.9). Rows without the read (header parsing and
+             mmap only) and with one float per page are for comparison.
 3. lazy   -- time to the first tensor (``Bundle.load`` + one small tensor) and the peak RSS
              (VmHWM) of a fresh process doing that, vs. a bare ``import torch`` process.
 4. verify -- ``Bundle.verify()`` throughput (sha256 of every file + importance value checks).
 
-The machine may be noisy, so each pair is measured back to back (raw then ours), ``--repeats``
-times (default 3), and the medians are reported. The bundle lives in a temporary directory
+The machine may be noisy, so each pair is measured back to back, interleaved (raw first in
+even rounds, ours first in odd ones), ``--repeats`` times (default 5); a ratio is reported as the
+minimum and the median of the per-round ratios. The bundle lives in a temporary directory
 under /tmp (``--tmp``) that is deleted afterwards.
 
 Layout: 40 weight tensors of equal size, float32 importance for every other one (20), so the
@@ -134,6 +137,20 @@ def touch_pages(ts: dict[str, torch.Tensor]) -> None:
         float(t.reshape(-1)[:: COLS].sum())
 
 
+def read_bytes(ts: dict[str, torch.Tensor]) -> None:
+    """Read every byte of every tensor (a sum: memory-bound, as ``read()``'s copy is)."""
+    for t in ts.values():
+        float(t.sum())
+
+
+def bundle_read_all(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """``bundle_read`` then every byte of every tensor read: the load goal's measurement."""
+    w, imp = bundle_read(path)
+    read_bytes(w)
+    read_bytes(imp)
+    return w, imp
+
+
 def bundle_read_touch(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """``bundle_read`` then every page of every tensor touched (the data really reached)."""
     w, imp = bundle_read(path)
@@ -251,8 +268,11 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
         raw_buf[pos:] = 0
         raw_mv = memoryview(raw_buf.numpy())
 
-        # sha256 of the same bytes in memory: the floor under anything that hashes them.
+        # sha256 of the same bytes in memory: the floor under anything that hashes them on one
+        # core; with each file hashed on its own thread, the floor is the largest file's hash.
         res["sha256_s"] = median([timed(lambda: hashlib.sha256(raw_mv).digest())[0] for _ in range(repeats)])
+        largest = max(sz for _, sz in res["layout"]["files"])
+        res["sha256_largest_s"] = median([timed(lambda: hashlib.sha256(raw_mv[:largest]).digest())[0] for _ in range(repeats)])
 
         # ---- 1. save
         raw_t, save_t, nohint_t = [], [], []
@@ -266,10 +286,14 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
 
         for i in range(repeats):
             p = tmp / f"raw-{i}.bin"
-            one(raw_t, "raw", raw_write, p, raw_mv)
-            p.unlink()
             q = tmp / f"save-{i}"
-            one(save_t, "ours", bundle.save, q)
+            if i % 2 == 0:
+                one(raw_t, "raw", raw_write, p, raw_mv)
+                one(save_t, "ours", bundle.save, q)
+            else:  # reversed order every other round
+                one(save_t, "ours", bundle.save, q)
+                one(raw_t, "raw", raw_write, p, raw_mv)
+            p.unlink()
             shutil.rmtree(q)
             if hint is not None:  # the same save with tensorio's writeback hint switched off
                 tensorio._sync_file_range = None
@@ -289,19 +313,24 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
         # ---- 2. load (page cache warm)
         raw_read(files)  # warm
         bundle_read(ref)
-        raw_t, load_t, touch_t, copy_t = [], [], [], []
-        for _ in range(repeats):
-            dt, out = timed(raw_read, files)
-            assert sum(len(x) for x in out) == total
-            del out
-            raw_t.append(dt)
-            for fn, acc in ((bundle_read, load_t), (bundle_read_touch, touch_t), (bundle_read_copy, copy_t)):
+        raw_t, all_t, load_t, touch_t, copy_t = [], [], [], [], []
+        for i in range(repeats):
+            ours = [(bundle_read_all, all_t), (bundle_read, load_t), (bundle_read_touch, touch_t), (bundle_read_copy, copy_t)]
+            for step in (["raw", *ours] if i % 2 == 0 else [*ours, "raw"]):
+                if step == "raw":
+                    dt, out = timed(raw_read, files)
+                    assert sum(len(x) for x in out) == total
+                    del out
+                    raw_t.append(dt)
+                    continue
+                fn, acc = step
                 dt, out = timed(fn, ref)
                 assert len(out[0]) == len(weights) and len(out[1]) == len(importance)
                 del out
                 gc.collect()
                 acc.append(dt)
-        res["load"] = {"raw": raw_t, "ours": load_t}
+        res["load"] = {"raw": raw_t, "ours": all_t}
+        res["load_lazy"] = {"raw": raw_t, "ours": load_t}
         res["load_touch"] = {"raw": raw_t, "ours": touch_t}
         res["load_copy"] = {"raw": raw_t, "ours": copy_t}
 
@@ -345,9 +374,10 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
 ROWS = (  # key, label, goal
     ("save", "save: `Bundle.save` vs one `write`+`fsync` of the same bytes", 0.8),
     ("save_nohint", "save with tensorio's writeback hint off (for comparison)", None),
-    ("load", "load, warm: `Bundle.load` + every tensor vs `read()` of every file", 0.9),
-    ("load_touch", "load as above + one float read from every 4 KiB page", None),
-    ("load_copy", "load as above + every tensor `.clone()`d into private memory", None),
+    ("load", "load, warm: `Bundle.load` + every tensor, every byte read (a sum), vs `read()` of every file", 0.9),
+    ("load_lazy", "`Bundle.load` + every tensor, no data read (header parsing and mmap only)", None),
+    ("load_touch", "`Bundle.load` + every tensor + one float read from every 4 KiB page", None),
+    ("load_copy", "`Bundle.load` + every tensor `.clone()`d into private memory", None),
 )
 
 
@@ -358,10 +388,12 @@ def summarize(res: dict) -> dict:
         if k not in res:
             continue
         raw, ours = median(res[k]["raw"]), median(res[k]["ours"])
-        s[k] = {"raw_s": raw, "ours_s": ours, "ratio": raw / ours,
+        ratios = [r / o for r, o in zip(res[k]["raw"], res[k]["ours"])]
+        s[k] = {"raw_s": raw, "ours_s": ours, "ratio": median(ratios), "ratio_min": min(ratios),
                 "raw_mbs": total / MB / raw, "ours_mbs": total / MB / ours}
     s["verify"] = {"s": median(res["verify"]), "mbs": total / MB / median(res["verify"])}
     s["sha256_mbs"] = total / MB / res["sha256_s"]
+    s["sha256_largest_s"] = res["sha256_largest_s"]
     gb = total / (1 << 30)
     s["cpu_per_gb"] = {k: median(v) / gb for k, v in res["save_cpu"].items()}
     return s
@@ -380,20 +412,21 @@ def table(res: dict) -> str:
     lines = [
         f"bundle: {lay['total_bytes'] / MB:.0f} MB in {len(lay['files'])} files "
         f"({lay['n_weights']} weights, {lay['n_importance']} importance, {lay['large_tensor_bytes'] / MB:.1f} MB each); "
-        f"medians of {i['repeats']}; load avg {i['loadavg_start']} -> {i['loadavg_end']}",
-        f"{'measurement':<44}{'raw':>10}{'sambar':>10}{'raw MB/s':>10}{'ours MB/s':>10}{'ratio':>7}  goal",
+        f"{i['repeats']} interleaved rounds, ratio = min / median of per-round ratios; load avg {i['loadavg_start']} -> {i['loadavg_end']}",
+        f"{'measurement':<44}{'raw':>10}{'sambar':>10}{'raw MB/s':>10}{'ours MB/s':>10}{'ratio min/med':>14}  goal",
     ]
     short = {"save": "save (write+sha256+fsync+rename)", "save_nohint": "save, writeback hint off",
-             "load": "load: Bundle.load + every tensor", "load_touch": "  + touch every page",
+             "load": "load: Bundle.load + every byte read", "load_lazy": "  header + mmap only",
+             "load_touch": "  + touch every page",
              "load_copy": "  + clone every tensor"}
     for k, _, goal in ROWS:
         if k not in s:
             continue
         r = s[k]
         lines.append(f"{short[k]:<44}{r['raw_s']:>8.3f} s{r['ours_s']:>8.3f} s{r['raw_mbs']:>10.0f}{r['ours_mbs']:>10.0f}"
-                     f"{r['ratio']:>7.2f}  {_goal(r['ratio'], goal)}")
+                     f"{r['ratio_min']:>8.2f}/{r['ratio']:.2f}  {_goal(r['ratio_min'], goal)}")
     lines += [
-        f"{'sha256 in memory (floor for save)':<44}{s['sha256_mbs']:>7.0f} MB/s",
+        f"{'sha256 in memory, one core':<44}{s['sha256_mbs']:>7.0f} MB/s; largest file {s['sha256_largest_s']:.3f} s",
         f"{'CPU seconds per GB (user+sys, all threads)':<44}raw write {s['cpu_per_gb']['raw']:.2f}, save "
         f"{s['cpu_per_gb']['ours']:.2f}" + (f", save without hint {s['cpu_per_gb']['nohint']:.2f}" if "nohint" in s["cpu_per_gb"] else ""),
         f"{'verify()':<44}{s['verify']['mbs']:>7.0f} MB/s  ({s['verify']['s']:.3f} s)",
@@ -417,30 +450,34 @@ def markdown(res: dict, cmd: str) -> str:
         if k in s:
             r = s[k]
             rows.append(f"| {label} | {r['raw_s']:.3f} s ({r['raw_mbs']:.0f} MB/s) | {r['ours_s']:.3f} s "
-                        f"({r['ours_mbs']:.0f} MB/s) | {r['ratio']:.2f} | {_goal(r['ratio'], goal, md=True)} |")
+                        f"({r['ours_mbs']:.0f} MB/s) | {r['ratio_min']:.2f} / {r['ratio']:.2f} | {_goal(r['ratio_min'], goal, md=True)} |")
     rows_text = "\n".join(rows)
     lz_first, lz_bare = lz["first"]["hwm"] / MB, lz["bare"]["hwm"] / MB
     per_run = "; ".join(f"{k} raw {_fmt(res[k]['raw'])}, sambar {_fmt(res[k]['ours'])}" for k, _, _ in ROWS if k in res and not k.startswith("load_"))
-    per_run += f"; load+touch {_fmt(res['load_touch']['ours'])}; load+clone {_fmt(res['load_copy']['ours'])}; verify {_fmt(res['verify'])}"
+    per_run += (f"; load, no data {_fmt(res['load_lazy']['ours'])}; "
+                f"load+touch {_fmt(res['load_touch']['ours'])}; load+clone {_fmt(res['load_copy']['ours'])}; verify {_fmt(res['verify'])}")
     return f"""{SECTION_HEADING}
 
 `{cmd}`, {i['date']}. Machine: {i['nproc']} CPUs ({i['cpu']}), Linux {i['kernel']}, bundle in a
 temporary directory on {i['fs']}; Python {i['python']}, torch {i['torch']}, safetensors
 {i['safetensors']}. Load average {i['loadavg_start']} at the start and {i['loadavg_end']} at the
-end: the machine is shared, so read the ratios, whose two sides were measured back to back, rather
-than the absolute times. Every figure is the median of {i['repeats']} runs.
+end: the machine is shared, so read the ratios rather than the absolute times. The two sides of a
+ratio were timed back to back in the same process, interleaved (raw first in even rounds, ours first
+in odd ones), {i['repeats']} rounds; a ratio is given as the minimum / the median of the per-round ratios
+and the goal is judged on the minimum. Times are medians.
 
 Bundle: {total_mb:.0f} MB of float32 in {len(lay['files'])} files ({files}, plus the manifest and the
 card): {lay['n_weights'] - 1} weights of {lay['large_tensor_bytes'] / MB:.1f} MB, a 4 KB `head.bias`, and importance
 for {lay['n_importance']} of the large weights; importance is part of the total.
 
-| measurement | raw I/O | sambar | ratio raw/sambar | goal |
+| measurement | raw I/O | sambar | ratio raw/sambar, min / median | goal |
 |---|---:|---:|---:|---|
 {rows_text}
 
 | other | value |
 |---|---:|
-| sha256 of the same bytes in memory, one core (the floor under any hashed save) | {s['sha256_mbs']:.0f} MB/s |
+| sha256 of the same bytes in memory, one core | {s['sha256_mbs']:.0f} MB/s |
+| sha256 of the largest file's bytes, one core (the floor under a save that hashes each file on its own thread) | {s['sha256_largest_s']:.3f} s |
 | CPU time per GB written (this process, user + system, all threads): raw write / `Bundle.save` | {s['cpu_per_gb']['raw']:.2f} s / {s['cpu_per_gb']['ours']:.2f} s |
 | `Bundle.verify()`, warm cache (sha256 of every file + importance value checks) | {s['verify']['mbs']:.0f} MB/s ({s['verify']['s']:.2f} s) |
 | time to first tensor, fresh process, imports excluded: `Bundle.load` + `head.bias` | {lz['first']['seconds'] * 1e3:.1f} ms |
@@ -452,20 +489,27 @@ for {lay['n_importance']} of the large weights; importance is part of the total.
 
 How to read it:
 
-- **save.** `Bundle.save` hashes in a second thread while it writes, and after every 16 MB asks
-  the kernel to start writing those pages to disk (`sync_file_range(SYNC_FILE_RANGE_WRITE)`, a
-  hint: durability still comes from `fsync`). Disk writeback, copying and hashing then overlap,
-  while the raw baseline copies everything into the page cache first and waits for the whole
-  disk write in its `fsync`; that is why a save that also hashes every byte can keep up with it.
-  With the hint off (second row) the final `fsync` waits for the whole file after the hashing.
-  The sha256 rate is the hard floor: a save can't take less than total size / sha256 rate.
-  Hiding the hash needs a free second core: a save costs {s['cpu_per_gb']['ours'] / s['cpu_per_gb']['raw']:.1f}x the CPU time of the raw
-  write (CPU row above), so on a machine busy with other work the save ratio drops.
+- **save.** `Bundle.save` writes each file while a thread of that file's own hashes it
+  (hashlib releases the GIL), and the writer never waits for a hasher: while the hashers hold
+  less than 64 MB of the source it hands them the chunk itself, past that only the chunk's
+  position, and the hasher reads those bytes back from the page cache. The weights' hasher is
+  still working when the importance file is written, so the two files hash on two cores; each
+  hashing thread then fsyncs its file. After every 16 MB the writer also asks the kernel to
+  start writing those pages to disk (`sync_file_range(SYNC_FILE_RANGE_WRITE)`, a hint:
+  durability comes from `fsync`), so disk writeback, copying and hashing overlap, where the raw
+  baseline copies everything into the page cache first and waits for the whole disk write in
+  its `fsync`. With the hint off (second row) the last `fsync` waits for the whole file.
+  The limit: a save can't take less than the largest file's sha256 (row above) or the raw
+  write, whichever is longer; with a free core per file the hash of the weights file (2/3 of
+  the bytes) fits under the raw write when sha256 runs at ≥ 2/3 of the raw write's rate, as it
+  does on an idle core here. A save costs {s['cpu_per_gb']['ours'] / s['cpu_per_gb']['raw']:.1f}x the CPU time of the raw write
+  (CPU row), so on a machine busy with other work the save ratio drops.
 - **load.** Tensors come from `safe_open`, which maps the file (copy-on-write) instead of reading
-  it, so `Bundle.load` + every tensor costs the header parsing and the mappings, and the data is
-  faulted in from the page cache when first used ("touch every page" row). The `.clone()` row
-  copies every tensor into private memory, which is what `read()` does, for an
-  apples-to-apples comparison. With a cold cache both sides would be bound by the disk.
+  it, so `Bundle.load` + every tensor alone costs only the header parsing and the mappings
+  ("no data read" row, not a load speed); the headline row reads every byte (a sum over each
+  tensor, memory-bound like `read()`'s copy), faulting every page in from the page cache. The
+  `.clone()` row copies every tensor into private memory, which is what `read()` does. With a
+  cold cache both sides would be bound by the disk.
 - **RSS.** A lazy load adds only the imports and the headers to a bare torch process; touched
   pages of mapped files count in RSS but belong to the page cache (shared, reclaimable).
 
@@ -497,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size-mb", type=float, default=1024, help="total size of the bundle's files (default 1024)")
     ap.add_argument("--quick", action="store_true", help="a 64 MB bundle (overrides --size-mb)")
-    ap.add_argument("--repeats", type=int, default=3, help="runs per measurement; medians are reported (default 3)")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds per measurement (default 5)")
     ap.add_argument("--tmp", default="/tmp", help="where the temporary bundle directory is made (default /tmp)")
     ap.add_argument("--json", metavar="PATH", help="also write the raw results as JSON")
     ap.add_argument("--write-docs", action="store_true", help=f"replace the '{SECTION_HEADING}' section of docs/benchmarks.md")
@@ -506,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
     res = run(size, args.repeats, args.tmp)
     print(table(res))
     opts = (["--quick"] if args.quick else ([f"--size-mb {args.size_mb:g}"] if args.size_mb != 1024 else []))
-    opts += [f"--repeats {args.repeats}"] if args.repeats != 3 else []
+    opts += [f"--repeats {args.repeats}"] if args.repeats != 5 else []
     md = markdown(res, " ".join(["python benchmarks/bench_bundle.py", *opts]))
     print()
     print(md)

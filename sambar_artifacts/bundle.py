@@ -36,6 +36,7 @@ from .spec import TOOL_NAME, Manifest, compute_content_id, read_manifest, schema
 from .tensorio import (
     LazyTensors,
     MemoryTensors,
+    PendingHashes,
     TensorInfo,
     TensorSet,
     check_index,
@@ -530,9 +531,10 @@ class Bundle:
         # reading the old files (open handles keep the old inodes) until the swap.
         with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
             files: list[dict[str, Any]] = []
+            pending = PendingHashes()  # weights and importance hash on threads of their own
             if not data["weights"]["ref"]:
                 w = self.weights
-                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes)
+                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending)
                 for e in entries:
                     e["role"] = "weights-index" if e["path"] == index else "weights"
                 files += entries
@@ -542,13 +544,15 @@ class Bundle:
                 imp = self._importance
                 meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
                 entries, index = write_sharded(
-                    tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta
+                    tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta,
+                    pending=pending,
                 )
                 for e in entries:
                     e["role"] = "importance-index" if e["path"] == index else "importance"
                 files += entries
                 data["importance"]["files"] = [e["path"] for e in entries if e["path"] != index]
                 data["importance"]["index"] = index
+            pending.wait()
             data["files"] = files
             data["content_id"] = compute_content_id(data)
             problems = schema_errors(data)

@@ -267,6 +267,10 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
 _CHUNK = 16 << 20  # bytes per write and per hash update
 _WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes
 _SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, do not wait
+# Source bytes that hashing threads may hold references to, all files together. Past it a
+# hasher reads the bytes back from the file (the page cache) instead: the writer never waits
+# for a hasher, and a slow hasher never pins more than this much of a lazy source's memory.
+_HASH_LAG_BYTES = 64 << 20
 
 
 def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
@@ -283,46 +287,221 @@ def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
 
 
 _sync_file_range = _load_sync_file_range()
+_preadv = getattr(os, "preadv", None)
+
+
+class _LagBudget:
+    """How many source bytes the hashing threads hold right now (shared by every sink)."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self._held = 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        with self._lock:
+            if self._held + n > self.limit and self._held > 0:
+                return False
+            self._held += n
+            return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self._held -= n
+
+
+_lag = _LagBudget(_HASH_LAG_BYTES)
 
 
 class _HashingSink:
-    """Writes to a file while a second thread hashes the same bytes (hashlib releases the GIL).
+    """Writes a file while a thread of its own hashes the same bytes (hashlib releases the GIL).
 
-    After every chunk it asks the kernel to start writing the new pages to disk
+    The writer never waits for the hasher: it hands over a reference to each chunk while the
+    hashers together hold less than ``_HASH_LAG_BYTES``, and past that only the chunk's
+    position, which the hasher then reads back from the file (from the page cache, as the
+    bytes were just written). So writing runs at the disk's pace, hashing at sha256's, each
+    file's hash on its own thread, and a hasher may still be working on one file while the
+    next is written (see :class:`PendingHashes`).
+
+    After every chunk the writer asks the kernel to start writing the new pages to disk
     (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only), so that the disk works while the
     rest is written and hashed, instead of all at once in the final ``fsync``. That is only a
-    hint: durability still comes from the caller's ``fsync``.
+    hint: durability comes from ``fsync``.
     """
 
-    def __init__(self, fh: Any):
-        self._fh = fh
+    def __init__(self, path: Path):
+        self.path = path
+        # Read and write: the hasher may read back what the writer wrote (pread, no seek).
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o666)
         self._sha = hashlib.sha256()
-        self._q: queue.Queue = queue.Queue(maxsize=8)
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._q: queue.SimpleQueue = queue.SimpleQueue()  # unbounded: put never blocks
+        self._error: BaseException | None = None
+        self._sync_in_thread = False
+        self._thread = threading.Thread(target=self._run, name=f"sha256 {path.name}", daemon=True)
         self._thread.start()
         self.size = 0
         self._kicked = 0  # bytes up to which writeback was started
 
     def _run(self) -> None:
+        buf = bytearray(_CHUNK)
         while True:
             item = self._q.get()
             if item is None:
-                return
-            self._sha.update(item)
+                break
+            if self._error is not None:
+                if isinstance(item, memoryview):
+                    _lag.give(len(item))
+                continue  # drain; the error is reported by finish()
+            try:
+                if isinstance(item, memoryview):
+                    try:
+                        self._sha.update(item)
+                    finally:
+                        _lag.give(len(item))
+                else:
+                    self._hash_range(*item, buf)
+            except BaseException as exc:  # noqa: BLE001 -- handed to the writer's thread
+                self._error = exc
+        if self._sync_in_thread:  # finish_later: this thread owns the file from here on
+            try:
+                if self._error is None:
+                    os.fsync(self._fd)
+            except BaseException as exc:  # noqa: BLE001
+                self._error = exc
+            finally:
+                os.close(self._fd)
+
+    def _hash_range(self, pos: int, n: int, buf: bytearray) -> None:
+        view = memoryview(buf)
+        while n > 0:
+            want = min(n, len(buf))
+            if _preadv is not None:
+                got = _preadv(self._fd, [view[:want]], pos)
+            else:  # no preadv (not Linux): one more copy
+                data = os.pread(self._fd, want, pos)
+                got = len(data)
+                view[:got] = data
+            if got <= 0:
+                raise OSError(f"{self.path}: short read while hashing at byte {pos}")
+            self._sha.update(view[:got])
+            pos += got
+            n -= got
 
     def write(self, data: bytes | memoryview) -> None:
-        self._q.put(data)
-        self._fh.write(data)
-        self.size += len(data)
+        data = memoryview(data).cast("B")
+        n = len(data)
+        held = _lag.take(n)
+        if held:
+            self._q.put(data)
+        written = 0
+        while written < n:
+            written += os.write(self._fd, data[written:])
+        if not held:
+            self._q.put((self.size, n))
+        self.size += n
         if _sync_file_range is not None and self.size - self._kicked >= _WRITEBACK_BYTES:
-            self._fh.flush()  # a no-op after a large write, which bypasses the buffer
-            _sync_file_range(self._fh.fileno(), self._kicked, self.size - self._kicked, _SYNC_FILE_RANGE_WRITE)
+            _sync_file_range(self._fd, self._kicked, self.size - self._kicked, _SYNC_FILE_RANGE_WRITE)
             self._kicked = self.size
 
     def finish(self) -> str:
+        """fsync (while the hasher finishes the last chunks), wait for the hash, close; the hex digest."""
+        try:
+            try:
+                os.fsync(self._fd)
+            finally:
+                self._q.put(None)
+                self._thread.join()
+        finally:
+            os.close(self._fd)
+        if self._error is not None:
+            raise self._error
+        return self._sha.hexdigest()
+
+    def finish_later(self) -> None:
+        """Return at once; the hashing thread finishes the hash, fsyncs and closes. Collect with :meth:`result`."""
+        self._sync_in_thread = True
+        self._q.put(None)
+
+    def result(self) -> str:
+        """After :meth:`finish_later`: wait for the hash, the fsync and the close; the hex digest."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._sha.hexdigest()
+
+    def abort(self) -> None:
+        """Stop after a failed write: let the hasher drain, close the file."""
+        self._error = self._error or RuntimeError("write aborted")
         self._q.put(None)
         self._thread.join()
-        return self._sha.hexdigest()
+        os.close(self._fd)
+
+
+class PendingHashes:
+    """Files written whose sha256 (and fsync) are still being finished by their own threads.
+
+    Pass one to :func:`write_sharded` for several calls in a row: each file's hashing thread
+    goes on while the next file is written, so the hashes of several files use several cores
+    and the writer never waits. :meth:`wait` then fills in every entry's ``"sha256"``; until
+    it returns, the files are not known to be durable.
+    """
+
+    def __init__(self) -> None:
+        self._items: list[tuple[dict[str, Any], _HashingSink]] = []
+
+    def add(self, entry: dict[str, Any], sink: _HashingSink) -> None:
+        self._items.append((entry, sink))
+
+    def wait(self, quiet: bool = False) -> None:
+        """Wait for every file's hash and fsync; set each entry's ``"sha256"``.
+
+        Args:
+            quiet: Raise nothing (on an error path, where the first error is the one to report).
+
+        Raises:
+            OSError: A file could not be read back or fsynced (every thread is waited for first).
+        """
+        items, self._items = self._items, []
+        first: BaseException | None = None
+        for entry, sink in items:
+            try:
+                entry["sha256"] = sink.result()
+            except BaseException as exc:  # noqa: BLE001 -- wait for the others, then raise
+                first = first or exc
+        if first is not None and not quiet:
+            raise first
+
+
+def _write_tensors(
+    path: Path,
+    infos: Mapping[str, TensorInfo],
+    get: Callable[[str], torch.Tensor],
+    metadata: Mapping[str, str] | None,
+) -> _HashingSink:
+    """Stream the header and every tensor into ``path``; the sink still has to be finished."""
+    names = sorted(infos)
+    header: dict[str, Any] = {"__metadata__": {"format": "pt", **dict(metadata or {})}}
+    offset = 0
+    for name in names:
+        info = infos[name]
+        header[name] = {"dtype": info.dtype, "shape": list(info.shape), "data_offsets": [offset, offset + info.nbytes]}
+        offset += info.nbytes
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
+    sink = _HashingSink(path)
+    try:
+        sink.write(struct.pack("<Q", len(raw)) + raw)
+        for name in names:
+            t = get(name)
+            if info_of(t) != infos[name]:
+                raise BundleError(f"tensor {name!r}: got {info_of(t)}, expected {infos[name]}")
+            buf = _tensor_bytes(t)
+            for i in range(0, len(buf), _CHUNK):
+                sink.write(buf[i : i + _CHUNK])
+    except BaseException:
+        sink.abort()
+        raise
+    return sink
 
 
 def write_safetensors(
@@ -339,30 +518,8 @@ def write_safetensors(
         get: Loads one tensor by name; called once per tensor, in sorted name order.
         metadata: The ``__metadata__`` strings; ``{"format": "pt"}`` is always set.
     """
-    names = sorted(infos)
-    header: dict[str, Any] = {"__metadata__": {"format": "pt", **dict(metadata or {})}}
-    offset = 0
-    for name in names:
-        info = infos[name]
-        header[name] = {"dtype": info.dtype, "shape": list(info.shape), "data_offsets": [offset, offset + info.nbytes]}
-        offset += info.nbytes
-    raw = json.dumps(header, separators=(",", ":")).encode()
-    raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
-    with open(path, "wb") as fh:
-        sink = _HashingSink(fh)
-        try:
-            sink.write(struct.pack("<Q", len(raw)) + raw)
-            for name in names:
-                t = get(name)
-                if info_of(t) != infos[name]:
-                    raise BundleError(f"tensor {name!r}: got {info_of(t)}, expected {infos[name]}")
-                buf = _tensor_bytes(t)
-                for i in range(0, len(buf), _CHUNK):
-                    sink.write(buf[i : i + _CHUNK])
-            fh.flush()
-            os.fsync(fh.fileno())  # while the hashing thread finishes the last chunks
-        finally:
-            digest = sink.finish()
+    sink = _write_tensors(Path(path), infos, get, metadata)
+    digest = sink.finish()
     return sink.size, digest
 
 
@@ -387,27 +544,46 @@ def write_sharded(
     get: Callable[[str], torch.Tensor],
     max_shard_bytes: int,
     metadata: Mapping[str, str] | None = None,
+    *,
+    pending: PendingHashes | None = None,
 ) -> tuple[list[dict[str, Any]], str | None]:
     """Write ``stem.safetensors`` or Hugging Face shards ``stem-0000i-of-0000N.safetensors`` plus an index.
+
+    Shards are hashed in parallel, each on its own thread, while the next one is written.
+
+    Args:
+        pending: Collects the files still being hashed; their entries get ``"sha256"`` when
+            the caller calls ``pending.wait()`` (so that several calls hash in parallel too).
+            Without it every file is hashed and fsynced before this returns.
 
     Returns:
         File entries ``{"path", "size", "sha256"}`` for every file written (index last), and the
         index file name (``None`` when unsharded).
     """
+    own = pending is None
+    if pending is None:
+        pending = PendingHashes()
     shards = plan_shards(infos, max_shard_bytes)
-    entries = []
-    if len(shards) == 1:
-        name = f"{stem}.safetensors"
-        size, sha = write_safetensors(directory / name, infos, get, metadata)
-        return [{"path": name, "size": size, "sha256": sha}], None
+    entries: list[dict[str, Any]] = []
     weight_map = {}
     total = 0
-    for i, names in enumerate(shards, 1):
-        name = f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
-        size, sha = write_safetensors(directory / name, {k: infos[k] for k in names}, get, metadata)
-        entries.append({"path": name, "size": size, "sha256": sha})
-        weight_map.update({k: name for k in names})
-        total += sum(infos[k].nbytes for k in names)
+    try:
+        for i, names in enumerate(shards, 1):
+            name = f"{stem}.safetensors" if len(shards) == 1 else f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
+            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata)
+            entries.append({"path": name, "size": sink.size, "sha256": None})
+            sink.finish_later()
+            pending.add(entries[-1], sink)
+            weight_map.update({k: name for k in names})
+            total += sum(infos[k].nbytes for k in names)
+    except BaseException:
+        if own:
+            pending.wait(quiet=True)
+        raise
+    if own:
+        pending.wait()
+    if len(shards) == 1:
+        return entries, None
     index_name = f"{stem}.safetensors.index.json"
     body = json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2, sort_keys=True).encode()
     size, sha = write_bytes(directory / index_name, body)

@@ -1,0 +1,82 @@
+"""tensorio's hashed writes: what is written is valid safetensors and the digests are those of the files."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sambar_artifacts import tensorio
+from sambar_artifacts.errors import BundleError
+from sambar_artifacts.tensorio import PendingHashes, info_of, sha256_file, write_safetensors, write_sharded
+
+
+def _tensors(n: int = 6, rows: int = 300) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    out = {f"w{i}": torch.randn(rows, 257, generator=g) for i in range(n)}
+    out["b"] = torch.arange(7, dtype=torch.int64)
+    out["h"] = torch.randn(5, generator=g).bfloat16()
+    return out
+
+
+def _open_fds() -> int:
+    return len(os.listdir("/proc/self/fd")) if os.path.isdir("/proc/self/fd") else 0
+
+
+@pytest.mark.parametrize("lag", [64 << 20, 0, 100_000])
+def test_write_safetensors_digest_is_the_files(tmp_path, monkeypatch, lag):
+    # lag 0: every chunk is hashed by reading it back from the file; 100 kB: a mix of both.
+    monkeypatch.setattr(tensorio, "_lag", tensorio._LagBudget(lag))
+    monkeypatch.setattr(tensorio, "_CHUNK", 64 << 10)  # many chunks per tensor
+    ts = _tensors()
+    size, sha = write_safetensors(tmp_path / "a.safetensors", {k: info_of(v) for k, v in ts.items()}, ts.__getitem__, {"k": "v"})
+    raw = (tmp_path / "a.safetensors").read_bytes()
+    assert size == len(raw)
+    assert sha == hashlib.sha256(raw).hexdigest()
+    back = load_file(tmp_path / "a.safetensors")
+    assert set(back) == set(ts) and all(torch.equal(back[k], ts[k]) for k in ts)
+    assert tensorio._lag._held == 0  # every reference handed back
+
+
+def test_sharded_hashes_fill_in_on_wait(tmp_path, monkeypatch):
+    monkeypatch.setattr(tensorio, "_lag", tensorio._LagBudget(200_000))
+    ts = _tensors()
+    infos = {k: info_of(v) for k, v in ts.items()}
+    pending = PendingHashes()
+    a, index_a = write_sharded(tmp_path, "model", infos, ts.__getitem__, 700_000, pending=pending)
+    b, index_b = write_sharded(tmp_path, "other", {"w0": infos["w0"]}, ts.__getitem__, 1 << 30, pending=pending)
+    assert index_a == "model.safetensors.index.json" and index_b is None
+    assert len(a) > 3  # several shards and the index
+    assert all(e["sha256"] is None for e in a[:-1] + b)  # shards are still being hashed
+    pending.wait()
+    for e in a + b:
+        assert e["sha256"] == sha256_file(tmp_path / e["path"]), e["path"]
+        assert e["size"] == (tmp_path / e["path"]).stat().st_size
+
+
+def test_write_sharded_without_pending_is_complete_on_return(tmp_path):
+    ts = _tensors(n=3)
+    entries, index = write_sharded(tmp_path, "m", {k: info_of(v) for k, v in ts.items()}, ts.__getitem__, 400_000)
+    assert index is not None
+    assert all(e["sha256"] == sha256_file(tmp_path / e["path"]) for e in entries)
+
+
+def test_failed_get_raises_and_closes_everything(tmp_path):
+    ts = _tensors(n=3)
+    infos = {k: info_of(v) for k, v in ts.items()}
+    before = _open_fds()
+
+    def get(name: str) -> torch.Tensor:
+        if name == "w1":
+            return torch.zeros(2, 2)  # disagrees with the header
+        return ts[name]
+
+    with pytest.raises(BundleError, match="tensor 'w1': got"):
+        write_sharded(tmp_path, "m", infos, get, 400_000)
+    with pytest.raises(BundleError, match="tensor 'w1': got"):
+        write_safetensors(tmp_path / "x.safetensors", infos, get)
+    assert _open_fds() == before
+    assert tensorio._lag._held == 0
