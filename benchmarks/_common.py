@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 from pathlib import Path
 
@@ -15,3 +16,27 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def loadavg() -> str:
+    """The 1, 5 and 15 minute load averages, as text (the machine may be shared)."""
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def write_section(path: Path, heading: str, body: str, title: str = "# Benchmarks") -> None:
+    """Replace (or append) the ``heading`` section of a markdown file, leaving the others alone."""
+    text = path.read_text() if path.exists() else f"{title}\n\nEach section is written by the script it names, under `benchmarks/`.\n"
+    lines = text.splitlines(keepends=True)
+    start = next((k for k, line in enumerate(lines) if line.rstrip() == heading), None)
+    new = f"{heading}\n\n{body.rstrip()}\n"
+    if start is None:
+        out = text.rstrip("\n") + "\n\n" + new
+    else:
+        end = next((k for k in range(start + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
+        tail = "".join(lines[end:])
+        out = "".join(lines[:start]) + new + ("\n" + tail if tail else "")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(out)

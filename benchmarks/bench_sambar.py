@@ -284,8 +284,10 @@ def state_bytes(name: str) -> dict:
             "u": sum(t.numel() * t.element_size() for t in s._u.values()),
             "anchor": sum(t.numel() * t.element_size() for t in s._anchor.values()),
             "q": sum(t.numel() * t.element_size() for t in (s._q or {}).values()),
-            "scratch": s._scratch.numel() * s._scratch.element_size(),
+            # Tensors Sambar keeps between steps beyond u, θ* and q (none since the drift buffer became transient).
+            "scratch": sum(v.numel() * v.element_size() for v in vars(s).values() if isinstance(v, torch.Tensor)),
         }
+        out[label + " transient"] = s._buffer_numel * 4 / pbytes
         out[label] = {k: v / pbytes for k, v in parts.items()} | {"total": sum(parts.values()) / pbytes, "total_bytes": sum(parts.values())}
         del s
     return out
@@ -484,14 +486,14 @@ def render(res: dict, args: argparse.Namespace) -> str:
     L.append("")
     L.append("Sambar's state in multiples of the parameters' fp32 bytes, counted from its tensors. Goal: ≤ 3 copies.")
     L.append("")
-    L.append("| model | param MB | state | u | θ* | q | scratch | total copies | total MB | goal |")
-    L.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
+    L.append("| model | param MB | state | u | θ* | q | other tensors kept | total copies | total MB | goal | transient drift buffer per hook |")
+    L.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|")
     for r in res["mem"]:
         for label in ("fp32", "bf16", "fp32 fused", "bf16 fused"):
             x = r[label]
             goal = "met" if x["total"] <= 3.0 + 1e-9 else f"**missed** (+{x['total'] - 3:.4f})"
             L.append(f"| {r['model']} | {r['param_bytes'] / MB:.1f} | {label} | {x['u']:.2f} | {x['anchor']:.2f} | {x['q']:.2f} | {x['scratch']:.4f} | "
-                     f"{x['total']:.4f} | {x['total_bytes'] / MB:.1f} | {goal} |")
+                     f"{x['total']:.4f} | {x['total_bytes'] / MB:.1f} | {goal} | {r.get(label + ' transient', 0):.4f} |")
     if res["rss"]:
         L.append("")
         L.append("RSS in a fresh child process (`VmRSS` after `malloc_trim`, 1 thread, eager Sambar), in multiples of the parameter "
@@ -550,14 +552,14 @@ NOTES = [
     "expensive as AdamW adds 30-50 % to a step (eager) and the fused kernels 12-30 % (ranges over the runs above); with "
     "larger batches or sequences the share shrinks. The built-in policy's step is dominated by per-call overhead on its 8 "
     "small tensors; Sambar adds about a quarter to it.",
-    "**Memory.** u is always fp32; θ* and q are fp32 or bf16 (`state_dtype`). The eager path's scratch buffer is the size of the "
-    "largest parameter, so fp32 state is 3 copies plus that; the fused path needs scratch only for the small parameters "
-    "(at most 64K floats), 3.003 / 3.0006 copies on the large models. So the ≤ 3 fp32 copies goal is missed by the scratch "
-    "buffer (by 0.06 % to 19 % of a copy), and met with bf16 state (2.0-2.2 copies). On the 94k-parameter built-in policy every "
-    "parameter is small, so its scratch is the largest group's drifts either way (0.69 of a copy, 256 KiB). The RSS rows "
-    "agree with the count (the scratch buffer's pages become resident in the first step); the constructor's peak is the "
-    "state itself, as q is built with one temporary at a time; a SAMBAR step's peak is the state plus a plain step's own "
-    "transients (backward's and AdamW's temporaries).",
+    "**Memory.** u is always fp32; θ* and q are fp32 or bf16 (`state_dtype`), and Sambar keeps no other tensor between "
+    "steps: fp32 state is exactly 3 copies, bf16 state 2. The drifts θ − θ* live in transient tensors that each hook "
+    "allocates and frees: a buffer of at most 256K floats (1 MiB) reused chunk by chunk for the large parameters (the "
+    "drift stays in cache for the three kernels that read it, which made the eager hooks about 10 % faster than a "
+    "full-size drift on the 21M MLP), and one `torch._foreach_sub` output per group of small parameters (at most 64K "
+    "floats). The last column gives that buffer's size in parameter copies; chunking changes no element's arithmetic, "
+    "so results are bit-identical to the unchunked kernels (tested). The RSS rows count what the process holds, including "
+    "these transients and a plain step's own (backward's and AdamW's temporaries).",
     "**Importance.** The batch Fisher is one backward per batch (`torch.autograd.grad`, so the caller's `.grad` is left alone) "
     "plus one pass adding g ⊙ g to float32 accumulators (a single `torch._foreach_addcmul_` call), which the plain loop lacks. "
     "On the built-in policy that pass is cheap and the remaining gap is per-batch overhead; on the 21M MLP it is memory-bound "

@@ -4,6 +4,10 @@
 returns the mean BC loss of a batch, so it drops into an existing trainer. Everything is
 accumulated in float32 whatever the parameters' dtype: squared gradients of a trained policy are
 tiny and would underflow in half precision.
+
+Per-sample squares (eq. 10) come from one forward and one backward per batch, layer by layer
+(:mod:`._persample`), for the layers policies are made of; parameters elsewhere fall back to
+``torch.func`` vmap over the samples.
 """
 
 from __future__ import annotations
@@ -14,13 +18,16 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.utils import _pytree as pytree
 
+from ._persample import LayerwiseSquares
 from .errors import TrainingError
 
-Batch = Any  # a tensor, or a dict / tuple / list of tensors with the batch on dim 0
+Batch = Any  # a tensor, or a dict / tuple / list of tensors with the batch on dim 0 (other entries pass through)
 LossFn = Callable[[nn.Module, Batch], torch.Tensor]
 
 GRANULARITIES = ("batch", "sample")
+SAMPLE_METHODS = ("hooks", "vmap")
 
 # Per-sample gradients are materialised for a chunk of samples at once; bound that memory.
 _SAMPLE_CHUNK_BYTES = 256 << 20
@@ -32,23 +39,15 @@ def trainable_parameters(model: nn.Module) -> dict[str, nn.Parameter]:
 
 
 def _batch_size(batch: Batch) -> int:
-    if isinstance(batch, torch.Tensor):
-        return batch.shape[0]
-    if isinstance(batch, Mapping):
-        return _batch_size(next(iter(batch.values())))
-    if isinstance(batch, (tuple, list)):
-        return _batch_size(batch[0])
-    raise TypeError(f"a batch must be a tensor or a dict/tuple of tensors, got {type(batch).__name__}")
+    """The size of dim 0 of the batch's first tensor of at least one dimension."""
+    for leaf in pytree.tree_leaves(batch):
+        if isinstance(leaf, torch.Tensor) and leaf.dim() > 0:
+            return leaf.shape[0]
+    raise TypeError(f"a batch must hold at least one tensor with the batch on dim 0, got {type(batch).__name__}")
 
 
-def _select(batch: Batch, idx: slice | torch.Tensor) -> Batch:
-    if isinstance(batch, torch.Tensor):
-        return batch[idx]
-    if isinstance(batch, Mapping):
-        return {k: _select(v, idx) for k, v in batch.items()}
-    if isinstance(batch, (tuple, list)):
-        return type(batch)(_select(v, idx) for v in batch)
-    return batch
+def _is_batched(leaf: Any, n: int) -> bool:
+    return isinstance(leaf, torch.Tensor) and leaf.dim() > 0 and leaf.shape[0] == n
 
 
 class _LossModule(nn.Module):
@@ -70,56 +69,136 @@ def estimate_importance(
     granularity: str = "batch",
     *,
     progress: Callable[[int], None] | None = None,
+    sample_method: str = "hooks",
 ) -> dict[str, torch.Tensor]:
     """Diagonal empirical Fisher of the BC loss, the importance Ω of Algorithm 1.
 
     Args:
         model: The policy at θ*ᵢ₋₁. Its train/eval mode is used as is (record it).
         loss_fn: ``loss_fn(model, batch)`` returns the mean loss of a batch.
-        batches: The N_B minibatches; each a tensor or a dict/tuple of tensors, batch on dim 0.
+        batches: The N_B minibatches; each a tensor or a dict/tuple/list whose tensors have the
+            batch on dim 0. Other entries (strings, numbers, tensors whose dim 0 is not the batch
+            size) are passed to ``loss_fn`` unchanged.
         granularity: ``"batch"``: the mean over minibatches of the elementwise square of the
             minibatch gradient (Algorithm 1, IMPORTANCE). ``"sample"``: the mean over all samples
-            of squared per-sample gradients (eq. 10), computed with ``torch.func`` (vmap over a
-            chunk of samples) and falling back to a loop for models vmap cannot handle.
+            of squared per-sample gradients (eq. 10).
         progress: Called with the number of batches done, for progress bars.
+        sample_method: How ``"sample"`` gets per-sample gradients. ``"hooks"`` (default): one
+            forward and backward of the whole batch, with the per-sample squares of Linear,
+            Conv1d/2d, Embedding, LayerNorm and GroupNorm parameters computed layer by layer
+            from their inputs and output gradients, and ``torch.func`` vmap over the samples for
+            every other parameter. This assumes what the loss contract says: the batch loss is
+            the mean of the samples' losses, samples do not interact (no batch norm in training
+            mode). ``"vmap"``: vmap over the samples for every parameter (slow, for checking).
 
     Returns:
         float32 tensors keyed like ``model.named_parameters()``, for the trainable parameters.
 
     Raises:
-        ValueError: Unknown granularity or no batches.
-        TrainingError: The loss is not finite.
+        ValueError: Unknown granularity or sample method, or no batches.
+        TrainingError: The loss, or the accumulated squared gradients, are not finite.
     """
     if granularity not in GRANULARITIES:
         raise ValueError(f"granularity must be one of {GRANULARITIES}, got {granularity!r}")
+    if sample_method not in SAMPLE_METHODS:
+        raise ValueError(f"sample_method must be one of {SAMPLE_METHODS}, got {sample_method!r}")
     params = trainable_parameters(model)
     if not params:
         raise ValueError("the model has no trainable parameters")
     acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
-    inputs = list(params.values())
-    accs = list(acc.values())
-    count = 0
-    for i, batch in enumerate(batches):
-        if granularity == "batch":
-            loss = loss_fn(model, batch)
-            _check_finite(loss, i)
-            grads = torch.autograd.grad(loss, inputs, allow_unused=True)
-            # acc += g ⊙ g for every gradient in one foreach call (the same kernel per tensor,
-            # without a Python round trip per parameter: that overhead shows on small policies).
-            a_l = [a for a, g in zip(accs, grads) if g is not None]
-            g_l = [g if g.dtype == torch.float32 else g.float() for g in grads if g is not None]
-            if g_l:
-                torch._foreach_addcmul_(a_l, g_l, g_l)
-            count += 1
-        else:
-            count += _accumulate_per_sample(model, loss_fn, batch, params, acc, i)
-        if progress is not None:
-            progress(i + 1)
+    if granularity == "batch":
+        count = _batch_fisher(model, loss_fn, batches, params, acc, progress)
+    else:
+        count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
+    # One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite).
+    bad = [k for k, t in acc.items() if not bool(torch.isfinite(t).all())]
+    if bad:
+        what = "per-sample gradients" if granularity == "sample" else "gradients"
+        raise TrainingError(f"importance: non-finite squared {what} for {bad[:3]}; cannot estimate importance")
     for t in acc.values():
         t.div_(count)
     return acc
+
+
+def _batch_fisher(
+    model: nn.Module,
+    loss_fn: LossFn,
+    batches: Iterable[Batch],
+    params: dict[str, nn.Parameter],
+    acc: dict[str, torch.Tensor],
+    progress: Callable[[int], None] | None,
+) -> int:
+    """acc += g ⊙ g per batch, each gradient squared as soon as backward has produced it.
+
+    A post-accumulate-grad hook adds g ⊙ g while g is fresh in cache and drops it at once, so
+    gradients do not pile up until the end of backward (one parameter's worth of memory is
+    reused instead of the whole model's). The caller's ``.grad`` is put back afterwards.
+    """
+    saved = {k: p.grad for k, p in params.items()}
+    handles = []
+
+    def hook_for(a: torch.Tensor) -> Callable[[torch.Tensor], None]:
+        def hook(p: torch.Tensor) -> None:
+            g = p.grad
+            if g.dtype != torch.float32:
+                g = g.float()
+            a.addcmul_(g, g)
+            p.grad = None
+
+        return hook
+
+    count = 0
+    try:
+        for p in params.values():
+            p.grad = None
+        for k, p in params.items():
+            handles.append(p.register_post_accumulate_grad_hook(hook_for(acc[k])))
+        for i, batch in enumerate(batches):
+            loss = loss_fn(model, batch)
+            _check_finite(loss, i)
+            loss.backward()
+            count += 1
+            if progress is not None:
+                progress(i + 1)
+    finally:
+        for h in handles:
+            h.remove()
+        for k, p in params.items():
+            p.grad = saved[k]
+    return count
+
+
+def _sample_fisher(
+    model: nn.Module,
+    loss_fn: LossFn,
+    batches: Iterable[Batch],
+    params: dict[str, nn.Parameter],
+    acc: dict[str, torch.Tensor],
+    progress: Callable[[int], None] | None,
+    method: str,
+) -> int:
+    count = 0
+    layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES) if method == "hooks" else None
+    try:
+        for i, batch in enumerate(batches):
+            n = _batch_size(batch)
+            rest = params
+            if layerwise is not None:
+                with layerwise.recording():
+                    loss = loss_fn(model, batch)
+                _check_finite(loss, i)
+                rest = layerwise.accumulate(loss, n, acc)
+            if rest:
+                _accumulate_vmap(model, loss_fn, batch, n, {k: params[k] for k in rest}, acc)
+            count += n
+            if progress is not None:
+                progress(i + 1)
+    finally:
+        if layerwise is not None:
+            layerwise.remove()
+    return count
 
 
 def _check_finite(loss: torch.Tensor, i: int) -> None:
@@ -129,44 +208,61 @@ def _check_finite(loss: torch.Tensor, i: int) -> None:
         raise TrainingError(f"importance: loss is {float(loss.detach().sum())} on batch {i}; cannot estimate importance")
 
 
-def _accumulate_per_sample(
+def _accumulate_vmap(
     model: nn.Module,
     loss_fn: LossFn,
     batch: Batch,
+    n: int,
     params: dict[str, nn.Parameter],
     acc: dict[str, torch.Tensor],
-    batch_no: int,
-) -> int:
-    n = _batch_size(batch)
+) -> None:
+    """acc += Σᵢ gᵢ ⊙ gᵢ for ``params``, per-sample gradients from vmap (a loop where vmap fails).
+
+    Only the batch's tensors whose dim 0 is the batch size are vmapped over; the other leaves
+    (strings, floats, unbatched tensors) reach ``loss_fn`` as they are.
+    """
     numel = sum(p.numel() for p in params.values())
     chunk = max(1, min(n, _SAMPLE_CHUNK_BYTES // max(1, 4 * numel)))
     wrapper = _LossModule(model, loss_fn)
     detached = {f"model.{k}": p.detach() for k, p in params.items()}
+    leaves, spec = pytree.tree_flatten(batch)
+    batched = [j for j, x in enumerate(leaves) if _is_batched(x, n)]
 
-    def one(p: dict[str, torch.Tensor], sample: Batch) -> torch.Tensor:
-        # vmap strips the batch dim; the loss function expects one.
-        single = torch.utils._pytree.tree_map(lambda t: t.unsqueeze(0) if isinstance(t, torch.Tensor) else t, sample)
-        return torch.func.functional_call(wrapper, p, (single,), strict=False)
+    def one(p: dict[str, torch.Tensor], rows: list[torch.Tensor]) -> torch.Tensor:
+        # vmap strips the batch dim of the batched leaves; the loss function expects one.
+        full = list(leaves)
+        for j, r in zip(batched, rows):
+            full[j] = r.unsqueeze(0)
+        return torch.func.functional_call(wrapper, p, (pytree.tree_unflatten(full, spec),), strict=False)
 
     per_sample_grad = torch.func.vmap(torch.func.grad(one), in_dims=(None, 0), randomness="different")
     for start in range(0, n, chunk):
-        part = _select(batch, slice(start, start + chunk))
+        sl = slice(start, start + chunk)
         try:
-            grads = per_sample_grad(detached, part)
-        except (RuntimeError, NotImplementedError):
-            grads = _loop_per_sample(model, loss_fn, part, params)
+            grads = per_sample_grad(detached, [leaves[j][sl] for j in batched])
+        except (RuntimeError, NotImplementedError, ValueError):
+            grads = _loop_per_sample(model, loss_fn, leaves, spec, batched, range(n)[sl], params)
         for k in params:
             g = grads[f"model.{k}"].float()
-            if not bool(torch.isfinite(g).all()):
-                raise TrainingError(f"importance: non-finite per-sample gradient on batch {batch_no}")
-            acc[k].add_((g * g).sum(0))
-    return n
+            acc[k].add_(torch.einsum("n...,n...->...", g, g))
 
 
-def _loop_per_sample(model: nn.Module, loss_fn: LossFn, part: Batch, params: dict[str, nn.Parameter]) -> dict[str, torch.Tensor]:
+def _loop_per_sample(
+    model: nn.Module,
+    loss_fn: LossFn,
+    leaves: list[Any],
+    spec: pytree.TreeSpec,
+    batched: list[int],
+    rows: range,
+    params: dict[str, nn.Parameter],
+) -> dict[str, torch.Tensor]:
+    """Per-sample gradients one sample at a time (for models vmap cannot handle)."""
     out: dict[str, list[torch.Tensor]] = {f"model.{k}": [] for k in params}
-    for j in range(_batch_size(part)):
-        loss = loss_fn(model, _select(part, slice(j, j + 1)))
+    for r in rows:
+        full = list(leaves)
+        for j in batched:
+            full[j] = leaves[j][r : r + 1]
+        loss = loss_fn(model, pytree.tree_unflatten(full, spec))
         grads = torch.autograd.grad(loss, list(params.values()), allow_unused=True)
         for k, p, g in zip(params, params.values(), grads):
             out[f"model.{k}"].append(torch.zeros_like(p) if g is None else g)

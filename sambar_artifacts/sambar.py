@@ -18,17 +18,21 @@ Two identities keep the bookkeeping cheap and exact without storing z or the pre
   terms are drifts from θ*, small numbers, so the split loses no precision worth speaking of.
 
 State beyond the optimizer's: u, θ* and q (q is omitted for ``use_importance=False``, the paper's
-"SAMBAR w/o importance", whose anchor is θ* itself), optionally with θ* and q in bfloat16; plus
-one scratch buffer the size of the largest parameter (with ``fused=True``, for the small
-parameters only: at most ``_GROUP`` floats). Every operation is in place.
+"SAMBAR w/o importance", whose anchor is θ* itself), optionally with θ* and q in bfloat16:
+exactly 3 fp32 copies of the parameters, nothing else kept between steps. Each hook allocates
+transient drift tensors, freed when it returns: a buffer of at most ``_CHUNK`` floats (1 MiB)
+used chunk by chunk for the large parameters, and a group's drifts (at most ``_GROUP`` floats)
+for the small ones. Every operation on the state is in place.
 
-Cost. Per parameter, ``augment_gradients`` computes s = θ − θ* into the scratch buffer, then
+Cost. Per parameter chunk, ``augment_gradients`` computes s = θ − θ* into the buffer, then
 u ← u − ρ q ⊙ s and g ← g + u + ρ s (the updated u already holds −ρ q ⊙ s, so ρ(1 − q) ⊙ s
-needs no separate pass): four in-place kernels; ``dual_update`` two more. Parameters of at most
+needs no separate pass): four in-place kernels, s staying in cache between them;
+``dual_update`` two more. Chunking changes no element's arithmetic, only which elements a
+kernel sees: results are bit-identical to unchunked kernels. Parameters of at most
 ``_GROUP`` elements are packed into groups handled with one ``torch._foreach_*`` call per
 operation, so a small policy costs a handful of calls per step rather than several per tensor.
 ``fused=True`` runs the large parameters through two ``torch.compile``-generated kernels, one
-pass each over θ, θ*, q, u and the gradient, with no scratch buffer; it falls back to the eager
+pass each over θ, θ*, q, u and the gradient; it falls back to the eager
 path (with a warning) where compilation is unavailable. Both paths sum the same terms in
 different orders, so gradients, θ, u and z agree to float32 rounding, not to the bit.
 
@@ -51,6 +55,8 @@ from .errors import TrainingError
 # Parameters with at most this many elements are packed into foreach groups of at most this
 # many elements in all (and left to the eager path when ``fused=True``).
 _GROUP = 1 << 16
+# Larger parameters are processed this many elements at a time (the drift buffer's size).
+_CHUNK = 1 << 18
 
 
 # The fused kernels (``fused=True``): the eager path's arithmetic on flat views, for torch.compile.
@@ -159,44 +165,43 @@ class Sambar:
         self.steps = 0
 
     def _plan(self) -> None:
-        """Sort the parameters into foreach groups, fused ones and the rest; size the scratch buffer.
+        """Sort the parameters into foreach groups, fused ones and the rest; size the drift buffer.
 
-        Groups are lists of ``(name, drift)``, ``drift`` being the parameter's slot in the scratch
-        buffer; a float32 parameter of at most ``_GROUP`` elements goes into one. With ``fused``,
-        the other contiguous float32 parameters (with contiguous state) are fused; everything else
-        is handled one whole tensor at a time.
+        Groups are lists of ``(name, offset)`` (the parameter's place in the group's elements); a
+        float32 parameter of at most ``_GROUP`` elements goes into one, whose drifts are computed
+        by one ``torch._foreach_sub`` into transient tensors. With ``fused``, the other contiguous float32 parameters (with contiguous state) are
+        fused; everything else is handled ``_CHUNK`` elements at a time.
         """
-        device = next(iter(self._params.values())).device if self._params else torch.device("cpu")
+        self._device = next(iter(self._params.values())).device if self._params else torch.device("cpu")
         small, self._fusable, self._whole = [], set(), []
         for k, p in self._params.items():
-            if p.dtype == torch.float32 and 0 < p.numel() <= _GROUP and p.device == device:
+            if p.dtype == torch.float32 and 0 < p.numel() <= _GROUP and p.device == self._device:
                 small.append(k)
                 continue
             self._whole.append(k)
             states = [p, self._u[k], self._anchor[k]] + ([self._q[k]] if self._q is not None else [])
             if self.fused and p.dtype == torch.float32 and p.numel() > 1 and all(t.is_contiguous() for t in states):
                 self._fusable.add(k)
-        # One scratch buffer, not one per tensor: a group's drifts, or the largest unfused parameter.
-        groups: list[list[str]] = []
+        self._groups: list[list[tuple[str, int]]] = []
         used = _GROUP
         for k in small:
             n = self._params[k].numel()
             if used + n > _GROUP:
-                groups.append([])
+                self._groups.append([])
                 used = 0
-            groups[-1].append(k)
+            self._groups[-1].append((k, used))
             used += n
-        size = max([sum(self._params[k].numel() for k in g) for g in groups]
-                   + [self._params[k].numel() for k in self._whole if k not in self._fusable], default=0)
-        self._scratch = torch.empty(size, dtype=torch.float32, device=device)
-        self._groups: list[list[tuple[str, torch.Tensor]]] = []
-        for g in groups:
-            off, group = 0, []
-            for k in g:
-                p = self._params[k]
-                group.append((k, self._scratch[off : off + p.numel()].view(p.shape)))
-                off += p.numel()
-            self._groups.append(group)
+        self._buffer_numel = max((min(_CHUNK, self._params[k].numel()) for k in self._whole if k not in self._fusable), default=0)
+
+    def _buffer(self) -> torch.Tensor:
+        """A fresh drift buffer for one hook call (transient: freed when the call returns)."""
+        return torch.empty(self._buffer_numel, dtype=torch.float32, device=self._device)
+
+    def _chunks(self, k: str, *tensors: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        """Flat views of ``tensors`` (shaped like parameter ``k``), ``_CHUNK`` elements at a time."""
+        flat = [t.reshape(-1) for t in tensors]  # views: parameters and state are contiguous
+        n = flat[0].numel()
+        return [tuple(f[i : i + _CHUNK] for f in flat) for i in range(0, n, _CHUNK)]
 
     def _unfuse(self, exc: BaseException) -> None:
         """Give up on the fused kernels for good (the eager path gives the same results to rounding)."""
@@ -217,11 +222,12 @@ class Sambar:
 
     # ------------------------------------------------------------------ hooks
     def _drift(self, k: str, p: torch.Tensor) -> torch.Tensor:
-        """θ − θ* in the shared scratch buffer (valid until the next call); fresh where it does not fit (fused)."""
-        if p.numel() > self._scratch.numel():
-            return torch.sub(p.detach().float(), self._anchor[k])
-        s = self._scratch[: p.numel()].view(p.shape)
-        return torch.sub(p.detach(), self._anchor[k], out=s)
+        """θ − θ*, a fresh float32 tensor (for inspection; the hooks use the chunked buffer)."""
+        return torch.sub(p.detach().float(), self._anchor[k].float())
+
+    @staticmethod
+    def _contiguous(*tensors: torch.Tensor) -> bool:
+        return all(t.is_contiguous() for t in tensors)
 
     @torch.no_grad()
     def augment_gradients(self) -> None:
@@ -232,17 +238,16 @@ class Sambar:
         for p in self._params.values():
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
+        buf = self._buffer()
         rest: list[str] = []
         for group in self._groups:
             if any(self._params[k].grad.dtype != torch.float32 for k, _ in group):
                 rest.extend(k for k, _ in group)
                 continue
             ps = [self._params[k] for k, _ in group]
-            ds = [d for _, d in group]
             us = [self._u[k] for k, _ in group]
             gs = [p.grad for p in ps]
-            torch._foreach_copy_(ds, ps)
-            torch._foreach_sub_(ds, [self._anchor[k] for k, _ in group])  # s = θ − θ*
+            ds = torch._foreach_sub(ps, [self._anchor[k] for k, _ in group])  # s = θ − θ*, transient (≤ _GROUP floats)
             if self._q is not None:
                 torch._foreach_addcmul_(us, ds, [self._q[k] for k, _ in group], value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
             torch._foreach_add_(gs, us)
@@ -255,11 +260,21 @@ class Sambar:
                     self._run_fused("augment_plain", k, p.detach(), self._anchor[k], u, p.grad)
                 if done:
                     continue
+            q = self._q[k] if self._q is not None else None
             g = p.grad if p.grad.dtype == torch.float32 else p.grad.float()
-            s = self._drift(k, p)
-            if self._q is not None:
-                u.addcmul_(s, self._q[k], value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
-            g.add_(u).add_(s, alpha=rho)  # ρ(θ − z) = ρ(1 − q)(θ − θ*) = ρs − ρqs, the latter now in u
+            state = [p.detach(), self._anchor[k], u, g] + ([q] if q is not None else [])
+            if not self._contiguous(*state):  # rare (a strided parameter): one whole-tensor pass, fresh drift
+                s = self._drift(k, p)
+                if q is not None:
+                    u.addcmul_(s, q, value=-rho)
+                g.add_(u).add_(s, alpha=rho)
+            else:
+                for c in self._chunks(k, *state):
+                    pc, ac, uc, gc = c[:4]
+                    sc = torch.sub(pc, ac, out=buf[: pc.numel()])  # s = θ − θ*, in cache for the next three
+                    if q is not None:
+                        uc.addcmul_(sc, c[4], value=-rho)  # first half of u += ρ(θᵏ − zᵏ⁻¹)
+                    gc.add_(uc).add_(sc, alpha=rho)  # ρ(θ − z) = ρ(1 − q)(θ − θ*) = ρs − ρqs, the latter now in u
             if g is not p.grad:
                 p.grad.copy_(g)
         self._pending = True
@@ -270,15 +285,20 @@ class Sambar:
         if not self._pending:
             raise RuntimeError("Sambar.dual_update called without augment_gradients() before the optimizer step")
         rho = self.rho
+        buf = self._buffer()
         for group in self._groups:
-            ds = [d for _, d in group]
-            torch._foreach_copy_(ds, [self._params[k] for k, _ in group])
-            torch._foreach_sub_(ds, [self._anchor[k] for k, _ in group])
+            ds = torch._foreach_sub([self._params[k] for k, _ in group], [self._anchor[k] for k, _ in group])
             torch._foreach_add_([self._u[k] for k, _ in group], ds, alpha=rho)
+            del ds
         for k in self._whole:
             p = self._params[k]
-            if not self._run_fused("dual", k, p.detach(), self._anchor[k], self._u[k]):
+            if self._run_fused("dual", k, p.detach(), self._anchor[k], self._u[k]):
+                continue
+            if not self._contiguous(p.detach(), self._anchor[k], self._u[k]):
                 self._u[k].add_(self._drift(k, p), alpha=rho)
+                continue
+            for pc, ac, uc in self._chunks(k, p.detach(), self._anchor[k], self._u[k]):
+                uc.add_(torch.sub(pc, ac, out=buf[: pc.numel()]), alpha=rho)
         self._pending = False
         self.steps += 1
 

@@ -101,3 +101,157 @@ def test_accumulate_importance_is_eq_11():
     assert torch.equal(accumulate_importance(None, 0, new)["a"], new["a"])
     with pytest.raises(ValueError, match="keys differ"):
         accumulate_importance(prior, 1, {"a": new["a"]})
+
+
+# ---------------------------------------------------------------------------- per-sample: hooks vs vmap
+class _EveryLayer(nn.Module):
+    """One of every layer type the hooks cover, plus what they must leave to vmap."""
+
+    def __init__(self):
+        super().__init__()
+        self.emb = nn.Embedding(11, 6, padding_idx=0)
+        self.ln = nn.LayerNorm(6)
+        self.seq = nn.Linear(6, 5)  # on (n, T, 6): a sample's gradient sums over T before squaring
+        self.conv1 = nn.Conv1d(5, 4, kernel_size=3, padding=1, groups=1)
+        self.conv1g = nn.Conv1d(4, 4, kernel_size=2, stride=2, groups=2)
+        self.img = nn.Conv2d(2, 4, kernel_size=3, stride=2, padding=1, dilation=1)
+        self.gn = nn.GroupNorm(2, 4)
+        self.shared = nn.Linear(4, 4)  # called twice per forward
+        self.fc = nn.Linear(4 + 4 + 4 + 3, 8)
+        self.act = nn.ReLU(inplace=True)  # modifies fc's output in place
+        self.attn = nn.MultiheadAttention(4, 2, batch_first=True)  # out_proj is used functionally
+        self.head = nn.Linear(8, 3)
+        self.scale = nn.Parameter(torch.tensor([1.0, 2.0, 0.5]))  # no module of its own
+
+    def forward(self, batch):
+        tok, img, state = batch["tokens"], batch["image"], batch["obs"]["state"]
+        h = self.seq(self.ln(self.emb(tok)))  # (n, T, 5)
+        c = self.conv1g(torch.tanh(self.conv1(h.transpose(1, 2))))  # (n, 4, T/2)
+        q = c.transpose(1, 2)
+        a, _ = self.attn(q, q, q, need_weights=False)
+        i = self.gn(self.img(img)).mean((2, 3))  # (n, 4)
+        s = self.shared(torch.tanh(self.shared(i)))
+        x = torch.cat([a.mean(1), s, c.mean(2), state], dim=1)
+        return self.head(self.act(self.fc(x))) * self.scale
+
+
+def _every_layer_loss(model, batch):
+    assert isinstance(batch["task"], list) and isinstance(batch["fps"], float)  # passed through as they are
+    return ((model(batch) - batch["action"]) ** 2).sum(1).mean() * batch["fps"] / 10.0
+
+
+def _every_layer_batches(n_batches=2, n=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(n_batches):
+        tok = torch.randint(0, 11, (n, 8), generator=g)
+        tok[0, :3] = 0  # padding tokens
+        tok[1, :4] = 7  # one row used several times by one sample
+        out.append({
+            "tokens": tok,
+            "image": torch.randn(n, 2, 6, 6, generator=g),
+            "obs": {"state": torch.randn(n, 3, generator=g)},
+            "action": torch.randn(n, 3, generator=g),
+            "task": [f"task {j}" for j in range(n)],  # strings: not a tensor
+            "fps": 10.0,  # a float
+            "stats": torch.ones(7),  # a tensor whose dim 0 is not the batch
+        })
+    return out
+
+
+def test_per_sample_hooks_agree_with_vmap_on_every_layer_type():
+    torch.manual_seed(0)
+    model = _EveryLayer()
+    batches = _every_layer_batches(2, 4)
+    hooks = estimate_importance(model, _every_layer_loss, batches, granularity="sample")
+    vmap = estimate_importance(model, _every_layer_loss, batches, granularity="sample", sample_method="vmap")
+    assert set(hooks) == set(vmap) == {k for k, _ in model.named_parameters()}
+    for k in vmap:
+        assert vmap[k].abs().max() > 0, k  # every parameter has a gradient here
+        rel = float((hooks[k] - vmap[k]).abs().max() / vmap[k].abs().max())
+        assert rel <= 1e-5, (k, rel)
+    assert torch.equal(hooks["emb.weight"][0], torch.zeros(6))  # the padding row
+
+
+def test_per_sample_hooks_cover_the_layers_and_leave_the_rest():
+    from sambar_artifacts._persample import LayerwiseSquares
+
+    model = _EveryLayer()
+    params = dict(model.named_parameters())
+    batch = _every_layer_batches(1)[0]
+    lw = LayerwiseSquares(model, params, 1 << 20)
+    acc = {k: torch.zeros_like(p) for k, p in params.items()}
+    with lw.recording():
+        loss = _every_layer_loss(model, batch)
+    rest = lw.accumulate(loss, 5, acc)
+    lw.remove()
+    # shared (two calls) and the inplace-ReLU'd fc stay on the hook path; MHA and the raw parameter do not
+    assert set(rest) == {"scale", "attn.in_proj_weight", "attn.in_proj_bias", "attn.out_proj.weight", "attn.out_proj.bias"}
+    assert acc["shared.weight"].abs().max() > 0 and acc["fc.weight"].abs().max() > 0
+
+
+def test_per_sample_tied_weights_fall_back_and_agree():
+    class Tied(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.emb = nn.Embedding(9, 4)
+            self.mid = nn.Linear(4, 4)
+            self.out = nn.Linear(4, 9, bias=False)
+            self.out.weight = self.emb.weight  # tied: one parameter, two modules
+
+        def forward(self, tok):
+            return self.out(torch.tanh(self.mid(self.emb(tok))))
+
+    def loss(m, b):
+        return nn.functional.cross_entropy(m(b[0]).reshape(-1, 9), b[1].reshape(-1))
+
+    torch.manual_seed(1)
+    model = Tied()
+    g = torch.Generator().manual_seed(2)
+    batches = [(torch.randint(0, 9, (6, 3), generator=g), torch.randint(0, 9, (6, 3), generator=g))]
+    a = estimate_importance(model, loss, batches, granularity="sample")
+    b = estimate_importance(model, loss, batches, granularity="sample", sample_method="vmap")
+    for k in b:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-9)
+
+
+def test_per_sample_vmap_passes_non_tensor_entries_through():
+    # A parameter outside any layer goes through vmap; the batch carries strings, floats, dicts.
+    model = _EveryLayer()
+    for k, p in model.named_parameters():
+        p.requires_grad_(k == "scale")
+    batches = _every_layer_batches(1)
+    omega = estimate_importance(model, _every_layer_loss, batches, granularity="sample")
+    assert set(omega) == {"scale"}
+    per = [estimate_importance(model, _every_layer_loss, [b])["scale"] for b in _rows(batches[0], 5)]
+    torch.testing.assert_close(omega["scale"], torch.stack(per).mean(0), rtol=1e-5, atol=1e-9)
+
+
+def _rows(batch, n):
+    def pick(v, j):
+        if isinstance(v, dict):
+            return {k: pick(x, j) for k, x in v.items()}
+        return v[j : j + 1] if isinstance(v, torch.Tensor) and v.dim() and v.shape[0] == n else v
+
+    return [pick(batch, j) for j in range(n)]
+
+
+def test_per_sample_non_finite_gradients_are_reported_once():
+    model, x, y = _linear_problem()
+    with torch.no_grad():
+        model.bias.zero_()
+    x[3] = 0.0  # this sample's output is 0, where sqrt has an infinite derivative; the loss is finite
+
+    def loss(m, b):
+        return m(b[0]).sum(1).abs().sqrt().mean()
+
+    for method in ("hooks", "vmap"):
+        with pytest.raises(TrainingError, match="non-finite squared per-sample gradients"):
+            estimate_importance(model, loss, [(x, y)], granularity="sample", sample_method=method)
+
+
+def test_batch_fisher_leaves_grad_alone():
+    model, x, y = _linear_problem()
+    model.weight.grad = torch.full_like(model.weight, 3.0)
+    estimate_importance(model, _mse, [(x, y)])
+    assert torch.equal(model.weight.grad, torch.full_like(model.weight, 3.0)) and model.bias.grad is None

@@ -179,3 +179,49 @@ def test_bad_arguments_and_hook_order():
     s.augment_gradients()
     with pytest.raises(RuntimeError, match="twice"):
         s.augment_gradients()
+
+
+def _reference_step(theta, anchor, q, u, g, rho):
+    """The eager arithmetic on whole tensors, in the hooks' order (no chunking)."""
+    s = theta - anchor
+    u = u.clone().addcmul_(s, q, value=-rho)
+    g = g.clone().add_(u).add_(s, alpha=rho)
+    return u, g
+
+
+@pytest.mark.parametrize("state_dtype", [torch.float32, torch.bfloat16])
+def test_chunked_hooks_are_bit_identical_and_keep_exactly_three_copies(monkeypatch, state_dtype):
+    import sambar_artifacts.sambar as sambar_mod
+
+    monkeypatch.setattr(sambar_mod, "_GROUP", 32)  # the 25-element bias is grouped, the 1000-element weight is not
+    monkeypatch.setattr(sambar_mod, "_CHUNK", 96)  # and is done 96 elements at a time (10 full chunks and a partial one)
+    g = torch.Generator().manual_seed(0)
+    model = nn.Linear(40, 25)
+    named = dict(model.named_parameters())
+    anchor = {k: p.detach() + 0.01 * torch.randn(p.shape, generator=g) for k, p in named.items()}
+    prior = {k: torch.rand(p.shape, generator=g) for k, p in named.items()}
+    task = {k: torch.rand(p.shape, generator=g) for k, p in named.items()}
+    s = Sambar(model, anchor, prior, task, rho=0.3, state_dtype=state_dtype)
+    # Between steps Sambar holds u, θ* and q and no other tensor.
+    held = [v for v in vars(s).values() if isinstance(v, torch.Tensor)]
+    assert held == []
+    state_bytes = sum(t.numel() * t.element_size() for d in (s._u, s._anchor, s._q) for t in d.values())
+    param_bytes = sum(p.numel() * 4 for p in named.values())
+    assert state_bytes == (3 if state_dtype == torch.float32 else 2) * param_bytes
+    u = {k: torch.zeros_like(p) for k, p in named.items()}
+    for step in range(3):
+        grads = {k: torch.randn(p.shape, generator=g) for k, p in named.items()}
+        for k, p in named.items():
+            p.grad = grads[k].clone()
+        s.augment_gradients()
+        for k, p in named.items():
+            ref_u, ref_g = _reference_step(p.detach(), s._anchor[k], s._q[k], u[k], grads[k], 0.3)
+            assert torch.equal(p.grad, ref_g), (k, step)
+            u[k] = ref_u
+        with torch.no_grad():
+            for p in named.values():
+                p.sub_(0.05 * p.grad)
+        s.dual_update()
+        for k, p in named.items():
+            u[k] = u[k].add_(p.detach() - s._anchor[k], alpha=0.3)
+            assert torch.equal(s._u[k], u[k]), (k, step)

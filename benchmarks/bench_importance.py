@@ -1,0 +1,200 @@
+"""Importance throughput: batch Fisher vs plain forward + backward, per-sample Fisher vs batch Fisher.
+
+Two ratios per model, each of two sides timed back to back in this one process, interleaved
+(A B, then B A, ...), ``--rounds`` rounds; a ratio is reported as the minimum and the median of
+the per-round ratios (the goal is judged on the minimum), with each side's median time:
+
+1. batch Fisher ÷ plain: ``estimate_importance(granularity="batch")`` samples/s over a plain
+   ``model.zero_grad()`` + ``loss_fn(model, b).backward()`` loop on the same batches. Goal ≥ 0.9.
+2. per-sample ÷ batch: ``estimate_importance(granularity="sample")`` (layer-wise hooks) samples/s
+   over the batch Fisher's on the same batches. Goal ≥ 0.3 on the 21M MLP.
+
+For reference, the per-sample path through ``torch.func`` vmap for every parameter
+(``sample_method="vmap"``, what "sample" did before the hooks) is timed once on a few samples.
+
+Models: ``mlp-gaussian`` (the built-in policy, 94k parameters, its own loss and batches),
+``mlp-21m`` (ReLU MLP 256 → 6 × 2048 → 32, MSE) and, without ``--quick``, ``stack-100m`` (12
+pre-LayerNorm residual blocks, GELU, 101M parameters); batches of 64. Threads: ``--threads``
+(default 1: on a shared 2-core machine a 2-thread kernel waits for descheduled workers).
+
+    python benchmarks/bench_importance.py --quick                # built-in policy and the 21M MLP
+    python benchmarks/bench_importance.py --quick --write-docs   # also write docs/benchmarks-sambar.md's section
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from _common import cpu_model, loadavg, write_section  # noqa: E402
+from bench_sambar import BATCH, build, n_params  # noqa: E402
+
+from sambar_artifacts.importance import estimate_importance  # noqa: E402
+
+DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
+SECTION = "## Importance throughput"
+
+
+def rounds(fa, fb, n: int) -> tuple[list[float], list[float]]:
+    """Seconds of fa and fb per round, interleaved A B / B A; one warm-up call of each first."""
+    fa()
+    fb()
+    ta, tb = [], []
+    for r in range(n):
+        for f, out in ((fa, ta), (fb, tb)) if r % 2 == 0 else ((fb, tb), (fa, ta)):
+            t0 = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t0)
+    return ta, tb
+
+
+def ratio_stats(t_base: list[float], t_ours: list[float]) -> dict:
+    """Throughput ratio ours/base per round (= t_base / t_ours): min, median, and the ratio of the medians."""
+    rs = [a / b for a, b in zip(t_base, t_ours)]
+    return {"min": min(rs), "median": statistics.median(rs), "max": max(rs), "of_medians": statistics.median(t_base) / statistics.median(t_ours),
+            "base_s": statistics.median(t_base), "ours_s": statistics.median(t_ours), "n": len(rs)}
+
+
+def bench(name: str, n_batches: int, n_rounds: int, vmap_samples: int) -> dict:
+    model, loss_fn, make_batch = build(name)
+    model.train()
+    rng = np.random.default_rng(0)
+    batches = [make_batch(rng) for _ in range(n_batches)]
+    samples = n_batches * BATCH
+
+    def plain() -> None:
+        for b in batches:
+            model.zero_grad(set_to_none=True)
+            loss_fn(model, b).backward()
+        model.zero_grad(set_to_none=True)
+
+    def batch_fisher() -> None:
+        estimate_importance(model, loss_fn, batches, granularity="batch")
+
+    def sample_fisher() -> None:
+        estimate_importance(model, loss_fn, batches, granularity="sample")
+
+    out = {"model": name, "params": n_params(model), "batches": n_batches, "samples": samples}
+    ta, tb = rounds(plain, batch_fisher, n_rounds)
+    out["batch_vs_plain"], out["batch_vs_plain_rounds"] = ratio_stats(ta, tb), [ta, tb]
+    ta, tb = rounds(batch_fisher, sample_fisher, n_rounds)
+    out["sample_vs_batch"], out["sample_vs_batch_rounds"] = ratio_stats(ta, tb), [ta, tb]
+    # Exactness on these batches: the hooks against vmap, on the first few samples.
+    few = [{k: v[:vmap_samples] for k, v in batches[0].items()}] if isinstance(batches[0], dict) else [batches[0][:vmap_samples]]
+    t0 = time.perf_counter()
+    ref = estimate_importance(model, loss_fn, few, granularity="sample", sample_method="vmap")
+    out["vmap_sps"] = vmap_samples / (time.perf_counter() - t0)
+    hooks = estimate_importance(model, loss_fn, few, granularity="sample")
+    out["hooks_vs_vmap_rel"] = max(float((hooks[k] - ref[k]).abs().max() / ref[k].abs().max().clamp_min(1e-30)) for k in ref)
+    out["vmap_samples"] = vmap_samples
+    out["batch_sps"] = samples / out["batch_vs_plain"]["ours_s"]
+    out["plain_sps"] = samples / out["batch_vs_plain"]["base_s"]
+    out["sample_sps"] = samples / out["sample_vs_batch"]["ours_s"]
+    return out
+
+
+def render(res: dict) -> str:
+    L = []
+    L.append(f"`{res['cmd']}`, {res['date']}, {res['wall_s']:.0f} s. Machine: {res['nproc']} CPUs ({res['cpu']}), Linux {res['linux']}; "
+             f"Python {res['python']}, torch {res['torch']}, {res['threads']} intra-op thread(s). Load average {res['load_start']} at the start "
+             f"and {res['load_end']} at the end (the machine is shared by other jobs). Each ratio's two sides were timed back to back in one "
+             f"process, interleaved (A B, then B A), {res['rounds']} rounds after a warm-up call of each; a ratio is the minimum / the median "
+             "of the per-round throughput ratios (the goal is judged on the minimum); times are the medians of the rounds.")
+    L.append("")
+    L.append("| model | params | batches of 64 | plain fwd+bwd | batch Fisher | batch ÷ plain, min / median | goal ≥ 0.9 | per-sample Fisher (hooks) | per-sample ÷ batch, min / median | goal ≥ 0.3 (21M) |")
+    L.append("|---|---:|---:|---:|---:|---:|---|---:|---:|---|")
+    for r in res["models"]:
+        bp, sb = r["batch_vs_plain"], r["sample_vs_batch"]
+        g1 = "met" if bp["min"] >= 0.9 else "**missed**"
+        g2 = ("met" if sb["min"] >= 0.3 else "**missed**") if r["model"] == "mlp-21m" else ""
+        L.append(f"| {r['model']} | {r['params'] / 1e6:.2f}M | {r['batches']} | {r['plain_sps']:.0f} samples/s | {r['batch_sps']:.0f} samples/s | "
+                 f"{bp['min']:.2f} / {bp['median']:.2f} | {g1} | {r['sample_sps']:.0f} samples/s | {sb['min']:.2f} / {sb['median']:.2f} | {g2} |")
+    L.append("")
+    L.append("| model | per-sample through vmap for every parameter (before the hooks; timed once) | hooks vs vmap, max relative difference |")
+    L.append("|---|---:|---:|")
+    for r in res["models"]:
+        L.append(f"| {r['model']} | {r['vmap_sps']:.1f} samples/s ({r['vmap_samples']} samples) | {r['hooks_vs_vmap_rel']:.1e} |")
+    L.append("")
+    L.append("How it works and how to read it:")
+    L.append("")
+    for note in NOTES:
+        L.append(f"- {note}")
+    L.append("")
+    L.append("Per-round seconds (base / ours): " + "; ".join(
+        f"{r['model']} plain {_fmt(r['batch_vs_plain_rounds'][0])} vs batch {_fmt(r['batch_vs_plain_rounds'][1])}, "
+        f"batch {_fmt(r['sample_vs_batch_rounds'][0])} vs sample {_fmt(r['sample_vs_batch_rounds'][1])}" for r in res["models"] if "batch_vs_plain_rounds" in r) + ".")
+    return "\n".join(L) + "\n"
+
+
+def _fmt(xs: list[float]) -> str:
+    return "/".join(f"{x:.3f}" for x in xs)
+
+
+NOTES = [
+    "**Batch Fisher.** One `loss.backward()` per batch with a post-accumulate-grad hook on every parameter that adds g ⊙ g "
+    "to its float32 accumulator as soon as backward has produced g, and drops g at once (the caller's `.grad` is saved "
+    "before and put back after). So the squares are added while g is fresh in cache, and the grads do not pile up until "
+    "the end of backward: the allocator hands the same blocks back, already faulted in, where the plain loop's "
+    "`zero_grad(set_to_none=True)` frees every grad and the next backward allocates them again. What remains beyond plain "
+    "fwd+bwd is one pass reading g and the accumulator and writing the accumulator (12 bytes per parameter).",
+    "**Per-sample Fisher.** One forward and one backward of the whole batch (`sambar_artifacts/_persample.py`): forward hooks "
+    "keep each Linear / Conv1d / Conv2d / Embedding / LayerNorm / GroupNorm call's input and output, and `torch.autograd.grad` "
+    "of the loss with respect to those outputs gives each sample's output gradient δᵢ (weight gradients are not computed). "
+    "For a Linear layer on 2-D inputs Σᵢ gᵢ² = (δ²)ᵀ (a²) is one matmul the size of the layer's weight-gradient matmul, "
+    "so per-sample costs about one plain backward plus a forward; with a sequence dimension (and for convolutions) "
+    "per-sample gradients are materialised for a chunk of samples at a time (256 MB). Parameters outside those layers, or "
+    "in layers whose parameters the graph also uses elsewhere (tied weights, `nn.MultiheadAttention`'s `out_proj`), go "
+    "through `torch.func` vmap over the samples for those parameters only. The finiteness check runs once, on the sums.",
+    "**Exactness.** The hooks compute the same sums as vmap over single samples, in a different order: the last table's "
+    "differences are float32 rounding (the test suite checks ≤ 1e-5 relative on every layer type).",
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="skip the 100M model")
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--write-docs", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    res = {"date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "load_start": loadavg(), "cpu": cpu_model(),
+           "nproc": os.cpu_count(), "linux": platform.release(), "python": platform.python_version(), "torch": torch.__version__,
+           "threads": args.threads, "rounds": args.rounds,
+           "cmd": "python benchmarks/bench_importance.py" + (" --quick" if args.quick else "") + (f" --rounds {args.rounds}" if args.rounds != 7 else "")
+           + (f" --threads {args.threads}" if args.threads != 1 else ""), "models": []}
+    plan = [("mlp-gaussian", 20, 16), ("mlp-21m", 4, 4)] + ([] if args.quick else [("stack-100m", 2, 2)])
+    for name, nb, vs in plan:
+        print(f"[{time.strftime('%H:%M:%S')}] {name}", file=sys.stderr, flush=True)
+        r = bench(name, nb, args.rounds, vs)
+        res["models"].append(r)
+        bp, sb = r["batch_vs_plain"], r["sample_vs_batch"]
+        print(f"  batch/plain min {bp['min']:.2f} median {bp['median']:.2f}; sample/batch min {sb['min']:.2f} median {sb['median']:.2f}; "
+              f"hooks vs vmap {r['hooks_vs_vmap_rel']:.1e}", file=sys.stderr, flush=True)
+    res["load_end"] = loadavg()
+    res["wall_s"] = time.perf_counter() - t0
+    text = render(res)
+    print(SECTION + "\n\n" + text)
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    if args.write_docs:
+        write_section(DOC_PATH, SECTION, text)
+
+
+if __name__ == "__main__":
+    main()
