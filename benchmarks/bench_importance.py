@@ -48,17 +48,23 @@ DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
 SECTION = "## Importance throughput"
 
 
-def rounds(fa, fb, n: int) -> tuple[list[float], list[float]]:
-    """Seconds of fa and fb per round, interleaved A B / B A; one warm-up call of each first."""
+def rounds(fa, fb, n: int) -> tuple[list[float], list[float], list[float], list[float]]:
+    """Wall and CPU seconds of fa and fb per round, interleaved A B / B A; one warm-up call of each first.
+
+    CPU time (this process, all threads) is the steadier figure on a shared machine: it does not
+    count the time the process waits for a core, only (mostly) what the work itself costs.
+    """
     fa()
     fb()
-    ta, tb = [], []
+    ta, tb, ca, cb = [], [], [], []
     for r in range(n):
-        for f, out in ((fa, ta), (fb, tb)) if r % 2 == 0 else ((fb, tb), (fa, ta)):
+        for f, out, cpu in ((fa, ta, ca), (fb, tb, cb)) if r % 2 == 0 else ((fb, tb, cb), (fa, ta, ca)):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             f()
             out.append(time.perf_counter() - t0)
-    return ta, tb
+            cpu.append(time.process_time() - c0)
+    return ta, tb, ca, cb
 
 
 def ratio_stats(t_base: list[float], t_ours: list[float]) -> dict:
@@ -88,10 +94,10 @@ def bench(name: str, n_batches: int, n_rounds: int, vmap_samples: int) -> dict:
         estimate_importance(model, loss_fn, batches, granularity="sample")
 
     out = {"model": name, "params": n_params(model), "batches": n_batches, "samples": samples}
-    ta, tb = rounds(plain, batch_fisher, n_rounds)
-    out["batch_vs_plain"], out["batch_vs_plain_rounds"] = ratio_stats(ta, tb), [ta, tb]
-    ta, tb = rounds(batch_fisher, sample_fisher, n_rounds)
-    out["sample_vs_batch"], out["sample_vs_batch_rounds"] = ratio_stats(ta, tb), [ta, tb]
+    ta, tb, ca, cb = rounds(plain, batch_fisher, n_rounds)
+    out["batch_vs_plain"], out["batch_vs_plain_cpu"], out["batch_vs_plain_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
+    ta, tb, ca, cb = rounds(batch_fisher, sample_fisher, n_rounds)
+    out["sample_vs_batch"], out["sample_vs_batch_cpu"], out["sample_vs_batch_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
     # Exactness on these batches: the hooks against vmap, on the first few samples.
     few = [{k: v[:vmap_samples] for k, v in batches[0].items()}] if isinstance(batches[0], dict) else [batches[0][:vmap_samples]]
     t0 = time.perf_counter()
@@ -122,6 +128,15 @@ def render(res: dict) -> str:
         g2 = ("met" if sb["min"] >= 0.3 else "**missed**") if r["model"] == "mlp-21m" else ""
         L.append(f"| {r['model']} | {r['params'] / 1e6:.2f}M | {r['batches']} | {r['plain_sps']:.0f} samples/s | {r['batch_sps']:.0f} samples/s | "
                  f"{bp['min']:.2f} / {bp['median']:.2f} | {g1} | {r['sample_sps']:.0f} samples/s | {sb['min']:.2f} / {sb['median']:.2f} | {g2} |")
+    L.append("")
+    L.append("The same ratios in CPU time (this process's user + system seconds per round, which leave out the time spent waiting "
+             "for a core on this shared machine):")
+    L.append("")
+    L.append("| model | batch ÷ plain, CPU time, min / median | per-sample ÷ batch, CPU time, min / median |")
+    L.append("|---|---:|---:|")
+    for r in res["models"]:
+        bp, sb = r["batch_vs_plain_cpu"], r["sample_vs_batch_cpu"]
+        L.append(f"| {r['model']} | {bp['min']:.2f} / {bp['median']:.2f} | {sb['min']:.2f} / {sb['median']:.2f} |")
     L.append("")
     L.append("| model | per-sample through vmap for every parameter (before the hooks; timed once) | hooks vs vmap, max relative difference |")
     L.append("|---|---:|---:|")
@@ -178,13 +193,14 @@ def main() -> None:
            "threads": args.threads, "rounds": args.rounds,
            "cmd": "python benchmarks/bench_importance.py" + (" --quick" if args.quick else "") + (f" --rounds {args.rounds}" if args.rounds != 7 else "")
            + (f" --threads {args.threads}" if args.threads != 1 else ""), "models": []}
-    plan = [("mlp-gaussian", 20, 16), ("mlp-21m", 4, 4)] + ([] if args.quick else [("stack-100m", 2, 2)])
+    plan = [("mlp-gaussian", 20, 16), ("mlp-21m", 8, 4)] + ([] if args.quick else [("stack-100m", 2, 2)])
     for name, nb, vs in plan:
         print(f"[{time.strftime('%H:%M:%S')}] {name}", file=sys.stderr, flush=True)
         r = bench(name, nb, args.rounds, vs)
         res["models"].append(r)
         bp, sb = r["batch_vs_plain"], r["sample_vs_batch"]
-        print(f"  batch/plain min {bp['min']:.2f} median {bp['median']:.2f}; sample/batch min {sb['min']:.2f} median {sb['median']:.2f}; "
+        print(f"  batch/plain min {bp['min']:.2f} median {bp['median']:.2f} (cpu {r['batch_vs_plain_cpu']['min']:.2f}/{r['batch_vs_plain_cpu']['median']:.2f}); "
+              f"sample/batch min {sb['min']:.2f} median {sb['median']:.2f} (cpu {r['sample_vs_batch_cpu']['min']:.2f}/{r['sample_vs_batch_cpu']['median']:.2f}); "
               f"hooks vs vmap {r['hooks_vs_vmap_rel']:.1e}", file=sys.stderr, flush=True)
     res["load_end"] = loadavg()
     res["wall_s"] = time.perf_counter() - t0

@@ -17,12 +17,12 @@ turns, the order reversed every other round, and their medians are compared), on
 2. whole step: zero_grad + forward + backward + augment + AdamW step + dual update vs the same
    without Sambar, interleaved with the steps of 1 (the issue asks for the built-in policy and
    the 100M model; the 21M rows are for information).
-3. memory: the bytes of Sambar's state (u, θ*, q, scratch) over the parameters' bytes, fp32 and
+3. memory: the bytes of Sambar's state (u, θ*, q, anything else kept) over the parameters' bytes, fp32 and
    ``state_dtype=torch.bfloat16``, eager and fused (goal ≤ 3 fp32 copies), and the RSS growth
    and peaks of a fresh child process when Sambar is constructed and run, next to AdamW's.
 4. importance: ``estimate_importance(granularity="batch")`` samples/s vs a plain
    ``zero_grad`` + ``loss.backward()`` loop over the same batches (goal ≥ 0.9×); the per-sample
-   granularity (``torch.func`` vmap) is reported for information.
+   granularity (layer-wise hooks) is reported for information (``bench_importance.py`` has more).
 
 Threads follow ``finetune.train_stage``'s rule (``threads_for``: 1 thread under 2M parameters,
 torch's default otherwise); the large models are also measured at 1 thread, because on a shared
@@ -515,7 +515,7 @@ def render(res: dict, args: argparse.Namespace) -> str:
     L.append("### 4. Importance throughput")
     L.append("")
     L.append("`estimate_importance(granularity=\"batch\")` vs a plain loop of `model.zero_grad()` + `loss.backward()` over the same "
-             "batches of 64. Goal: batch Fisher ≥ 0.9× the plain throughput. Per-sample (eq. 10, `torch.func` vmap) for information.")
+             "batches of 64. Goal: batch Fisher ≥ 0.9× the plain throughput. Per-sample (eq. 10, layer-wise hooks) for information.")
     L.append("")
     L.append("| model | threads | batches | plain fwd+bwd | batch Fisher | ratio | range | goal | per-sample Fisher |")
     L.append("|---|---:|---:|---:|---:|---:|---|---|---:|")
@@ -560,14 +560,12 @@ NOTES = [
     "floats). The last column gives that buffer's size in parameter copies; chunking changes no element's arithmetic, "
     "so results are bit-identical to the unchunked kernels (tested). The RSS rows count what the process holds, including "
     "these transients and a plain step's own (backward's and AdamW's temporaries).",
-    "**Importance.** The batch Fisher is one backward per batch (`torch.autograd.grad`, so the caller's `.grad` is left alone) "
-    "plus one pass adding g ⊙ g to float32 accumulators (a single `torch._foreach_addcmul_` call), which the plain loop lacks. "
-    "On the built-in policy that pass is cheap and the remaining gap is per-batch overhead; on the 21M MLP it is memory-bound "
-    "(about 12 bytes moved per parameter, against about 6 × 64 flops per parameter for forward + backward at batch 64), so it "
-    "costs a fixed share of every batch that no reordering of the Python removes; only larger batches (or a machine with "
-    "more bandwidth per flop) shrink it. Squaring each gradient in a backward hook as soon as it is produced, to catch it in "
-    "cache, was tried and gave no reliable gain. The per-sample path materialises a gradient per sample (vmap over chunks "
-    "of 256 MB) and is far slower on large models.",
+    "**Importance.** The batch Fisher is one `loss.backward()` per batch with a post-accumulate-grad hook per parameter "
+    "that adds g ⊙ g to its float32 accumulator as soon as backward has produced g and drops g (the caller's `.grad` is "
+    "put back afterwards); what it adds to the plain loop is that one memory-bound pass (about 12 bytes per parameter). "
+    "The per-sample column is eq. 10 through layer-wise hooks (one batched forward and backward, "
+    "`sambar_artifacts/_persample.py`); `benchmarks/bench_importance.py` measures both ratios with more rounds "
+    "(section \"Importance throughput\").",
 ]
 
 

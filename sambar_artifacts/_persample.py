@@ -39,6 +39,8 @@ from torch import nn
 # (input, output, input version) of each call of a module during the recorded forward; None
 # for a call that cannot be used (no positional tensor input).
 _Call = tuple[torch.Tensor, torch.Tensor, int] | None
+# Rows of a Linear layer's batch gradient computed at once (batch Fisher): about 1 MiB, in cache.
+_BLOCK_BYTES = 1 << 20
 _Sampler = Callable[[nn.Module, list[tuple[torch.Tensor, torch.Tensor]], int, dict[str, torch.Tensor], float, int], None]
 
 
@@ -189,7 +191,13 @@ class LayerwiseSquares:
     (to be done another way). :meth:`remove` takes the hooks off the model.
     """
 
-    def __init__(self, model: nn.Module, params: dict[str, nn.Parameter], chunk_bytes: int):
+    def __init__(self, model: nn.Module, params: dict[str, nn.Parameter], chunk_bytes: int, only_linear_over: int | None = None):
+        """Hook the supported layers of ``model`` that hold parameters of ``params``.
+
+        Args:
+            only_linear_over: Hook only Linear layers with more weight elements than this (for
+                :meth:`accumulate_batch`, where small layers gain nothing from it).
+        """
         self._chunk = chunk_bytes
         self._params = params
         name_of = {id(p): k for k, p in params.items()}
@@ -202,12 +210,19 @@ class LayerwiseSquares:
         for m in model.modules():
             if not _supported(m):
                 continue
+            if only_linear_over is not None and (type(m) is not nn.Linear or m.weight.numel() <= only_linear_over):
+                continue
             mine = {loc: name_of[id(p)] for loc, p in m._parameters.items() if p is not None and id(p) in name_of}
             if mine and all(owners[id(m._parameters[loc])] == 1 for loc in mine):
                 self._layers[m] = mine
         self._calls: dict[nn.Module, list[_Call]] = defaultdict(list)
         self._on = False
         self._handles = [m.register_forward_hook(self._hook) for m in self._layers]
+
+    @property
+    def hooked(self) -> int:
+        """How many layers are hooked."""
+        return len(self._layers)
 
     def _hook(self, m: nn.Module, args: tuple[Any, ...], out: Any) -> Any:
         if not self._on:
@@ -264,6 +279,51 @@ class LayerwiseSquares:
                 if pairs:
                     _SAMPLERS[type(m)](m, pairs, n, {loc: acc[full] for loc, full in local.items()}, scale, self._chunk)
         return [k for k, p in self._params.items() if k not in done and uses.get(id(p), 0) > 0]
+
+    def accumulate_batch(self, loss: torch.Tensor, acc: dict[str, torch.Tensor]) -> None:
+        """Backpropagate ``loss`` and add the square of the batch gradient, g ⊙ g, into ``acc``.
+
+        A Linear layer's gradient G = Σ δᵀa is computed here, ``_BLOCK_BYTES`` of rows at a
+        time, and each block squared into ``acc`` while it is in cache, so G never reaches
+        memory (backward computes only the input gradients for these layers); every other
+        parameter the loss reaches gets its gradient from autograd in the same backward pass.
+        """
+        calls, self._calls = self._calls, defaultdict(list)
+        uses = _graph_uses(loss)
+        layers, done = [], set()
+        for m, local in self._layers.items():
+            cs = calls.get(m, [])
+            if type(m) is not nn.Linear or not cs or any(c is None or c[0]._version != c[2] for c in cs):
+                continue
+            if all(uses.get(id(m._parameters[loc]), 0) == len(cs) for loc in local):
+                layers.append((m, local, cs))
+                done.update(local.values())
+        others = [k for k, p in self._params.items() if k not in done and uses.get(id(p), 0) > 0]
+        outs = [out for _, _, cs in layers for _, out, _ in cs]
+        grads = torch.autograd.grad(loss, outs + [self._params[k] for k in others], allow_unused=True)
+        it = iter(grads[: len(outs)])
+        for m, local, cs in layers:
+            pairs = [(x.float().reshape(-1, x.shape[-1]), g.float().reshape(-1, g.shape[-1]))
+                     for (x, _, _), g in zip(cs, (next(it) for _ in cs)) if g is not None]
+            if not pairs:
+                continue
+            if "bias" in local:
+                b = sum(g.sum(0) for _, g in pairs)
+                acc[local["bias"]].addcmul_(b, b)
+            if "weight" in local:
+                w_acc = acc[local["weight"]]
+                rows = max(1, _BLOCK_BYTES // (4 * w_acc.shape[1]))
+                for r in range(0, w_acc.shape[0], rows):
+                    blk = None
+                    for x, g in pairs:
+                        t = g[:, r : r + rows].t() @ x
+                        blk = t if blk is None else blk.add_(t)
+                    w_acc[r : r + rows].addcmul_(blk, blk)
+        rest = [(acc[k], g) for k, g in zip(others, grads[len(outs):]) if g is not None]
+        if rest:
+            a_l = [a for a, _ in rest]
+            g_l = [g if g.dtype == torch.float32 else g.float() for _, g in rest]
+            torch._foreach_addcmul_(a_l, g_l, g_l)
 
     def remove(self) -> None:
         for h in self._handles:

@@ -31,6 +31,8 @@ SAMPLE_METHODS = ("hooks", "vmap")
 
 # Per-sample gradients are materialised for a chunk of samples at once; bound that memory.
 _SAMPLE_CHUNK_BYTES = 256 << 20
+# Batch Fisher: Linear layers with more weight elements than this are squared block by block.
+_BLOCKED_LINEAR_NUMEL = 1 << 18
 
 
 def trainable_parameters(model: nn.Module) -> dict[str, nn.Parameter]:
@@ -112,8 +114,10 @@ def estimate_importance(
         count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
-    # One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite).
-    bad = [k for k, t in acc.items() if not bool(torch.isfinite(t).all())]
+    # One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite):
+    # the max of each, one read pass (sums of squares are ≥ 0, so NaN or Inf shows in the max).
+    maxes = torch.stack([t.amax() for t in acc.values() if t.numel()]) if any(t.numel() for t in acc.values()) else torch.zeros(1)
+    bad = [] if bool(torch.isfinite(maxes).all()) else [k for k, t in acc.items() if not bool(torch.isfinite(t).all())]
     if bad:
         what = "per-sample gradients" if granularity == "sample" else "gradients"
         raise TrainingError(f"importance: non-finite squared {what} for {bad[:3]}; cannot estimate importance")
@@ -130,43 +134,35 @@ def _batch_fisher(
     acc: dict[str, torch.Tensor],
     progress: Callable[[int], None] | None,
 ) -> int:
-    """acc += g ⊙ g per batch, each gradient squared as soon as backward has produced it.
+    """acc += g ⊙ g per batch, from one backward pass (``torch.autograd.grad``: ``.grad`` is left alone).
 
-    A post-accumulate-grad hook adds g ⊙ g while g is fresh in cache and drops it at once, so
-    gradients do not pile up until the end of backward (one parameter's worth of memory is
-    reused instead of the whole model's). The caller's ``.grad`` is put back afterwards.
+    Linear layers' gradients are built and squared block by block from their inputs and output
+    gradients (:meth:`LayerwiseSquares.accumulate_batch`), so they never go through memory; the
+    other parameters' gradients come from the same backward and are squared in one foreach call.
     """
-    saved = {k: p.grad for k, p in params.items()}
-    handles = []
-
-    def hook_for(a: torch.Tensor) -> Callable[[torch.Tensor], None]:
-        def hook(p: torch.Tensor) -> None:
-            g = p.grad
-            if g.dtype != torch.float32:
-                g = g.float()
-            a.addcmul_(g, g)
-            p.grad = None
-
-        return hook
-
     count = 0
+    layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES, only_linear_over=_BLOCKED_LINEAR_NUMEL)
+    inputs, accs = list(params.values()), list(acc.values())
     try:
-        for p in params.values():
-            p.grad = None
-        for k, p in params.items():
-            handles.append(p.register_post_accumulate_grad_hook(hook_for(acc[k])))
         for i, batch in enumerate(batches):
-            loss = loss_fn(model, batch)
-            _check_finite(loss, i)
-            loss.backward()
+            if layerwise.hooked:
+                with layerwise.recording():
+                    loss = loss_fn(model, batch)
+                _check_finite(loss, i)
+                layerwise.accumulate_batch(loss, acc)
+            else:  # small layers only: one backward and one foreach call (the hooks' bookkeeping would cost more)
+                loss = loss_fn(model, batch)
+                _check_finite(loss, i)
+                grads = torch.autograd.grad(loss, inputs, allow_unused=True)
+                a_l = [a for a, g in zip(accs, grads) if g is not None]
+                g_l = [g if g.dtype == torch.float32 else g.float() for g in grads if g is not None]
+                if g_l:
+                    torch._foreach_addcmul_(a_l, g_l, g_l)
             count += 1
             if progress is not None:
                 progress(i + 1)
     finally:
-        for h in handles:
-            h.remove()
-        for k, p in params.items():
-            p.grad = saved[k]
+        layerwise.remove()
     return count
 
 

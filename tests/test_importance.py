@@ -255,3 +255,23 @@ def test_batch_fisher_leaves_grad_alone():
     model.weight.grad = torch.full_like(model.weight, 3.0)
     estimate_importance(model, _mse, [(x, y)])
     assert torch.equal(model.weight.grad, torch.full_like(model.weight, 3.0)) and model.bias.grad is None
+
+
+@pytest.mark.parametrize("blocked_over", [0, 1 << 30])  # every Linear layer blocked / none (plain autograd path)
+def test_batch_fisher_matches_squared_autograd_gradients_on_every_layer_type(monkeypatch, blocked_over):
+    import sambar_artifacts._persample as ps
+    import sambar_artifacts.importance as imp
+
+    monkeypatch.setattr(ps, "_BLOCK_BYTES", 64)  # several row blocks per Linear weight
+    monkeypatch.setattr(imp, "_BLOCKED_LINEAR_NUMEL", blocked_over)
+    torch.manual_seed(3)
+    model = _EveryLayer()
+    batches = _every_layer_batches(2, 4, seed=1)
+    omega = estimate_importance(model, _every_layer_loss, batches)
+    params = dict(model.named_parameters())
+    ref = {k: torch.zeros_like(p) for k, p in params.items()}
+    for b in batches:
+        for k, g in zip(params, torch.autograd.grad(_every_layer_loss(model, b), list(params.values()))):
+            ref[k] += g * g / len(batches)
+    for k in ref:
+        torch.testing.assert_close(omega[k], ref[k], rtol=1e-5, atol=1e-12)
