@@ -159,12 +159,20 @@ def _fmt(xs: list[float]) -> str:
 
 
 NOTES = [
-    "**Batch Fisher.** One `loss.backward()` per batch with a post-accumulate-grad hook on every parameter that adds g ⊙ g "
-    "to its float32 accumulator as soon as backward has produced g, and drops g at once (the caller's `.grad` is saved "
-    "before and put back after). So the squares are added while g is fresh in cache, and the grads do not pile up until "
-    "the end of backward: the allocator hands the same blocks back, already faulted in, where the plain loop's "
-    "`zero_grad(set_to_none=True)` frees every grad and the next backward allocates them again. What remains beyond plain "
-    "fwd+bwd is one pass reading g and the accumulator and writing the accumulator (12 bytes per parameter).",
+    "**Batch Fisher.** One backward per batch (`torch.autograd.grad`, so the caller's `.grad` is left alone). Linear layers "
+    "with more than 256K weights are hooked (`LayerwiseSquares.accumulate_batch`): backward computes only their input "
+    "gradients, and their weight gradient G = δᵀa is built here 1 MiB of rows at a time and squared into the float32 "
+    "accumulator while the block is in cache, so G never goes through memory; what remains beyond plain fwd+bwd is the "
+    "accumulator's read and write (8 bytes per parameter, where a separate `g ⊙ g` pass over stored gradients moved 12 "
+    "more). Other parameters' gradients come from the same backward, squared in one `torch._foreach_addcmul_`; a model "
+    "with only small layers (the built-in policy) skips the hooks, whose per-call bookkeeping would cost more than it "
+    "saves. The accumulators are allocated and zeroed once per call (a fixed cost that more batches amortise), and the "
+    "finiteness check is one `amax` per accumulator at the end. Squaring each gradient in a post-accumulate-grad hook "
+    "was tried first and measured 0.69 of plain fwd+bwd in CPU time on the 21M MLP (median of 9 rounds), below the "
+    "autograd.grad + foreach path it was meant to replace.",
+    "**Reading the minimum.** At the load averages above (11-12 on 2 cores) the plain loop's own rounds range over a "
+    "factor of 2 (per-round seconds below), so the minimum of the per-round wall-time ratios measures the scheduler as "
+    "much as the code; the CPU-time table is the steadier comparison.",
     "**Per-sample Fisher.** One forward and one backward of the whole batch (`sambar_artifacts/_persample.py`): forward hooks "
     "keep each Linear / Conv1d / Conv2d / Embedding / LayerNorm / GroupNorm call's input and output, and `torch.autograd.grad` "
     "of the loss with respect to those outputs gives each sample's output gradient δᵢ (weight gradients are not computed). "

@@ -556,17 +556,40 @@ NOTES = [
     "steps: fp32 state is exactly 3 copies, bf16 state 2. The drifts θ − θ* live in transient tensors that each hook "
     "allocates and frees: a buffer of at most 256K floats (1 MiB) reused chunk by chunk for the large parameters (the "
     "drift stays in cache for the three kernels that read it, which made the eager hooks about 10 % faster than a "
-    "full-size drift on the 21M MLP), and one `torch._foreach_sub` output per group of small parameters (at most 64K "
+    "full-size drift on the 21M MLP: old and new `Sambar` in one process, augment + dual update interleaved, 15 rounds, 1 "
+    "thread, CPU time 114 vs 129 ms median, 106 vs 119 ms min, load average about 11; on the built-in policy 0.5 ms both), and one `torch._foreach_sub` output per group of small parameters (at most 64K "
     "floats). The last column gives that buffer's size in parameter copies; chunking changes no element's arithmetic, "
     "so results are bit-identical to the unchunked kernels (tested). The RSS rows count what the process holds, including "
     "these transients and a plain step's own (backward's and AdamW's temporaries).",
-    "**Importance.** The batch Fisher is one `loss.backward()` per batch with a post-accumulate-grad hook per parameter "
-    "that adds g ⊙ g to its float32 accumulator as soon as backward has produced g and drops g (the caller's `.grad` is "
-    "put back afterwards); what it adds to the plain loop is that one memory-bound pass (about 12 bytes per parameter). "
+    "**Importance.** The batch Fisher is one backward per batch (`torch.autograd.grad`, the caller's `.grad` left alone); "
+    "Linear layers over 256K weights have their gradient built block by block from inputs and output gradients and "
+    "squared in cache, the other parameters' squares are one `torch._foreach_addcmul_` call. "
     "The per-sample column is eq. 10 through layer-wise hooks (one batched forward and backward, "
     "`sambar_artifacts/_persample.py`); `benchmarks/bench_importance.py` measures both ratios with more rounds "
     "(section \"Importance throughput\").",
 ]
+
+
+MEMORY_SECTION = "## SAMBAR state memory"
+
+
+def render_memory(mem: list[dict], quick: bool) -> str:
+    """The state-bytes table alone (``--memory-only``): counted from Sambar's tensors, no timing."""
+    cmd = "python benchmarks/bench_sambar.py --memory-only" + (" --quick" if quick else "")
+    L = [f"`{cmd}`, {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; torch {torch.__version__}. Sambar's tensors "
+         "after construction, in multiples of the parameters' fp32 bytes (u, θ*, q and any other tensor it keeps between steps), "
+         "and the transient drift buffer each hook allocates and frees. Goal: ≤ 3 fp32 copies. Counts, not timings: the load "
+         "does not enter.", "",
+         "| model | param MB | state | u | θ* | q | other tensors kept | total copies | goal | transient drift buffer per hook |",
+         "|---|---:|---|---:|---:|---:|---:|---:|---|---:|"]
+    for r in mem:
+        for label in ("fp32", "bf16", "fp32 fused", "bf16 fused"):
+            x = r[label]
+            goal = "met" if x["total"] <= 3.0 + 1e-9 else f"**missed** (+{x['total'] - 3:.4f})"
+            L.append(f"| {r['model']} | {r['param_bytes'] / MB:.1f} | {label} | {x['u']:.2f} | {x['anchor']:.2f} | {x['q']:.2f} | "
+                     f"{x['scratch']:.4f} | {x['total']:.4f} | {goal} | {r.get(label + ' transient', 0):.4f} |")
+    L += ["", "- " + NOTES[3]]
+    return "\n".join(L) + "\n"
 
 
 def write_docs(section: str) -> None:
@@ -593,6 +616,8 @@ def main() -> None:
     ap.add_argument("--no-rss", action="store_true", help="skip the RSS child processes")
     ap.add_argument("--json", type=Path, help="also dump the raw results here")
     ap.add_argument("--from-json", type=Path, help="render (and with --write-docs write) results saved with --json; runs nothing")
+    ap.add_argument("--memory-only", action="store_true",
+                    help="only count Sambar's state bytes (seconds); with --write-docs writes the 'SAMBAR state memory' section")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -604,6 +629,15 @@ def main() -> None:
         print(SECTION + "\n\n" + text)
         if args.write_docs:
             write_docs(text)
+        return
+
+    if args.memory_only:
+        text = render_memory([state_bytes(n) for n in ["mlp-gaussian", "mlp-21m"] + ([] if args.quick else ["stack-100m"])], args.quick)
+        print(MEMORY_SECTION + "\n\n" + text)
+        if args.write_docs:
+            from _common import write_section
+
+            write_section(DOC_PATH, MEMORY_SECTION, text, title="# SAMBAR benchmarks")
         return
 
     t_start = time.perf_counter()
