@@ -17,12 +17,12 @@ turns, the order reversed every other round, and their medians are compared), on
 2. whole step: zero_grad + forward + backward + augment + AdamW step + dual update vs the same
    without Sambar, interleaved with the steps of 1 (the issue asks for the built-in policy and
    the 100M model; the 21M rows are for information).
-3. memory: the bytes of Sambar's state (u, θ*, q, scratch) over the parameters' bytes, fp32 and
+3. memory: the bytes of Sambar's state (u, θ*, q, anything else kept) over the parameters' bytes, fp32 and
    ``state_dtype=torch.bfloat16``, eager and fused (goal ≤ 3 fp32 copies), and the RSS growth
    and peaks of a fresh child process when Sambar is constructed and run, next to AdamW's.
 4. importance: ``estimate_importance(granularity="batch")`` samples/s vs a plain
    ``zero_grad`` + ``loss.backward()`` loop over the same batches (goal ≥ 0.9×); the per-sample
-   granularity (``torch.func`` vmap) is reported for information.
+   granularity (layer-wise hooks) is reported for information (``bench_importance.py`` has more).
 
 Threads follow ``finetune.train_stage``'s rule (``threads_for``: 1 thread under 2M parameters,
 torch's default otherwise); the large models are also measured at 1 thread, because on a shared
@@ -289,8 +289,10 @@ def state_bytes(name: str) -> dict:
             "u": sum(t.numel() * t.element_size() for t in s._u.values()),
             "anchor": sum(t.numel() * t.element_size() for t in s._anchor.values()),
             "q": sum(t.numel() * t.element_size() for t in (s._q or {}).values()),
-            "scratch": s._scratch.numel() * s._scratch.element_size(),
+            # Tensors Sambar keeps between steps beyond u, θ* and q (none since the drift buffer became transient).
+            "scratch": sum(v.numel() * v.element_size() for v in vars(s).values() if isinstance(v, torch.Tensor)),
         }
+        out[label + " transient"] = s._buffer_numel * 4 / pbytes
         out[label] = {k: v / pbytes for k, v in parts.items()} | {"total": sum(parts.values()) / pbytes, "total_bytes": sum(parts.values())}
         del s
     return out
@@ -489,14 +491,14 @@ def render(res: dict, args: argparse.Namespace) -> str:
     L.append("")
     L.append("Sambar's state in multiples of the parameters' fp32 bytes, counted from its tensors. Goal: ≤ 3 copies.")
     L.append("")
-    L.append("| model | param MB | state | u | θ* | q | scratch | total copies | total MB | goal |")
-    L.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
+    L.append("| model | param MB | state | u | θ* | q | other tensors kept | total copies | total MB | goal | transient drift buffer per hook |")
+    L.append("|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|")
     for r in res["mem"]:
         for label in ("fp32", "bf16", "fp32 fused", "bf16 fused"):
             x = r[label]
             goal = "met" if x["total"] <= 3.0 + 1e-9 else f"**missed** (+{x['total'] - 3:.4f})"
             L.append(f"| {r['model']} | {r['param_bytes'] / MB:.1f} | {label} | {x['u']:.2f} | {x['anchor']:.2f} | {x['q']:.2f} | {x['scratch']:.4f} | "
-                     f"{x['total']:.4f} | {x['total_bytes'] / MB:.1f} | {goal} |")
+                     f"{x['total']:.4f} | {x['total_bytes'] / MB:.1f} | {goal} | {r.get(label + ' transient', 0):.4f} |")
     if res["rss"]:
         L.append("")
         L.append("RSS in a fresh child process (`VmRSS` after `malloc_trim`, 1 thread, eager Sambar), in multiples of the parameter "
@@ -518,7 +520,7 @@ def render(res: dict, args: argparse.Namespace) -> str:
     L.append("### 4. Importance throughput")
     L.append("")
     L.append("`estimate_importance(granularity=\"batch\")` vs a plain loop of `model.zero_grad()` + `loss.backward()` over the same "
-             "batches of 64. Goal: batch Fisher ≥ 0.9× the plain throughput. Per-sample (eq. 10, `torch.func` vmap) for information.")
+             "batches of 64. Goal: batch Fisher ≥ 0.9× the plain throughput. Per-sample (eq. 10, layer-wise hooks) for information.")
     L.append("")
     L.append("| model | threads | batches | plain fwd+bwd | batch Fisher | ratio | range | goal | per-sample Fisher |")
     L.append("|---|---:|---:|---:|---:|---:|---|---|---:|")
@@ -555,23 +557,44 @@ NOTES = [
     "expensive as AdamW adds 30-50 % to a step (eager) and the fused kernels 12-30 % (ranges over the runs above); with "
     "larger batches or sequences the share shrinks. The built-in policy's step is dominated by per-call overhead on its 8 "
     "small tensors; Sambar adds about a quarter to it.",
-    "**Memory.** u is always fp32; θ* and q are fp32 or bf16 (`state_dtype`). The eager path's scratch buffer is the size of the "
-    "largest parameter, so fp32 state is 3 copies plus that; the fused path needs scratch only for the small parameters "
-    "(at most 64K floats), 3.003 / 3.0006 copies on the large models. So the ≤ 3 fp32 copies goal is missed by the scratch "
-    "buffer (by 0.06 % to 19 % of a copy), and met with bf16 state (2.0-2.2 copies). On the 94k-parameter built-in policy every "
-    "parameter is small, so its scratch is the largest group's drifts either way (0.69 of a copy, 256 KiB). The RSS rows "
-    "agree with the count (the scratch buffer's pages become resident in the first step); the constructor's peak is the "
-    "state itself, as q is built with one temporary at a time; a SAMBAR step's peak is the state plus a plain step's own "
-    "transients (backward's and AdamW's temporaries).",
-    "**Importance.** The batch Fisher is one backward per batch (`torch.autograd.grad`, so the caller's `.grad` is left alone) "
-    "plus one pass adding g ⊙ g to float32 accumulators (a single `torch._foreach_addcmul_` call), which the plain loop lacks. "
-    "On the built-in policy that pass is cheap and the remaining gap is per-batch overhead; on the 21M MLP it is memory-bound "
-    "(about 12 bytes moved per parameter, against about 6 × 64 flops per parameter for forward + backward at batch 64), so it "
-    "costs a fixed share of every batch that no reordering of the Python removes; only larger batches (or a machine with "
-    "more bandwidth per flop) shrink it. Squaring each gradient in a backward hook as soon as it is produced, to catch it in "
-    "cache, was tried and gave no reliable gain. The per-sample path materialises a gradient per sample (vmap over chunks "
-    "of 256 MB) and is far slower on large models.",
+    "**Memory.** u is always fp32; θ* and q are fp32 or bf16 (`state_dtype`), and Sambar keeps no other tensor between "
+    "steps: fp32 state is exactly 3 copies, bf16 state 2. The drifts θ − θ* live in transient tensors that each hook "
+    "allocates and frees: a buffer of at most 256K floats (1 MiB) reused chunk by chunk for the large parameters (the "
+    "drift stays in cache for the three kernels that read it, which made the eager hooks about 10 % faster than a "
+    "full-size drift on the 21M MLP: old and new `Sambar` in one process, augment + dual update interleaved, 15 rounds, 1 "
+    "thread, CPU time 114 vs 129 ms median, 106 vs 119 ms min, load average about 11; on the built-in policy 0.5 ms both), and one `torch._foreach_sub` output per group of small parameters (at most 64K "
+    "floats). The last column gives that buffer's size in parameter copies; chunking changes no element's arithmetic, "
+    "so results are bit-identical to the unchunked kernels (tested). The RSS rows count what the process holds, including "
+    "these transients and a plain step's own (backward's and AdamW's temporaries).",
+    "**Importance.** The batch Fisher is one backward per batch (`torch.autograd.grad`, the caller's `.grad` left alone); "
+    "Linear layers over 256K weights have their gradient built block by block from inputs and output gradients and "
+    "squared in cache, the other parameters' squares are one `torch._foreach_addcmul_` call. "
+    "The per-sample column is eq. 10 through layer-wise hooks (one batched forward and backward, "
+    "`sambar_artifacts/_persample.py`); `benchmarks/bench_importance.py` measures both ratios with more rounds "
+    "(section \"Importance throughput\").",
 ]
+
+
+MEMORY_SECTION = "## SAMBAR state memory"
+
+
+def render_memory(mem: list[dict], quick: bool) -> str:
+    """The state-bytes table alone (``--memory-only``): counted from Sambar's tensors, no timing."""
+    cmd = "python benchmarks/bench_sambar.py --memory-only" + (" --quick" if quick else "")
+    L = [f"`{cmd}`, {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; torch {torch.__version__}. Sambar's tensors "
+         "after construction, in multiples of the parameters' fp32 bytes (u, θ*, q and any other tensor it keeps between steps), "
+         "and the transient drift buffer each hook allocates and frees. Goal: ≤ 3 fp32 copies. Counts, not timings: the load "
+         "does not enter.", "",
+         "| model | param MB | state | u | θ* | q | other tensors kept | total copies | goal | transient drift buffer per hook |",
+         "|---|---:|---|---:|---:|---:|---:|---:|---|---:|"]
+    for r in mem:
+        for label in ("fp32", "bf16", "fp32 fused", "bf16 fused"):
+            x = r[label]
+            goal = "met" if x["total"] <= 3.0 + 1e-9 else f"**missed** (+{x['total'] - 3:.4f})"
+            L.append(f"| {r['model']} | {r['param_bytes'] / MB:.1f} | {label} | {x['u']:.2f} | {x['anchor']:.2f} | {x['q']:.2f} | "
+                     f"{x['scratch']:.4f} | {x['total']:.4f} | {goal} | {r.get(label + ' transient', 0):.4f} |")
+    L += ["", "- " + NOTES[3]]
+    return "\n".join(L) + "\n"
 
 
 def write_docs(section: str) -> None:
@@ -598,6 +621,8 @@ def main() -> None:
     ap.add_argument("--no-rss", action="store_true", help="skip the RSS child processes")
     ap.add_argument("--json", type=Path, help="also dump the raw results here")
     ap.add_argument("--from-json", type=Path, help="render (and with --write-docs write) results saved with --json; runs nothing")
+    ap.add_argument("--memory-only", action="store_true",
+                    help="only count Sambar's state bytes (seconds); with --write-docs writes the 'SAMBAR state memory' section")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -609,6 +634,15 @@ def main() -> None:
         print(SECTION + "\n\n" + text)
         if args.write_docs:
             write_docs(text)
+        return
+
+    if args.memory_only:
+        text = render_memory([state_bytes(n) for n in ["mlp-gaussian", "mlp-21m"] + ([] if args.quick else ["stack-100m"])], args.quick)
+        print(MEMORY_SECTION + "\n\n" + text)
+        if args.write_docs:
+            from _common import write_section
+
+            write_section(DOC_PATH, MEMORY_SECTION, text, title="# SAMBAR benchmarks")
         return
 
     t_start = time.perf_counter()

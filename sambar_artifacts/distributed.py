@@ -58,7 +58,7 @@ from torch import nn
 
 from .atomic import atomic_dir
 from .errors import SambarError, TrainingError
-from .importance import _accumulate_per_sample, _check_finite
+from .importance import _batch_fisher, _check_finite, _sample_fisher
 
 STRATEGIES = ("none", "ddp", "fsdp")
 PRECISIONS = ("fp32", "bf16")
@@ -326,21 +326,13 @@ def importance_replicated(model: nn.Module, loss_fn: LossFn, batches: Sequence[B
     if not params:
         raise ValueError("the model has no trainable parameters")
     acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
-    count = 0
-    for i, batch in zip(range(env.rank, len(batches), env.world_size), rank_batches(batches, env)):
-        batch = _select(batch, slice(None), env.device)
+    mine = [_select(batch, slice(None), env.device) for batch in rank_batches(batches, env)]
+    # The single-process estimators, on this rank's share of the batches: same sums of squares.
+    with _autocast(env):
         if granularity == "batch":
-            with _autocast(env):
-                loss = loss_fn(model, batch)
-            _check_finite(loss, i)
-            grads = torch.autograd.grad(loss, list(params.values()), allow_unused=True)
-            a_l = [a for a, g in zip(acc.values(), grads) if g is not None]
-            g_l = [g.float() for g in grads if g is not None]
-            if g_l:
-                torch._foreach_addcmul_(a_l, g_l, g_l)
-            count += 1
+            count = _batch_fisher(model, loss_fn, mine, params, acc, None)
         else:
-            count += _accumulate_per_sample(model, loss_fn, batch, params, acc, i)
+            count = _sample_fisher(model, loss_fn, mine, params, acc, None, "hooks")
     # Sums of squares, then one reduction and one division: exact up to float32 rounding.
     flat = torch.cat([a.reshape(-1) for a in acc.values()] + [torch.tensor([float(count)], device=env.device)])
     dist.all_reduce(flat)
