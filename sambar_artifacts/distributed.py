@@ -58,7 +58,7 @@ from torch import nn
 
 from .atomic import atomic_dir
 from .errors import SambarError, TrainingError
-from .importance import _batch_fisher, _check_finite, _sample_fisher
+from .importance import _batch_fisher, _sample_fisher
 
 STRATEGIES = ("none", "ddp", "fsdp")
 PRECISIONS = ("fp32", "bf16")
