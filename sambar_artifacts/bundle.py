@@ -15,9 +15,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .atomic import atomic_dir, atomic_write_bytes
@@ -42,7 +40,11 @@ from .spec import (
     upgrade_manifest,
     utc_now,
 )
+if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` reads headers only
+    import torch
+
 from .tensorio import (
+    FLOAT_DTYPES,
     LazyTensors,
     MemoryTensors,
     PendingHashes,
@@ -139,6 +141,8 @@ def check_importance_values(importance: TensorSet, where: str = "importance", va
 
 def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     """The tensor as float32, or a BundleError (aborting an atomic save) for NaN, Inf or negatives."""
+    import torch
+
     problems = check_importance_values(MemoryTensors({name: t.to(torch.float32)}))
     if problems:
         raise BundleError(problems[0])
@@ -165,7 +169,7 @@ def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[st
         w, i = weights[name], importance[name]
         if w.shape != i.shape:
             problems.append(f"importance: tensor {name!r} has shape {list(i.shape)}, the weight has {list(w.shape)}")
-        if not w.torch_dtype.is_floating_point:
+        if w.dtype not in FLOAT_DTYPES:
             problems.append(f"importance: tensor {name!r} covers a {w.dtype} weight (only floating-point weights are trained)")
     return problems
 
@@ -173,7 +177,7 @@ def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[st
 def _count_dtypes(infos: Mapping[str, TensorInfo]) -> dict[str, int]:
     out: dict[str, int] = {}
     for info in infos.values():
-        key = str(info.torch_dtype).removeprefix("torch.")
+        key = info.dtype_name
         out[key] = out.get(key, 0) + info.numel
     return dict(sorted(out.items()))
 

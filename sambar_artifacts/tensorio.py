@@ -20,22 +20,40 @@ import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
 from safetensors import safe_open
 
 from .constants import SAFETENSORS_MAX_HEADER_BYTES
 from .errors import BundleError
 
-DTYPES: dict[str, torch.dtype] = {
-    "F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
-    "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8,
-    "U8": torch.uint8, "BOOL": torch.bool,
-    "F8_E4M3": torch.float8_e4m3fn, "F8_E5M2": torch.float8_e5m2,
+# torch is imported only where tensors are made or read: `sambar inspect` / `verify` read headers
+# and hashes, and must not pay torch's import.
+if TYPE_CHECKING:
+    import torch
+
+# safetensors dtype name -> torch's name for it (torch.<name>) and its size in bytes.
+DTYPE_TORCH_NAMES = {
+    "F64": "float64", "F32": "float32", "F16": "float16", "BF16": "bfloat16",
+    "I64": "int64", "I32": "int32", "I16": "int16", "I8": "int8",
+    "U8": "uint8", "BOOL": "bool",
+    "F8_E4M3": "float8_e4m3fn", "F8_E5M2": "float8_e5m2",
 }
-DTYPE_NAMES: dict[torch.dtype, str] = {v: k for k, v in DTYPES.items()}
-_ITEMSIZE = {k: torch.empty(0, dtype=v).element_size() for k, v in DTYPES.items()}
+_ITEMSIZE = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1, "F8_E4M3": 1, "F8_E5M2": 1}
+DTYPES = DTYPE_TORCH_NAMES  # the safetensors dtype names accepted (keys)
+FLOAT_DTYPES = frozenset({"F64", "F32", "F16", "BF16", "F8_E4M3", "F8_E5M2"})
+
+
+def _torch_dtype(name: str) -> "torch.dtype":
+    import torch
+
+    return getattr(torch, DTYPE_TORCH_NAMES[name])
+
+
+def _dtype_name(dtype: "torch.dtype") -> str:
+    """The safetensors name of a torch dtype (KeyError when safetensors has none)."""
+    names = {v: k for k, v in DTYPE_TORCH_NAMES.items()}
+    return names[str(dtype).removeprefix("torch.")]
 
 
 @dataclass(frozen=True)
@@ -57,14 +75,19 @@ class TensorInfo:
         return self.numel * _ITEMSIZE[self.dtype]
 
     @property
-    def torch_dtype(self) -> torch.dtype:
-        return DTYPES[self.dtype]
+    def torch_dtype(self) -> "torch.dtype":
+        return _torch_dtype(self.dtype)
+
+    @property
+    def dtype_name(self) -> str:
+        """torch's name of the dtype (``float32``), without importing torch."""
+        return DTYPE_TORCH_NAMES[self.dtype]
 
 
 def info_of(t: torch.Tensor) -> TensorInfo:
     """The :class:`TensorInfo` of an in-memory tensor."""
     try:
-        name = DTYPE_NAMES[t.dtype]
+        name = _dtype_name(t.dtype)
     except KeyError:
         raise BundleError(f"tensor dtype {t.dtype} cannot be stored in safetensors") from None
     return TensorInfo(name, tuple(t.shape))
@@ -178,7 +201,7 @@ def os_reason(exc: OSError) -> str:
     return (exc.strerror or type(exc).__name__).lower()
 
 
-class TensorSet(Mapping[str, torch.Tensor]):
+class TensorSet(Mapping[str, "torch.Tensor"]):
     """A read-only mapping of tensor names to tensors that can describe a tensor without loading it."""
 
     def info(self, name: str) -> TensorInfo:  # pragma: no cover - overridden
@@ -203,6 +226,8 @@ class MemoryTensors(TensorSet):
     def __init__(self, tensors: Mapping[str, torch.Tensor]):
         self._t = {}
         for k, v in tensors.items():
+            import torch
+
             if not isinstance(v, torch.Tensor):
                 raise BundleError(f"tensor {k!r}: expected a torch.Tensor, got {type(v).__name__}")
             self._t[k] = v.detach()
@@ -319,6 +344,8 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
     t = t.detach().to("cpu").contiguous()
     if t.numel() == 0:
         return memoryview(b"")
+    import torch
+
     return memoryview(t.reshape(-1).view(torch.uint8).numpy())
 
 
