@@ -12,9 +12,10 @@ from rich.table import Table
 
 from sambar_artifacts.atomic import output_lock
 from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
-from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES, PROVENANCE_METADATA_KEY
+from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import BundleError
-from sambar_artifacts.tensorio import LazyTensors, json_loads_bounded, open_checkpoint, os_reason
+from sambar_artifacts.importance_file import load_importance
+from sambar_artifacts.tensorio import json_loads_bounded, open_checkpoint, os_reason
 
 from ._common import console, handle_errors, human_bytes, parse_size
 
@@ -67,11 +68,9 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
     imp = None
     prov = _read_json_arg(provenance, "--provenance")
     if importance is not None:
-        imp = open_checkpoint(importance) if importance.is_dir() else LazyTensors([importance])
-        if provenance is None:
-            meta = next(iter(imp.metadata.values()), {})
-            if PROVENANCE_METADATA_KEY in meta:
-                prov = json.loads(meta[PROVENANCE_METADATA_KEY])
+        imp, file_prov = load_importance(importance)
+        if provenance is None and file_prov is not None:
+            prov = file_prov
     m = sum(t["role"] == "pretrain" for t in ledger)
     n = sum(t["role"] == "finetune" for t in ledger)
     if pretrain_tasks is not None:

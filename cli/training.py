@@ -38,11 +38,8 @@ def fisher(
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
-    from safetensors.torch import save
-
-    from sambar_artifacts.atomic import atomic_write_bytes
-    from sambar_artifacts.constants import PROVENANCE_METADATA_KEY
     from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher
+    from sambar_artifacts.importance_file import save_importance
 
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
@@ -50,7 +47,7 @@ def fisher(
     omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code)
     if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
         return
-    atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
+    save_importance(out, omega, prov)
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
     console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)

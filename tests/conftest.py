@@ -35,3 +35,17 @@ def saved_bundle(tmp_path: Path, state_dict):
     )
     b.save(tmp_path / "bundle")
     return b
+
+
+# Markers by module (pyproject registers them): `pytest -m "not slow and not sim"` is the quick loop.
+_SIM_MODULES = {"test_metaworld", "test_retention", "test_bench", "test_pool", "test_evaluate", "test_libero"}
+_SLOW_MODULES = {"test_distributed", "test_extending", "test_reliability", "test_examples_hub"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        if module in _SIM_MODULES:
+            item.add_marker(pytest.mark.sim)
+        if module in _SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
