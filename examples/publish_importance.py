@@ -6,7 +6,7 @@
 Downloads the checkpoint (config.json + model.safetensors) at a pinned commit, estimates
 Ω̄₀ = the mean of the per-task Fisher importances over the pretraining demos, and pushes an
 importance-only bundle: Ω̄₀, m and the task ledger, with the weights pinned to the checkpoint
-repo by commit and sha256. `Bundle.from_pretrained(ORG/POLICY-sambar)` fetches the pinned
+repo by commit and sha256. `sambar_artifacts.hub.from_pretrained(ORG/POLICY-sambar)` fetches the pinned
 weights through the normal Hub cache and verifies them.
 """
 

@@ -460,7 +460,7 @@ class Bundle:
             ref = self._data["weights"]["ref"]
             raise BundleError(
                 f"{self.path or 'bundle'}: weights are pinned to {ref['repo_id']}@{ref['revision']} and not attached; "
-                "pull the bundle (sambar pull / Bundle.from_pretrained) to fetch them"
+                "pull the bundle (sambar pull / sambar_artifacts.hub.from_pretrained) to fetch them"
             )
         return self._weights
 
@@ -546,20 +546,6 @@ class Bundle:
             if problems:
                 raise BundleError(f"{where}: {problems[0]}")
         self._weights = weights
-
-    # ------------------------------------------------------------------ Hub
-    def push_to_hub(self, repo_id: str, **kwargs: Any) -> Any:
-        """Push this (saved) bundle to a Hub repo; see :func:`sambar_artifacts.hub.push_to_hub`."""
-        from .hub import push_to_hub
-
-        return push_to_hub(self, repo_id, **kwargs)
-
-    @classmethod
-    def from_pretrained(cls, name_or_path: str | Path, revision: str | None = None, **kwargs: Any) -> "Bundle":
-        """Load a bundle from a local directory or a Hub repo ``ORG/NAME`` (pulled and verified)."""
-        from .hub import from_pretrained
-
-        return from_pretrained(name_or_path, revision=revision, **kwargs)
 
     # ------------------------------------------------------------------ derivation
     def derive(
