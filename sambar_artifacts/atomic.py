@@ -340,6 +340,9 @@ def output_lock(path: str | Path) -> Iterator[Path]:
     if not sys.platform.startswith(("linux", "darwin", "freebsd")):
         yield path  # no flock: rely on the no-replace rename alone
         return
+    if os.environ.get("RANK", "0") != "0" and "LOCAL_RANK" in os.environ:
+        yield path  # a torchrun job: rank 0 is the one writer of OUT and holds its lock
+        return
     _make_parent(path)
     lock = lock_path(path)
     key = str(lock.resolve())
