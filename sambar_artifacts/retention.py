@@ -73,7 +73,7 @@ def evaluate_bundle(
     render = any(f.type.value == "VISUAL" for f in family.input_features(config).values())
     problem = check_suite_fit(family, config, s.features(render))
     if problem:
-        raise SambarError(f"{bundle.path}: policy cannot act in {suite}: {problem}")
+        raise SambarError(f"{bundle.path}: policy cannot act in {s.name}: {problem}")
     ledger = {t["name"]: t for t in bundle.tasks}
     told = {n: ledger[n]["instruction"] for n in names if n in ledger and ledger[n]["instruction"]}
     model.eval()
@@ -85,11 +85,12 @@ def evaluate_bundle(
     finetune_tasks = [n for n in names if n in set(finetune_tasks)]
     rec = result_record(
         rollouts,
-        suite=suite,
+        suite=s.name,
         pretrain_tasks=[n for n in names if n not in finetune_tasks],
         finetune_tasks=finetune_tasks,
         episodes=episodes,
-        extra={"content_id": bundle.content_id, "steps_per_second": round(getattr(rollouts, "steps_per_second", 0.0), 1)},
+        extra={"content_id": bundle.content_id, "steps_per_second": round(getattr(rollouts, "steps_per_second", 0.0), 1),
+               **({"suite_info": s.record_info()} if hasattr(s, "record_info") else {})},  # e.g. which LIBERO backend ran
     )
     if record:
         bundle.record_evaluation(rec)

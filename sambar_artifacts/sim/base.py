@@ -86,6 +86,7 @@ class Suite:
 
 SUITES: Registry[Any] = Registry("suite", SUITE_ENTRY_POINT_GROUP)
 SUITES.add_lazy("metaworld", "sambar_artifacts.sim.metaworld.suite:MetaWorldSuite")
+SUITES.add_lazy("libero", "sambar_artifacts.sim.libero.suite:LiberoSuite")  # the optional `libero` extra
 _INSTANCES: dict[str, Suite] = {}
 
 
