@@ -178,6 +178,19 @@ TASK_SETS: dict[str, tuple[str, ...]] = {
     "libero_40": tuple(t for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10") for t in SUITE_TASKS[s]),
     "libero_130": tuple(t for ts in SUITE_TASKS.values() for t in ts),
 }
+_FINETUNE = tuple(PAPER_TASKS.values())
+# The paper's settings (Section VI) as task sets, so `--sequence paper-sequential` works anywhere a
+# task spec does. Its pretraining subsets are not listed in the paper ("117 tasks drawn from
+# LIBERO-90 with Spatial, Object and Goal", "32 of the 40, 8 from each suite"): these take every
+# task of those suites except the finetuning ones (see presets.PRETRAIN_NOTE).
+PRESETS: dict[str, tuple[str, ...]] = {
+    "paper-sequential": tuple(PAPER_TASKS[t] for t in ("pot-on-stove", "bowl-in-drawer", "bottle-on-rack")),
+    "paper-broad-finetune": tuple(PAPER_TASKS[t] for t in ("pot-on-stove", "mugs-on-plates", "items-into-basket")),
+    "paper-narrow-finetune": tuple(PAPER_TASKS[t] for t in ("pot-on-stove", "bowl-in-drawer")),
+    "paper-broad": tuple(t for s in ("libero_90", "libero_spatial", "libero_object", "libero_goal") for t in SUITE_TASKS[s] if t not in _FINETUNE),
+    "paper-narrow": tuple(t for t in TASK_SETS["libero_40"] if t not in _FINETUNE[:1] + _FINETUNE[3:]),  # minus pot, drawer, rack
+}
+TASK_SETS.update(PRESETS)
 SUITE_OF: dict[str, str] = {t: s for s, ts in SUITE_TASKS.items() for t in ts}
 TASKS: tuple[str, ...] = tuple(SUITE_OF)
 DEFAULT_INIT_STATES = 50  # LIBERO ships 50 fixed initial states per task
