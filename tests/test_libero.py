@@ -151,3 +151,120 @@ def test_different_episodes_start_from_different_init_states():
     assert np.abs(a - b).max() > 0.01  # another initial state: objects elsewhere
     # The same one again (soft resets keep controller state, so allow settling noise below 1 mm).
     np.testing.assert_allclose(a, a2, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- an image policy, through the CLI
+
+
+class _TinyImageFamily:
+    """A test-only image policy family: both cameras + state → a 2-step action chunk."""
+
+    @staticmethod
+    def make():
+        import torch
+        from torch import nn
+
+        from sambar_artifacts.policies.base import (
+            ACTION, OBS_STATE, ChunkingActor, FeatureType, PolicyFamily, PolicyFeature, image_to_tensor,
+        )
+
+        images = ("observation.images.image", "observation.images.image2")
+
+        class Net(nn.Module):
+            def __init__(self, size: int):
+                super().__init__()
+                self.conv = nn.Conv2d(6, 4, 5, stride=4)
+                n = 4 * ((size - 5) // 4 + 1) ** 2
+                self.head = nn.Linear(n + 8, 2 * 7)
+
+            def forward(self, img, state):
+                return torch.tanh(self.head(torch.cat([self.conv(img).flatten(1), state], 1))).view(-1, 2, 7)
+
+        class Actor(ChunkingActor):
+            def __init__(self, model, num_envs):
+                super().__init__(num_envs, n_action_steps=2)
+                self.model, self.resets, self.shapes = model, [], []
+
+            def reset(self, env_index=None):
+                self.resets.append(env_index)
+                super().reset(env_index)
+
+            def predict_chunk(self, observation, instructions):
+                self.shapes.append({k: v.shape for k, v in observation.items()})
+                img = torch.cat([image_to_tensor(observation[k]) for k in images], 1)
+                with torch.no_grad():
+                    return self.model(img, torch.as_tensor(observation[OBS_STATE])).numpy()
+
+        class Family(PolicyFamily):
+            name = "test-tiny-image"
+            loss_name = "mse"
+            actors: list = []
+
+            def default_config(self, features, **overrides):
+                return {"image_size": features[images[0]].shape[-1], **overrides}
+
+            def build(self, config):
+                torch.manual_seed(0)
+                return Net(config["image_size"])
+
+            def input_features(self, config):
+                size = config["image_size"]
+                return {**{k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in images}, OBS_STATE: PolicyFeature(FeatureType.STATE, (8,))}
+
+            def output_features(self, config):
+                return {ACTION: PolicyFeature(FeatureType.ACTION, (7,))}
+
+            def actor(self, model, num_envs):
+                a = Actor(model, num_envs)
+                Family.actors.append(a)
+                return a
+
+        return Family()
+
+
+@pytest.fixture
+def tiny_image_family():
+    from sambar_artifacts.policies.registry import FAMILIES
+
+    fam = _TinyImageFamily.make()
+    FAMILIES.register()(fam)
+    try:
+        yield fam
+    finally:
+        FAMILIES._objects.pop(fam.name, None)
+
+
+@needs_backend
+def test_cli_eval_runs_an_image_policy_in_two_parallel_envs(tiny_image_family, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from sambar_artifacts.bundle import Bundle, task_entry
+    from sambar_artifacts.policies.registry import build_policy
+    from sambar_cli.main import app
+
+    # Small cameras, soft resets, 3-step episodes: a real evaluation's code path, CPU-sized.
+    monkeypatch.setenv("SAMBAR_LIBERO_IMAGE_SIZE", "32")
+    monkeypatch.setenv("SAMBAR_LIBERO_HARD_RESET", "0")
+    monkeypatch.setenv("SAMBAR_LIBERO_MAX_STEPS", "3")
+    monkeypatch.delitem(sim_base._INSTANCES, "libero", raising=False)
+    fam = tiny_image_family
+    cfg = fam.default_config(LiberoSuite(image_size=32).features(render=True))
+    model = build_policy(fam, cfg)
+    tasks = ["turn_on_the_stove", "put_the_bowl_on_the_plate"]
+    b = Bundle.create(model.state_dict(), policy={"family": fam.name, "config": cfg},
+                      tasks=[task_entry(t, catalogue.instruction(t), role="pretrain") for t in tasks])
+    path = b.save(tmp_path / "tiny")
+    res = CliRunner().invoke(app, ["eval", str(path), "--suite", "libero", "--tasks", ",".join(tasks), "--episodes", "1",
+                                   "--seeds", "1", "--workers", "2", "--json", "--plot", str(tmp_path / "sr.png")])
+    sim_base._INSTANCES.pop("libero", None)
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.output)["evaluation"]
+    assert set(rec["per_task"]) == set(tasks) and rec["suite"] == "libero"
+    assert rec["rollout"]["steps"] == 6 and rec["rollout"]["workers"] == 2
+    info = rec["extra"]["suite_info"]
+    assert info["backend"] in backend.BACKENDS and info["image_size"] == 32 and info["max_steps"] == 3
+    assert (tmp_path / "sr.png").stat().st_size > 0
+    actor = fam.actors[-1]
+    assert {tuple(v) for s in actor.shapes for v in s.values()} >= {(1, 32, 32, 3), (1, 8)}
+    # a chunk of 2 played over 3 steps: predicted at steps 0 and 2 of each episode; reset per episode
+    assert len(actor.shapes) == 4 and sorted(r for r in actor.resets if r is not None) == [0, 1]
