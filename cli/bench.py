@@ -39,6 +39,8 @@ def _config(
     config_file: Optional[Path],
     method_param: Optional[list[str]] = None,
     train_seed: Optional[int] = None,
+    suite: Optional[str] = None,
+    demos: Optional[Path] = None,
 ) -> Any:
     from sambar_artifacts import bench
 
@@ -54,6 +56,10 @@ def _config(
         if pretrain_tasks:
             over["pretrain_tasks"] = bench.task_list(pretrain_tasks)
         cfg = dataclasses.replace(cfg, **over)
+    if suite is not None:
+        cfg = dataclasses.replace(cfg, suite=suite)
+    if demos is not None:
+        cfg = dataclasses.replace(cfg, demos_dir=str(demos))
     for spec in cfg.methods:
         bench.parse_method(spec)
     if train_seed is not None:  # one policy per method, evaluated on every seed
@@ -125,6 +131,8 @@ _Cfg = Annotated[Optional[Path], typer.Option("--config", help="Rerun a recorded
 _MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VALUE or METHOD.KEY=VALUE (repeatable), e.g. sambar-norm.rho=0.02.")]
 _TSeed = Annotated[Optional[int], typer.Option(help="Train one policy per method with this finetuning seed and evaluate it on every seed (instead of one run per seed).")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
+_Suite = Annotated[Optional[str], typer.Option(help="Simulator suite: metaworld [default] or libero (LIBERO: pass --demos; presets paper-sequential, paper-narrow, ...).")]
+_Demos = Annotated[Optional[Path], typer.Option("--demos", help="Read each task's demos from DIR/TASK (a LeRobot v3 dataset) instead of generating them (needed for LIBERO).")]
 
 
 @bench_app.command("sequential")
@@ -148,10 +156,12 @@ def sequential(
     config: _Cfg = None,
     method_param: _MP = None,
     train_seed: _TSeed = None,
+    suite: _Suite = None,
+    demos: _Demos = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method through the sequence, evaluate after every stage (Table III)."""
-    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed)
+    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos)
     _run(out, cfg, progress)
 
 
@@ -174,10 +184,12 @@ def single(
     config: _Cfg = None,
     method_param: _MP = None,
     train_seed: _TSeed = None,
+    suite: _Suite = None,
+    demos: _Demos = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method on one new task, evaluate on all tasks (Tables I–II)."""
     if "," in task:
         raise SambarError("--task: one task (use `sambar bench sequential` for several)")
-    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed)
+    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos)
     _run(out, cfg, progress)

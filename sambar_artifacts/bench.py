@@ -41,7 +41,7 @@ from typing import Any
 
 from . import __version__
 from .bundle import Bundle
-from .demos import DemoSet, concat_demos
+from .demos import DemoSet, concat_demos, load_demos
 from .errors import SambarError
 from .evaluate import mean_ci, result_record
 from .finetune import TrainConfig, finetune, pretrain
@@ -81,6 +81,8 @@ class BenchConfig:
         stage_eval_seeds: Seeds of the evaluations after earlier stages (heatmap columns),
             which are made for the first run only; ``None``: that run's evaluation seed(s).
         stage_eval_episodes: Their episodes; ``None``: ``eval_episodes``.
+        demos_dir: Read each task's demos from ``demos_dir/TASK`` (a LeRobot v3 dataset)
+            instead of recording them with the suite's scripted expert (LIBERO has none).
     """
 
     suite: str = "metaworld"
@@ -101,6 +103,7 @@ class BenchConfig:
     train_seeds: tuple[int, ...] | None = (0, 1, 2, 3, 4)
     stage_eval_seeds: tuple[int, ...] | None = None
     stage_eval_episodes: int | None = None
+    demos_dir: str | None = None
 
     def __post_init__(self) -> None:
         if not self.eval_seeds:
@@ -203,7 +206,15 @@ class Bench:
 
     # ------------------------------------------------------------------ pieces
     def demos(self, task: str) -> DemoSet:
-        """The task's demos, generated once into ``DIR/demos/TASK`` (reused when the config matches)."""
+        """The task's demos: from ``demos_dir/TASK``, else generated once into ``DIR/demos/TASK``."""
+        if self.cfg.demos_dir is not None:
+            path = Path(self.cfg.demos_dir) / task
+            if not (path / "meta" / "info.json").is_file():
+                raise SambarError(f"demos_dir: {path} holds no LeRobot v3 dataset (meta/info.json) for task {task}")
+            return load_demos(path)
+        if self.suite.expert(task) is None:
+            raise SambarError(f"suite {self.cfg.suite!r} has no scripted expert to generate demos of {task}; "
+                              f"pass demos_dir (--demos DIR) with DIR/{task}/ a LeRobot v3 dataset of it")
         return cached_demos(self.suite, task, self.out / "demos" / task, self.cfg.demo_episodes, self.cfg.demo_seed,
                             make_progress=lambda: self.stage(f"demos {task}", self.cfg.demo_episodes))
 

@@ -268,3 +268,18 @@ def test_cli_eval_runs_an_image_policy_in_two_parallel_envs(tiny_image_family, t
     assert {tuple(v) for s in actor.shapes for v in s.values()} >= {(1, 32, 32, 3), (1, 8)}
     # a chunk of 2 played over 3 steps: predicted at steps 0 and 2 of each episode; reset per episode
     assert len(actor.shapes) == 4 and sorted(r for r in actor.resets if r is not None) == [0, 1]
+
+
+def test_bench_on_libero_needs_user_demos(tmp_path):
+    from typer.testing import CliRunner
+
+    from sambar_cli.main import app
+
+    args = ["bench", "sequential", "--out", str(tmp_path / "b"), "--suite", "libero", "--sequence", "paper-sequential",
+            "--pretrain-tasks", "paper-narrow", "--methods", "sft,sambar", "--no-progress"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code != 0
+    assert "has no scripted expert to generate demos" in res.output and "--demos DIR" in res.output
+    res = CliRunner().invoke(app, [*args, "--demos", str(tmp_path / "libero-split")])
+    assert res.exit_code != 0
+    assert f"{tmp_path / 'libero-split'}" in res.output.replace("\n", "") and "holds no LeRobot v3 dataset" in res.output
