@@ -44,11 +44,8 @@ def fisher(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
-    from safetensors.torch import save
-
-    from sambar_artifacts.atomic import atomic_write_bytes
-    from sambar_artifacts.constants import PROVENANCE_METADATA_KEY
     from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher
+    from sambar_artifacts.importance_file import save_importance
 
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
@@ -59,7 +56,7 @@ def fisher(
                                       progress=lambda done: bar.advance_to(done, batches))
     if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
         return
-    atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
+    save_importance(out, omega, prov)
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
     console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)

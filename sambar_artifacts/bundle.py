@@ -15,9 +15,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from . import __version__
 from .atomic import atomic_dir, atomic_write_bytes
@@ -42,9 +40,14 @@ from .spec import (
     upgrade_manifest,
     utc_now,
 )
+if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` reads headers only
+    import torch
+
 from .tensorio import (
+    FLOAT_DTYPES,
     LazyTensors,
     MemoryTensors,
+    PendingHashes,
     TensorInfo,
     TensorSet,
     check_index,
@@ -138,6 +141,8 @@ def check_importance_values(importance: TensorSet, where: str = "importance", va
 
 def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     """The tensor as float32, or a BundleError (aborting an atomic save) for NaN, Inf or negatives."""
+    import torch
+
     problems = check_importance_values(MemoryTensors({name: t.to(torch.float32)}))
     if problems:
         raise BundleError(problems[0])
@@ -164,7 +169,7 @@ def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[st
         w, i = weights[name], importance[name]
         if w.shape != i.shape:
             problems.append(f"importance: tensor {name!r} has shape {list(i.shape)}, the weight has {list(w.shape)}")
-        if not w.torch_dtype.is_floating_point:
+        if w.dtype not in FLOAT_DTYPES:
             problems.append(f"importance: tensor {name!r} covers a {w.dtype} weight (only floating-point weights are trained)")
     return problems
 
@@ -172,7 +177,7 @@ def agreement_problems(weights: Mapping[str, TensorInfo], importance: Mapping[st
 def _count_dtypes(infos: Mapping[str, TensorInfo]) -> dict[str, int]:
     out: dict[str, int] = {}
     for info in infos.values():
-        key = str(info.torch_dtype).removeprefix("torch.")
+        key = info.dtype_name
         out[key] = out.get(key, 0) + info.numel
     return dict(sorted(out.items()))
 
@@ -459,7 +464,7 @@ class Bundle:
             ref = self._data["weights"]["ref"]
             raise BundleError(
                 f"{self.path or 'bundle'}: weights are pinned to {ref['repo_id']}@{ref['revision']} and not attached; "
-                "pull the bundle (sambar pull / Bundle.from_pretrained) to fetch them"
+                "pull the bundle (sambar pull / sambar_artifacts.hub.from_pretrained) to fetch them"
             )
         return self._weights
 
@@ -546,20 +551,6 @@ class Bundle:
                 raise BundleError(f"{where}: {problems[0]}")
         self._weights = weights
 
-    # ------------------------------------------------------------------ Hub
-    def push_to_hub(self, repo_id: str, **kwargs: Any) -> Any:
-        """Push this (saved) bundle to a Hub repo; see :func:`sambar_artifacts.hub.push_to_hub`."""
-        from .hub import push_to_hub
-
-        return push_to_hub(self, repo_id, **kwargs)
-
-    @classmethod
-    def from_pretrained(cls, name_or_path: str | Path, revision: str | None = None, **kwargs: Any) -> "Bundle":
-        """Load a bundle from a local directory or a Hub repo ``ORG/NAME`` (pulled and verified)."""
-        from .hub import from_pretrained
-
-        return from_pretrained(name_or_path, revision=revision, **kwargs)
-
     # ------------------------------------------------------------------ derivation
     def derive(
         self,
@@ -630,9 +621,10 @@ class Bundle:
         # reading the old files (open handles keep the old inodes) until the swap.
         with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
             files: list[dict[str, Any]] = []
+            pending = PendingHashes()  # weights and importance hash on threads of their own
             if not data["weights"]["ref"]:
                 w = self.weights
-                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes)
+                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending)
                 for e in entries:
                     e["role"] = "weights-index" if e["path"] == index else "weights"
                 files += entries
@@ -642,13 +634,15 @@ class Bundle:
                 imp = self._importance
                 meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
                 entries, index = write_sharded(
-                    tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta
+                    tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta,
+                    pending=pending,
                 )
                 for e in entries:
                     e["role"] = "importance-index" if e["path"] == index else "importance"
                 files += entries
                 data["importance"]["files"] = [e["path"] for e in entries if e["path"] != index]
                 data["importance"]["index"] = index
+            pending.wait()
             data["files"] = files
             data["content_id"] = compute_content_id(data)
             problems = schema_errors(data)
