@@ -12,17 +12,22 @@ import typer
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.methods import METHODS
 
-from ._common import StepProgress, console, handle_errors
+from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, examples, fail, handle_errors, note, save_resolved_config
 from ._params import finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "One of: " + ", ".join(METHODS.names()) + " (`sambar methods` describes each)."
-_STRATEGY_HELP = "none (one process), or under torchrun: ddp (replicated) or fsdp (FSDP2, sharded weights, optimizer and SAMBAR state)."
-_PRECISION_HELP = "fp32, or bf16 (ddp: autocast; fsdp: MixedPrecisionPolicy); importance stays float32."
+_METHOD_HELP = "Finetuning method (see `sambar methods`)."
+_FINETUNE_EXAMPLES = examples(
+    "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
+    "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
+    "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
+) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
+_STRATEGY_HELP = "none, or under torchrun: ddp or fsdp."
+_PRECISION_HELP = "fp32, or bf16 (ddp/fsdp)."
 
 
-@app.command("fisher")
+@app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
 @handle_errors
 def fisher(
     bundle: Annotated[Path, typer.Argument(help="Bundle whose policy the importance is for.")],
@@ -35,7 +40,8 @@ def fisher(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
-    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher
@@ -44,7 +50,10 @@ def fisher(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
     cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
-    omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code)
+    main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
+    with StepProgress(f"importance of {data.name}", batches, enabled=progress and main) as bar:
+        omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code,
+                                      progress=lambda done: bar.advance_to(done, batches))
     if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
         return
     save_importance(out, omega, prov)
@@ -53,60 +62,103 @@ def fisher(
     console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
 
 
-@app.command("finetune")
+def _resume_command() -> str:
+    """The command line that continues this run: the same arguments, with --resume."""
+    import shlex
+    import sys
+
+    args = [a for a in sys.argv[1:] if a not in ("--restart", "--resume", "--no-resume", "--dry-run")]
+    return shlex.join(["sambar", *args, "--resume"])
+
+
+@app.command("finetune", epilog=_FINETUNE_EXAMPLES)
 @handle_errors
 @method_options(finetuning_sources)
 def finetune(
+    ctx: typer.Context,
     bundle: Annotated[Path, typer.Argument(help="The bundle to continue from (θ*, Ω̄, task count).")],
-    data: Annotated[Path, typer.Option("--data", help="The new task's demonstrations (LeRobotDataset v3 directory).")],
-    task: Annotated[str, typer.Option("--task", help="Name of the new task in the ledger.")],
+    data: Annotated[Path, typer.Option("--data", help="The new task's demos (LeRobot v3).")],
+    task: Annotated[str, typer.Option("--task", help="The new task: the demo set's task.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The new bundle's directory.")],
-    instruction: Annotated[Optional[str], typer.Option(help="The task's language instruction (default: the demo set's).")] = None,
-    method: Annotated[str, typer.Option(help=_METHOD_HELP)] = "sambar",
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML options file; flags override it.")] = None,
+    instruction: Annotated[Optional[str], typer.Option(help="Language instruction [the demo set's].")] = None,
+    method: Annotated[str, typer.Option("--method", "-m", help=_METHOD_HELP)] = "sambar",
     steps: Annotated[int, typer.Option(help="Optimizer steps K.")] = 3000,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 0.0,
     fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
-    granularity: Annotated[str, typer.Option(help="Importance granularity: batch or sample.")] = "batch",
+    granularity: Annotated[str, typer.Option(help="Ω granularity: batch or sample.")] = "batch",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Save a resumable checkpoint (OUT.ckpt) every N steps.")] = 0,
-    resume: Annotated[bool, typer.Option(help="Continue an interrupted run from OUT.ckpt.")] = False,
-    allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
+    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint OUT.ckpt every N steps.")] = 0,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from OUT.ckpt.")] = False,
+    restart: Annotated[bool, typer.Option("--restart", help="Discard OUT.ckpt and start again.")] = False,
+    allow_repeat: Annotated[bool, typer.Option("--allow-repeat", help="Learn a task already in the ledger again.")] = False,
+    allow_task_mismatch: Annotated[bool, typer.Option("--allow-task-mismatch", help="Accept a --task that is not the demo set's task.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output bundle.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check everything, print the plan, train nothing.")] = False,
+    log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
-    trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
+    trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
-    from sambar_artifacts.finetune import TrainConfig, finetune as run_finetune
+    from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step, finetune as run_finetune, plan_finetune
     from sambar_artifacts.methods import get_method_class
     from sambar_artifacts.params import split_known
 
+    # Every argument is checked before anything is drawn or trained.
+    check_log_to(log_to)
     # Keep only what this method declares: --rho means nothing to sft, and saying so beats ignoring it.
     params = split_known(method, get_method_class(method).params(), method_params or {})
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
     )
+    kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
+                  allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
+                  trust_remote_code=trust_remote_code)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
-    with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
-        child = run_finetune(
-            bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params,
-            config=cfg, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=bar,
-            strategy=strategy, precision=precision, trust_remote_code=trust_remote_code,
-        )
+    if strategy == "none":  # the distributed path checks on every rank itself
+        plan = plan_finetune(bundle, data, **kwargs)
+        if dry_run:
+            import yaml
+
+            console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
+            typer.echo(yaml.safe_dump(plan, sort_keys=False, allow_unicode=True).rstrip())
+            return
+    logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
+    ckpt = checkpoint_path(out)
+
+    def report(step: int, total: int, metrics: dict) -> None:
+        bar(step, total, metrics)
+        logger(step, total, metrics)
+
+    try:
+        with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
+            child = run_finetune(bundle, data, **kwargs, progress=report, strategy=strategy, precision=precision)
+    except KeyboardInterrupt:
+        at = checkpoint_step(ckpt)
+        if at is None:
+            hint = "no checkpoint was saved (pass --checkpoint-every N to make a run resumable)"
+        else:
+            hint = f"checkpoint {ckpt} is at step {at} of {steps}; resume with:\n  {_resume_command()}"
+        raise fail(f"interrupted; {hint}", 130) from None
+    finally:
+        logger.close()
     if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
         return
+    saved = save_resolved_config(out.parent / f"{out.name}.config.yaml", {**ctx.params, "method_params": params})
     tc = child.task_count
     console.print(f"[green]wrote[/] {out}: {tc.pretrain} + {tc.finetune} tasks ({child.content_id})", highlight=False, soft_wrap=True)
+    note(f"options in {saved} (rerun with --config {saved})")
 
 
-@app.command("methods")
+@app.command("methods", epilog=examples("sambar methods", "sambar methods --json"))
 @handle_errors
 def methods(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,

@@ -110,10 +110,9 @@ def resolve_tasks(spec: str | Sequence[str]) -> list[str]:
     if unknown:
         close = [m for u in unknown for m in difflib.get_close_matches(u, [*TASK_SETS, *TASKS], n=1, cutoff=0.6)]
         hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
-        raise SambarError(
-            f"unknown Meta-World task(s) {', '.join(unknown)}{hint}; valid: {', '.join(TASK_SETS)} or "
-            f"{', '.join(TASKS)}"
-        )
+        # With a suggestion, the ~50 names would bury it; without one, list them.
+        valid = f"task sets: {', '.join(TASK_SETS)}" if close else f"valid: {', '.join(TASK_SETS)} or {', '.join(TASKS)}"
+        raise SambarError(f"unknown Meta-World task(s) {', '.join(unknown)}{hint}; {valid}")
     if not out:
         raise SambarError(f"empty Meta-World task list {spec!r}")
     return list(dict.fromkeys(out))
