@@ -17,7 +17,7 @@ stopped and never reuses a stage trained under other settings::
 
     DIR/config.json                      the exact configuration, seeds and versions
     DIR/demos/TASK/                      scripted-expert demos (LeRobot v3)
-    DIR/pretrained-HASH/                 the pretrained bundle (+ eval-HASH.json)
+    DIR/pretrained-HASH/                 the pretrained bundle (its evaluations: DIR/pretrained-HASH.eval-HASH.json)
     DIR/stages/METHOD/I-TASK-seedS-HASH/ bundle/ and eval-HASH.json of stage I of METHOD, run S
     DIR/results.json, results.md         the table (JSON and markdown)
     DIR/heatmap-METHOD.png               task × stage success per method
@@ -45,6 +45,7 @@ from .demos import DemoSet, concat_demos, load_demos
 from .errors import SambarError
 from .evaluate import mean_ci, result_record
 from .finetune import TrainConfig, finetune, pretrain
+from .constants import MANIFEST_NAME
 from .methods import METHODS
 from .params import split_known
 from .retention import evaluate_bundle
@@ -285,10 +286,11 @@ class Bench:
         return self.runs()[0][1]
 
     def evaluate(self, bundle: Bundle, where: Path, label: str, seeds: Sequence[int], episodes: int) -> dict[str, Any]:
-        """Evaluate on all tasks (cached as ``where/eval-HASH.json``)."""
+        """Evaluate on all tasks (cached as ``where/eval-HASH.json``, or beside ``where`` when it is a bundle:
+        a bundle directory holds only the files its manifest lists)."""
         seeds = list(seeds)
         key = _hash({"content": bundle.content_id, "tasks": self.tasks, "seeds": seeds, "episodes": episodes, "ft": self.sequence})
-        path = where / f"eval-{key}.json"
+        path = where.parent / f"{where.name}.eval-{key}.json" if (where / MANIFEST_NAME).exists() else where / f"eval-{key}.json"
         if path.exists():
             return json.loads(path.read_text())
         bar = self.stage(f"evaluate {label}", len(self.tasks) * len(seeds) * episodes)

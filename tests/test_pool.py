@@ -109,7 +109,7 @@ def test_chunking_actor_reset_exactly_when_a_slot_starts_an_episode(workers, env
     assert r.goals["count"][1] == [[10.0], [11.0], [12.0], [13.0], [14.0]]
     slot_resets = [i for i in actor.resets if i is not None]
     assert actor.resets[0] is None and len(slot_resets) == 10  # one per episode, on its slot
-    assert set(slot_resets) == set(range(actor.num_envs))
+    assert set(slot_resets) <= set(range(actor.num_envs))  # which slots run is up to work stealing
     assert mp.active_children() == []
 
 
