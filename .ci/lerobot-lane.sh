@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The LeRobot lane: Python 3.12 + lerobot 0.6.1 (torch 2.11), beside the main 3.11 lane.
+#
+# LeRobot and its torch (~5 GB) are installed once into a venv cached outside the repo, named by
+# the hash of requirements/lerobot-lane.txt, and reused while that file is unchanged. This repo
+# (and its lerobot-train plug-in) goes into a small per-checkout venv layered on top of the
+# cached one through a .pth file, so two checkouts never fight over one editable install.
+# Then the lerobot-marked tests run; a skip in this lane is a failure (nothing is skipped silently).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$(pwd)
+REQ=requirements/lerobot-lane.txt
+CACHE=${SAMBAR_CACHE:-$HOME/.cache/sambar}
+HASH=$(sha256sum "$REQ" | cut -c1-12)
+BASE="$CACHE/venv-lerobot-$HASH"
+PY312=${SAMBAR_PY312:-}
+if [ -z "$PY312" ]; then
+  for cand in "$(command -v pyenv >/dev/null 2>&1 && pyenv root)/versions/3.12.1/bin/python" python3.12; do
+    if command -v "$cand" >/dev/null 2>&1 || [ -x "$cand" ]; then PY312=$cand; break; fi
+  done
+fi
+if [ -z "$PY312" ]; then echo "lerobot lane: no Python 3.12 (set SAMBAR_PY312)" >&2; exit 1; fi
+
+if [ ! -f "$BASE/.complete" ]; then
+  echo "lerobot lane: building $BASE from $REQ (once; several minutes)"
+  mkdir -p "$CACHE"
+  TMP="$BASE.tmp.$$"
+  rm -rf "$TMP"
+  "$PY312" -m venv "$TMP"
+  "$TMP/bin/python" -m pip install -q --upgrade pip
+  "$TMP/bin/python" -m pip install -q -r "$REQ"
+  rm -rf "$BASE"
+  # Renaming a venv is safe when it is only ever run as $BASE/bin/python -m ... (console-script
+  # shebangs keep the old path; nothing here uses them).
+  mv "$TMP" "$BASE"
+  touch "$BASE/.complete"
+fi
+
+LANE="$ROOT/.venv-lerobot"
+SITE_BASE=$("$BASE/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+if [ ! -x "$LANE/bin/python" ] || [ "$(cat "$LANE/.base" 2>/dev/null)" != "$BASE" ]; then
+  rm -rf "$LANE"
+  "$PY312" -m venv --without-pip "$LANE"
+  echo "$BASE" > "$LANE/.base"
+fi
+SITE_LANE=$("$LANE/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+echo "$SITE_BASE" > "$SITE_LANE/_sambar_lerobot_base.pth"
+"$LANE/bin/python" -m pip install -q --no-deps --no-build-isolation -e . -e plugins/lerobot_policy_sambar
+
+export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
+export SAMBAR_LEROBOT_LANE=1  # tests/test_lerobot.py: lerobot missing here is a failure, not a skip
+"$LANE/bin/python" -m pytest -q -m lerobot -p no:cacheprovider tests/ -rs "$@"
