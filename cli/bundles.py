@@ -51,7 +51,13 @@ def init(
     """Turn a safetensors checkpoint (+ importance, + task list) into a bundle."""
     weights = open_checkpoint(checkpoint)
     cfg = _read_json_arg(config, "--config")
-    if config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
+    from sambar_artifacts.policies import lerobot as lerobot_family
+
+    if family == "generic" and config is None and lerobot_family.looks_like_checkpoint(checkpoint):
+        family = lerobot_family.FAMILY  # a LeRobot save_pretrained folder: keep its config and processors
+    if family == lerobot_family.FAMILY:
+        cfg = lerobot_family.checkpoint_policy_config(checkpoint, weights)
+    elif config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
         cfg = _read_json_arg(str(checkpoint / "config.json"), "config.json")
     ledger = read_task_list(tasks) if tasks else []
     imp = None

@@ -8,7 +8,7 @@ import typer
 
 from sambar_artifacts import __version__
 
-from . import bench, bundles, hub, merge, sim, training
+from . import bench, bundles, hub, lerobot, merge, sim, training
 
 app = typer.Typer(
     name="sambar",
@@ -18,7 +18,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for _module in (bundles, training, sim, merge, hub):
+for _module in (bundles, training, sim, merge, hub, lerobot):
     for _cmd in _module.app.registered_commands:
         app.registered_commands.append(_cmd)
 app.add_typer(sim.demos_app, name="demos")

@@ -33,12 +33,15 @@ def fisher(
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 (autocast forward/backward; importance accumulated in fp32).")] = "fp32",
+    num_workers: Annotated[int, typer.Option(help="Threads that gather each minibatch (0: the main thread).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
-    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
+    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed, device=device, precision=precision, num_workers=num_workers)
     omega, prov = estimate_fisher(bundle, data, cfg)
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
@@ -68,6 +71,10 @@ def finetune(
     granularity: Annotated[str, typer.Option(help="Importance granularity: batch or sample.")] = "batch",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 (autocast forward/backward; importance accumulated in fp32).")] = "fp32",
+    num_workers: Annotated[int, typer.Option(help="Threads that gather each minibatch (0: the main thread).")] = 0,
+    grad_accum: Annotated[int, typer.Option(help="Minibatches whose gradients are averaged per optimizer step.")] = 1,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Save a resumable checkpoint (OUT.ckpt) every N steps.")] = 0,
     resume: Annotated[bool, typer.Option(help="Continue an interrupted run from OUT.ckpt.")] = False,
@@ -79,6 +86,7 @@ def finetune(
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
+        device=device, precision=precision, grad_accum=grad_accum, num_workers=num_workers,
     )
     params = {"rho": rho, "eps": eps, "lam": lam, "fisher": ewc_fisher, "alpha": alpha}
     with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:

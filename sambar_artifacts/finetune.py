@@ -23,6 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from . import hardware
 from .atomic import atomic_dir
 from .bundle import Bundle, TaskCount, task_entry
 from .data import DemoSet, load_demos
@@ -71,8 +72,19 @@ class TrainConfig:
     checkpoint_every: int = 0
     log_every: int = 50
     threads: int | None = None
+    device: str = "cpu"
+    precision: str = "fp32"
+    grad_accum: int = 1
+    num_workers: int = 0
 
     def __post_init__(self) -> None:
+        # device / precision / grad_accum / num_workers: see sambar_artifacts.hardware.
+        hardware.check_device_spec(self.device)
+        hardware.check_precision(self.precision)
+        if self.grad_accum < 1:
+            raise TrainingError(f"grad_accum must be >= 1, got {self.grad_accum}")
+        if self.num_workers < 0:
+            raise TrainingError(f"num_workers must be >= 0, got {self.num_workers}")
         for name in ("steps", "batch_size", "fisher_batches"):
             if getattr(self, name) < 1:
                 raise TrainingError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -94,7 +106,8 @@ class Sampler:
     With ``replay``, half of each batch comes from the replay samples (co-training).
     """
 
-    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None):
+    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None, num_workers: int = 0):
+        self.num_workers = num_workers
         self.data = data
         self.replay = replay
         self.batch_size = batch_size
@@ -106,7 +119,7 @@ class Sampler:
     def __next__(self) -> dict[str, torch.Tensor]:
         if self.replay is None:
             idx = torch.randint(self.n, (self.batch_size,), generator=self.generator)
-            return self.data[idx]
+            return hardware.gather_parallel(self.data, idx, self.num_workers)
         half = self.batch_size // 2
         m = len(self.replay)
         a = torch.randint(self.n, (self.batch_size - half,), generator=self.generator)
@@ -120,7 +133,7 @@ class Sampler:
 
 def importance_batches(data: FrameBatches, cfg: TrainConfig) -> list[dict[str, torch.Tensor]]:
     """The N_B minibatches IMPORTANCE(θ, D) draws, from their own seeded stream."""
-    sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003)
+    sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003, num_workers=cfg.num_workers)
     return [next(sampler) for _ in range(cfg.fisher_batches)]
 
 
@@ -128,7 +141,9 @@ def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, 
     """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        return estimate_importance(model, family.loss, importance_batches(data, cfg), granularity=cfg.granularity)
+        loss = hardware.with_autocast(family.loss, cfg.device, cfg.precision)
+        per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision)
+        return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, per_sample_loss_fn=per_sample)
 
 
 def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
@@ -249,13 +264,25 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
     try:
         for step in range(start + 1, cfg.steps + 1):
             batch = next(sampler)
-            loss = loss_fn(model, batch)
+            with hardware.autocast(cfg.device, cfg.precision):
+                loss = loss_fn(model, batch)
             loss_val = float(loss.detach())
             if not math.isfinite(loss_val):
                 where = f"; the last good checkpoint is {checkpoint_dir}" if checkpoint_dir and (checkpoint_dir / _CKPT_JSON).exists() else ""
                 raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr){where}")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if cfg.grad_accum == 1:
+                loss.backward()
+            else:  # the mean over grad_accum minibatches: each backward adds loss / grad_accum
+                (loss / cfg.grad_accum).backward()
+                for _ in range(cfg.grad_accum - 1):
+                    with hardware.autocast(cfg.device, cfg.precision):
+                        more = loss_fn(model, next(sampler))
+                    loss_val += float(more.detach())
+                    (more / cfg.grad_accum).backward()
+                loss_val /= cfg.grad_accum
+                if not math.isfinite(loss_val):
+                    raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr)")
             method.augment_gradients()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -361,13 +388,15 @@ def finetune(
         replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
     family, model = load_policy(parent, trust_remote_code=trust_remote_code)
     check_demos_fit(family, parent.policy["config"], demo_set)
+    device = hardware.resolve_device(config.device)
+    model.to(device)
     torch.manual_seed(config.seed)
-    data = family.batches(model, demo_set)
+    data = family.batches(model, demo_set, device=device)
     replay_data = None
     if replay_set is not None:
         check_demos_fit(family, parent.policy["config"], replay_set)
-        replay_data = family.batches(model, replay_set)
-    prior = parent.importance.to_dict() if parent.importance is not None else None
+        replay_data = family.batches(model, replay_set, device=device)
+    prior = hardware.to_device(parent.importance.to_dict(), device) if parent.importance is not None else None
     omega = task_importance(family, model, data, config) if prior is not None else None
     # The method may train another module (LoRA: the policy wrapped with adapters).
     train_model = m.prepare(model)
@@ -375,7 +404,7 @@ def finetune(
     m.start(train_model, anchor, prior, omega)
 
     fingerprint = _fingerprint(parent.content_id, demo_set.sha256, task, instruction, method, m.hyperparameters(), dataclasses.asdict(config), replay_set.sha256 if replay_set else None)
-    sampler = Sampler(data, config.batch_size, config.seed, replay_data)
+    sampler = Sampler(data, config.batch_size, config.seed, replay_data, num_workers=config.num_workers)
     ckpt = out.parent / f"{out.name}.ckpt"
     out.parent.mkdir(parents=True, exist_ok=True)
     result = train_stage(
@@ -391,12 +420,12 @@ def finetune(
     if prior is not None:
         if m.statistics_fisher == "end":
             omega = task_importance(family, model, data, config)
-        new_importance = accumulate_importance(prior, tc.total, omega)
+        new_importance = hardware.to_cpu(accumulate_importance(prior, tc.total, omega))
     hyper = {"method": m.hyperparameters(), **dataclasses.asdict(config), "final_loss": result.final_loss, "seconds": round(result.seconds, 3)}
     entry = task_entry(task, instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)
     child = parent.derive(
         operation={"kind": "finetune", "method": method, "params": hyper},
-        weights={k: v.detach().clone() for k, v in model.state_dict().items()},
+        weights=hardware.to_cpu(model.state_dict()),
         importance=new_importance,
         provenance=provenance(family, config) if new_importance is not None else None,
         new_tasks=[entry],
@@ -419,8 +448,10 @@ def fisher(
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
     family, model = load_policy(b, trust_remote_code=trust_remote_code)
     check_demos_fit(family, b.policy["config"], demo_set)
-    data = family.batches(model, demo_set)
-    omega = task_importance(family, model, data, config)
+    device = hardware.resolve_device(config.device)
+    model.to(device)
+    data = family.batches(model, demo_set, device=device)
+    omega = hardware.to_cpu(task_importance(family, model, data, config))
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
 
 

@@ -47,6 +47,8 @@ def _select(batch: Batch, idx: slice | torch.Tensor) -> Batch:
     if isinstance(batch, Mapping):
         return {k: _select(v, idx) for k, v in batch.items()}
     if isinstance(batch, (tuple, list)):
+        if batch and not any(isinstance(v, (torch.Tensor, Mapping, tuple, list)) for v in batch) and isinstance(idx, slice):
+            return type(batch)(batch[idx])  # per-sample items (e.g. instruction strings)
         return type(batch)(_select(v, idx) for v in batch)
     return batch
 
@@ -70,6 +72,7 @@ def estimate_importance(
     granularity: str = "batch",
     *,
     progress: Callable[[int], None] | None = None,
+    per_sample_loss_fn: Callable[[nn.Module, Batch], torch.Tensor | None] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Diagonal empirical Fisher of the BC loss, the importance Ω of Algorithm 1.
 
@@ -82,6 +85,10 @@ def estimate_importance(
             of squared per-sample gradients (eq. 10), computed with ``torch.func`` (vmap over a
             chunk of samples) and falling back to a loop for models vmap cannot handle.
         progress: Called with the number of batches done, for progress bars.
+        per_sample_loss_fn: Optional ``fn(model, batch)`` returning the ``(B,)`` per-sample
+            losses of one forward pass (LeRobot's ``reduction="none"``), or None where the
+            policy cannot. For ``"sample"`` it replaces B forward passes by one forward and B
+            backward passes.
 
     Returns:
         float32 tensors keyed like ``model.named_parameters()``, for the trainable parameters.
@@ -112,7 +119,11 @@ def estimate_importance(
                 torch._foreach_addcmul_(a_l, g_l, g_l)
             count += 1
         else:
-            count += _accumulate_per_sample(model, loss_fn, batch, params, acc, i)
+            losses = per_sample_loss_fn(model, batch) if per_sample_loss_fn is not None else None
+            if losses is not None:
+                count += _accumulate_from_losses(losses, params, acc, i)
+            else:
+                count += _accumulate_per_sample(model, loss_fn, batch, params, acc, i)
         if progress is not None:
             progress(i + 1)
     if count == 0:
@@ -127,6 +138,25 @@ def _check_finite(loss: torch.Tensor, i: int) -> None:
     finite = math.isfinite(float(loss.detach())) if loss.numel() == 1 else bool(torch.isfinite(loss.detach()).all())
     if not finite:
         raise TrainingError(f"importance: loss is {float(loss.detach().sum())} on batch {i}; cannot estimate importance")
+
+
+def _accumulate_from_losses(losses: torch.Tensor, params: dict[str, nn.Parameter], acc: dict[str, torch.Tensor], batch_no: int) -> int:
+    """Squared gradients of each per-sample loss of one forward pass (one backward per sample)."""
+    if losses.ndim != 1:
+        raise TrainingError(f"importance: per-sample losses must have shape (B,), got {tuple(losses.shape)} on batch {batch_no}")
+    _check_finite(losses, batch_no)
+    inputs = list(params.values())
+    accs = list(acc.values())
+    n = losses.shape[0]
+    for j in range(n):
+        grads = torch.autograd.grad(losses[j], inputs, retain_graph=j < n - 1, allow_unused=True)
+        a_l = [a for a, g in zip(accs, grads) if g is not None]
+        g_l = [g.float() for g in grads if g is not None]
+        if any(not bool(torch.isfinite(g).all()) for g in g_l):
+            raise TrainingError(f"importance: non-finite per-sample gradient on batch {batch_no}")
+        if g_l:
+            torch._foreach_addcmul_(a_l, g_l, g_l)
+    return n
 
 
 def _accumulate_per_sample(
@@ -153,7 +183,9 @@ def _accumulate_per_sample(
         part = _select(batch, slice(start, start + chunk))
         try:
             grads = per_sample_grad(detached, part)
-        except (RuntimeError, NotImplementedError):
+        except (RuntimeError, NotImplementedError, ValueError, TypeError):
+            # vmap cannot run this model or batch (in-place ops, .item(), non-tensor entries
+            # such as a preprocessed batch's "task" strings): one forward per sample instead.
             grads = _loop_per_sample(model, loss_fn, part, params)
         for k in params:
             g = grads[f"model.{k}"].float()

@@ -1,0 +1,627 @@
+"""The ``lerobot`` policy family: any LeRobot ``PreTrainedPolicy`` (ACT, Diffusion, SmolVLA, pi0, pi0.5).
+
+The policy type comes from the checkpoint's ``config.json`` (``"type": "act"``), so one family
+covers every LeRobot policy. A bundle stores LeRobot's own files so that it exports back to a
+folder ``PolicyClass.from_pretrained`` loads:
+
+* the weights are ``model.safetensors`` with LeRobot's parameter names (so importance keys are
+  the names LeRobot's optimizer sees, and an importance-only bundle can pin the base repo);
+* ``policy.config`` holds ``config.json``, the pre/post-processor pipelines
+  (``policy_preprocessor.json``, ``policy_postprocessor.json``) and their state files (the
+  normalizer statistics, small float tensors) as exact JSON, plus ``train_config.json`` when
+  present. Nothing but JSON and safetensors is read; processor steps are LeRobot's registered
+  classes, named by the JSON, never imported from a path.
+
+Training batches go through the policy's preprocessor (normalization, tokenizer, device) when
+they are gathered, so the loss sees exactly what ``lerobot-train`` feeds ``policy.forward``, and
+a batch holds only tensors (per-sample importance can ``vmap`` or slice it). ``lerobot`` is
+imported lazily: without it every entry point raises :class:`LeRobotMissingError` with the
+install hint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import json
+import os
+import tempfile
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import SambarError
+from .base import (
+    ACTION,
+    ChunkingActor,
+    FrameBatches,
+    PolicyFamily,
+    PolicyFeature,
+    WindowFrames,
+    features_from_json,
+    image_to_tensor,
+)
+
+if TYPE_CHECKING:
+    from ..data import DemoSet
+
+FAMILY = "lerobot"
+INSTALL_HINT = "pip install 'sambar-artifacts[lerobot]' (LeRobot 0.6.1 needs Python >= 3.12)"
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+TRAIN_CONFIG_NAME = "train_config.json"
+PROCESSOR_NAMES = ("policy_preprocessor.json", "policy_postprocessor.json")
+# The BC loss each policy type's forward() computes, for the importance provenance.
+LOSS_NAMES = {
+    "act": "l1+kl",
+    "diffusion": "diffusion-mse",
+    "smolvla": "flow-matching",
+    "pi0": "flow-matching",
+    "pi05": "flow-matching",
+    "pi0_fast": "fast-token-ce",
+    "vqbet": "vqbet",
+    "tdmpc": "tdmpc",
+}
+# Config fields that would fetch pretrained sub-models at construction; the checkpoint's own
+# weights overwrite them right after, so building offline loses nothing.
+_OFFLINE_OVERRIDES = {"pretrained_backbone_weights": None, "load_vlm_weights": False}
+
+
+class LeRobotMissingError(SambarError):
+    """``lerobot`` is not importable here."""
+
+
+def require_lerobot() -> Any:
+    """Import ``lerobot`` (and register its policy configs), or raise a one-line install hint."""
+    try:
+        import lerobot  # noqa: F401
+        from lerobot.configs.policies import PreTrainedConfig  # noqa: F401
+        from lerobot.policies import factory  # noqa: F401  (registers every policy config)
+    except ImportError as exc:
+        raise LeRobotMissingError(f"the lerobot policy family needs LeRobot ({exc}); {INSTALL_HINT}") from None
+    import lerobot
+
+    return lerobot
+
+
+def lerobot_available() -> bool:
+    """Whether ``lerobot`` imports here (without raising)."""
+    try:
+        require_lerobot()
+    except LeRobotMissingError:
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------- checkpoint folders
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SambarError(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SambarError(f"{path}: not valid JSON ({exc})") from None
+
+
+def _plain_name(name: Any, where: str) -> str:
+    if not isinstance(name, str) or not name or "/" in name or "\\" in name or name.startswith(".") or not name.endswith(".safetensors"):
+        raise SambarError(f"{where}: state_file {name!r} must be a plain *.safetensors file name in the checkpoint folder")
+    return name
+
+
+def _tensor_to_json(t: torch.Tensor) -> dict[str, Any]:
+    # float32 -> Python float -> float32 is exact, so the JSON round trip is bit-identical.
+    return {"dtype": str(t.dtype).removeprefix("torch."), "shape": list(t.shape), "values": t.reshape(-1).tolist()}
+
+
+def _tensor_from_json(d: Mapping[str, Any], where: str) -> torch.Tensor:
+    try:
+        dtype = getattr(torch, str(d["dtype"]))
+        if not isinstance(dtype, torch.dtype):
+            raise TypeError(d["dtype"])
+        return torch.tensor(d["values"], dtype=dtype).reshape([int(s) for s in d["shape"]])
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        raise SambarError(f"{where}: malformed tensor entry ({exc!r})") from None
+
+
+def read_checkpoint_folder(folder: str | Path) -> dict[str, Any]:
+    """The bundle ``policy.config`` of a LeRobot ``save_pretrained`` folder (without its weights).
+
+    Reads ``config.json`` (must name a ``type``), the processor pipelines and their state files,
+    and ``train_config.json`` when present. Only JSON and safetensors are read.
+
+    Raises:
+        SambarError: A missing/malformed file or a state file outside the folder.
+    """
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    cfg = _read_json(folder / CONFIG_NAME)
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("type"), str):
+        raise SambarError(f"{folder / CONFIG_NAME}: not a LeRobot policy config (no 'type')")
+    processors: dict[str, Any] = {}
+    states: dict[str, dict[str, Any]] = {}
+    for name in PROCESSOR_NAMES:
+        p = folder / name
+        if not p.is_file():
+            continue
+        pipe = _read_json(p)
+        processors[name] = pipe
+        for i, step in enumerate(pipe.get("steps", []) if isinstance(pipe, dict) else []):
+            sf = step.get("state_file") if isinstance(step, dict) else None
+            if sf is None:
+                continue
+            sf = _plain_name(sf, f"{p} step {i}")
+            try:
+                tensors = load_file(str(folder / sf))
+            except (OSError, RuntimeError) as exc:
+                raise SambarError(f"{folder / sf}: cannot read processor state ({exc})") from None
+            states[sf] = {k: _tensor_to_json(v) for k, v in sorted(tensors.items())}
+    if not processors:
+        raise SambarError(f"{folder}: no {PROCESSOR_NAMES[0]} (save the policy's processors beside it: preprocessor.save_pretrained(folder))")
+    out: dict[str, Any] = {"lerobot": {"type": cfg["type"]}, "config": cfg, "processors": processors, "processor_state": states}
+    if (folder / TRAIN_CONFIG_NAME).is_file():
+        out["train_config"] = _read_json(folder / TRAIN_CONFIG_NAME)
+    try:
+        import lerobot
+
+        out["lerobot"]["version"] = lerobot.__version__
+    except ImportError:
+        pass
+    return out
+
+
+def _check_blob(config: Mapping[str, Any]) -> None:
+    if not isinstance(config, Mapping) or not isinstance(config.get("config"), Mapping) or "type" not in config["config"]:
+        raise SambarError("policy config for the lerobot family needs {'config': <LeRobot config.json>, 'processors': {...}}; make the bundle with `sambar init FOLDER --family lerobot`")
+
+
+def write_checkpoint_folder(config: Mapping[str, Any], folder: Path, weights: Mapping[str, torch.Tensor] | None = None, *, device: str | None = None) -> None:
+    """Write a bundle's LeRobot files into ``folder`` (config, processors, state, and weights if given).
+
+    Args:
+        config: The bundle's ``policy.config``.
+        folder: An existing directory.
+        weights: ``model.safetensors`` tensors (LeRobot names); omitted when only the config is needed.
+        device: Override the config's ``device`` (a bundle made on a GPU machine exports for any).
+    """
+    from safetensors.torch import save_file
+
+    _check_blob(config)
+    cfg = dict(config["config"])
+    if device is not None:
+        cfg["device"] = device
+    (folder / CONFIG_NAME).write_text(json.dumps(cfg, indent=4))
+    for name, pipe in dict(config.get("processors") or {}).items():
+        if name not in PROCESSOR_NAMES:
+            raise SambarError(f"policy config: unknown processor file {name!r} (expected one of {PROCESSOR_NAMES})")
+        (folder / name).write_text(json.dumps(pipe, indent=2))
+    for name, tensors in dict(config.get("processor_state") or {}).items():
+        name = _plain_name(name, "policy config processor_state")
+        save_file({k: _tensor_from_json(v, f"processor_state[{name!r}][{k!r}]") for k, v in tensors.items()}, str(folder / name))
+    if config.get("train_config") is not None:
+        (folder / TRAIN_CONFIG_NAME).write_text(json.dumps(config["train_config"], indent=4))
+    if weights is not None:
+        save_file({k: v.detach().contiguous() for k, v in weights.items()}, str(folder / WEIGHTS_NAME), metadata={"format": "pt"})
+
+
+@contextlib.contextmanager
+def _folder_of(config: Mapping[str, Any], device: str | None = None) -> Iterator[Path]:
+    with tempfile.TemporaryDirectory(prefix="sambar-lerobot-") as tmp:
+        write_checkpoint_folder(config, Path(tmp), device=device)
+        yield Path(tmp)
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _offline_env() -> contextlib.AbstractContextManager:
+    """HF_HUB_OFFLINE=1 while LeRobot builds configs/processors: nothing may come from the Hub."""
+
+    @contextlib.contextmanager
+    def cm() -> Iterator[None]:
+        before = os.environ.get("HF_HUB_OFFLINE")
+        os.environ["HF_HUB_OFFLINE"] = "1"
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop("HF_HUB_OFFLINE", None)
+            else:
+                os.environ["HF_HUB_OFFLINE"] = before
+
+    return cm()
+
+
+def lerobot_config(config: Mapping[str, Any], device: str = "cpu") -> Any:
+    """The ``PreTrainedConfig`` a bundle's ``policy.config`` describes, parsed by LeRobot itself."""
+    require_lerobot()
+    from lerobot.configs.policies import PreTrainedConfig
+
+    _check_blob(config)
+    with _folder_of(config, device=device) as folder, _offline_env():
+        try:
+            cfg = PreTrainedConfig.from_pretrained(folder)
+        except Exception as exc:  # draccus raises many types for a bad config
+            raise SambarError(f"LeRobot cannot parse the policy's config.json ({type(exc).__name__}: {exc})") from None
+    for key, value in _OFFLINE_OVERRIDES.items():
+        if hasattr(cfg, key):
+            setattr(cfg, key, value)
+    return cfg
+
+
+def build_lerobot(config: Mapping[str, Any], device: str = "cpu") -> nn.Module:
+    """A randomly initialised ``PreTrainedPolicy`` of the config's type, with its processors attached.
+
+    The pre/post-processors are ``model.sambar_preprocessor`` / ``model.sambar_postprocessor``.
+    Weights are loaded separately (strictly: see :func:`check_weights`).
+    """
+    require_lerobot()
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = lerobot_config(config, device=device)
+    try:
+        cls = get_policy_class(cfg.type)
+    except Exception as exc:
+        raise SambarError(f"LeRobot has no policy type {cfg.type!r} here ({exc})") from None
+    with _offline_env():
+        policy = cls(cfg)
+        with _folder_of(config, device=device) as folder:
+            pre, post = make_pre_post_processors(cfg, pretrained_path=str(folder))
+    object.__setattr__(policy, "sambar_preprocessor", pre)
+    object.__setattr__(policy, "sambar_postprocessor", post)
+    return policy
+
+
+def check_weights(model: nn.Module, weights: Mapping[str, Any], where: str) -> None:
+    """Refuse weights that do not cover the policy exactly (LeRobot would keep random values).
+
+    ``weights`` maps names to tensors or to objects with ``shape``.
+
+    Raises:
+        SambarError: Naming the missing/unexpected/mis-shaped tensors.
+    """
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    # save_model drops tensors that share storage; accept a checkpoint without those duplicates.
+    got = {k: tuple(getattr(v, "shape")) for k, v in weights.items()}
+    missing = sorted(set(expected) - set(got))
+    if missing:
+        shared = _shared_names(model)
+        missing = [k for k in missing if k not in shared]
+    unexpected = sorted(set(got) - set(expected))
+    shapes = sorted(k for k in set(got) & set(expected) if got[k] != expected[k])
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[:3]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
+        if shapes:
+            k = shapes[0]
+            parts.append(f"{len(shapes)} of another shape (e.g. {k!r}: {list(got[k])} vs the policy's {list(expected[k])})")
+        raise SambarError(f"{where}: weights do not fit the {type(model).__name__} built from config.json: " + "; ".join(parts) + " — refusing a partly random policy")
+
+
+def _shared_names(model: nn.Module) -> set[str]:
+    seen: dict[int, str] = {}
+    shared = set()
+    for k, v in model.state_dict(keep_vars=True).items():
+        ptr = v.data_ptr() if v.numel() else -1
+        if ptr in seen and ptr != -1:
+            shared.add(k)
+        else:
+            seen[ptr] = k
+    return shared
+
+
+def looks_like_checkpoint(folder: str | Path) -> bool:
+    """Whether ``folder`` is a LeRobot ``save_pretrained`` folder (config.json with a type + processors)."""
+    folder = Path(folder)
+    if not (folder.is_dir() and (folder / CONFIG_NAME).is_file() and (folder / PROCESSOR_NAMES[0]).is_file()):
+        return False
+    try:
+        return isinstance(json.loads((folder / CONFIG_NAME).read_text()).get("type"), str)
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]:
+    """``policy.config`` for a bundle made from a LeRobot folder, after checking every weight fits.
+
+    Args:
+        folder: The ``save_pretrained`` folder.
+        weights: Its weights (a :class:`~sambar_artifacts.tensorio.TensorSet`: only headers are read).
+
+    Raises:
+        LeRobotMissingError: lerobot is not installed.
+        SambarError: A malformed folder, or weights that do not cover the policy exactly.
+    """
+    blob = read_checkpoint_folder(folder)
+    model = build_lerobot(blob)
+    check_weights(model, weights.infos(), str(Path(folder) / WEIGHTS_NAME))
+    return blob
+
+
+def export_checkpoint(bundle: Any, out: str | Path, *, overwrite: bool = False, device: str | None = None) -> Path:
+    """Write a ``lerobot`` bundle as a folder ``PolicyClass.from_pretrained`` and
+    ``make_pre_post_processors(pretrained_path=...)`` load (atomically).
+
+    Raises:
+        SambarError: Not a lerobot bundle, weights not attached, or ``out`` exists.
+    """
+    from ..atomic import atomic_dir
+
+    if bundle.policy.get("family") != FAMILY:
+        raise SambarError(f"{bundle.path}: policy family is {bundle.policy.get('family')!r}; only {FAMILY!r} bundles export to a LeRobot folder")
+    _check_blob(bundle.policy["config"])
+    out = Path(out)
+    with atomic_dir(out, overwrite=overwrite, what="LeRobot checkpoint folder") as tmp:
+        write_checkpoint_folder(bundle.policy["config"], tmp, bundle.state_dict(), device=device)
+    return out
+
+
+def import_training_checkpoint(
+    checkpoint: str | Path,
+    parent: Any,
+    importance: str | Path,
+    *,
+    task: str,
+    out: str | Path,
+    instruction: str | None = None,
+    allow_repeat: bool = False,
+    overwrite: bool = False,
+) -> tuple[Any, list[str]]:
+    """The child bundle of a ``lerobot-train --optimizer.type=sambar`` run: θ*ᵢ, Ω̄ᵢ by eq. (11), task appended.
+
+    Args:
+        checkpoint: ``…/checkpoints/STEP`` (or its ``pretrained_model``).
+        parent: The parent bundle (or its path) the run was anchored at.
+        importance: Ωᵢ, the file the optimizer read.
+        task, instruction: The new ledger entry.
+        out: Where to save the child bundle.
+
+    Returns:
+        (the saved child bundle, notes for the user).
+
+    Raises:
+        SambarError: A checkpoint not trained by the sambar optimizer from this parent, a policy
+            type or weights that do not fit, or an importance file that does not match Ω̄.
+    """
+    from safetensors.torch import load_file
+
+    from ..bundle import Bundle, TaskCount, task_entry
+    from ..importance import accumulate_importance
+    from ..tensorio import open_checkpoint
+
+    folder = Path(checkpoint)
+    if (folder / "pretrained_model").is_dir():
+        folder = folder / "pretrained_model"
+    p = parent if isinstance(parent, Bundle) else Bundle.load(parent)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
+    if p.policy.get("family") != FAMILY or p.importance is None:
+        raise SambarError(f"{p.path}: the parent must be a {FAMILY!r} bundle with importance Ω̄")
+    if task in {t["name"] for t in p.tasks} and not allow_repeat:
+        raise SambarError(f"task: {task!r} is already in the task ledger of {p.path} (pass allow_repeat=True to learn it again)")
+    weights = open_checkpoint(folder)
+    blob = checkpoint_policy_config(folder, weights)
+    if blob["config"]["type"] != p.policy["config"]["config"]["type"]:
+        raise SambarError(f"{folder}: a {blob['config']['type']} policy, the parent is {p.policy['config']['config']['type']}")
+    opt = (blob.get("train_config") or {}).get("optimizer") or {}
+    if opt.get("type") != "sambar":
+        raise SambarError(f"{folder}: trained with optimizer {opt.get('type')!r}, not 'sambar' (lerobot-train --optimizer.type=sambar); its bundle would claim SAMBAR")
+    if opt.get("bundle") and Path(opt["bundle"]).resolve() != Path(p.path).resolve():
+        raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, not {p.path}")
+    try:
+        omega = load_file(str(importance))
+    except (OSError, RuntimeError) as exc:
+        raise SambarError(f"{importance}: cannot read importance ({exc})") from None
+    if set(omega) != set(p.importance):
+        raise SambarError(f"{importance}: covers {len(omega)} tensors, the parent's Ω̄ {len(p.importance)}; use the Ω `sambar fisher` wrote for this bundle")
+    if opt.get("importance") and Path(opt["importance"]).resolve() != Path(importance).resolve():
+        raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, not {importance}")
+    notes = []
+    if blob["processor_state"] != p.policy["config"].get("processor_state"):
+        notes.append(
+            "the checkpoint's processor statistics differ from the parent's (lerobot-train recomputes normalization "
+            "from the new dataset): the earlier tasks now see other normalized inputs; the child keeps the checkpoint's"
+        )
+    tc = p.task_count
+    new = accumulate_importance(p.importance.to_dict(), tc.total, omega)
+    tcfg = blob.get("train_config") or {}
+    hyper = {"trainer": "lerobot-train", "optimizer": opt, "steps": tcfg.get("steps"), "batch_size": tcfg.get("batch_size"), "seed": tcfg.get("seed")}
+    ds = tcfg.get("dataset") or {}
+    demos = {"repo_id": ds.get("repo_id"), "root": ds.get("root")} if ds else None
+    entry = task_entry(task, instruction or task, "finetune", demos=demos, method="sambar", hyperparameters=hyper)
+    child = p.derive(
+        operation={"kind": "finetune", "method": "sambar", "params": hyper},
+        weights=weights.to_dict(),
+        importance=new,
+        new_tasks=[entry],
+        task_count=TaskCount(tc.pretrain, tc.finetune + 1),
+        policy={"family": FAMILY, "config": blob},
+    )
+    child.save(out, overwrite=overwrite)
+    return child, notes
+
+
+# --------------------------------------------------------------------------- training samples
+
+
+def _tensors_only(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+
+
+class LeRobotFrames(FrameBatches):
+    """Episode-aware windows (LeRobot's ``delta_timestamps`` semantics) passed through the preprocessor.
+
+    A sample is what LeRobot's dataloader gives ``lerobot-train`` (windows with ``*_is_pad``
+    masks, images as float CHW in [0, 1], the instruction as ``task``), then normalized (and
+    tokenized, for VLAs) by the policy's own preprocessor. Only tensors are kept.
+    """
+
+    def __init__(self, model: nn.Module, demos: DemoSet, keys: Sequence[str], deltas: Mapping[str, Sequence[int]], device: torch.device | None = None):
+        self.windows = WindowFrames(demos, keys, deltas, device="cpu")
+        self.instructions = list(demos.instructions)
+        self.model = model
+        self.device = device
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        raw = self.windows[idx]
+        tasks = raw.pop("task_index").tolist()
+        raw["task"] = [self.instructions[i] for i in tasks]
+        # Preprocess on the CPU (the processors' device step says "cpu"), then move to where the
+        # model is now: a policy moved to a GPU after loading takes its batches there.
+        out = _tensors_only(self.model.sambar_preprocessor(raw))
+        device = self.device or next(self.model.parameters()).device
+        return {k: v.to(device, non_blocking=True) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- acting
+
+
+class LeRobotActor(ChunkingActor):
+    """Acts with ``predict_action_chunk`` and a per-env-slot action queue (and observation history).
+
+    LeRobot's own ``select_action`` keeps one queue for the whole batch; a pool restarts slots
+    at different times, so the queue (and, for ``n_obs_steps > 1``, the observation history
+    LeRobot's ``populate_queues`` keeps, first frame repeated) lives here, per slot.
+    """
+
+    def __init__(self, model: nn.Module, num_envs: int):
+        cfg = model.config
+        super().__init__(num_envs, int(getattr(cfg, "n_action_steps", 1) or 1))
+        self.model = model
+        self.n_obs = int(getattr(cfg, "n_obs_steps", 1) or 1)
+        self.keys = list(cfg.input_features)
+        self.history: list[deque] = [deque(maxlen=self.n_obs) for _ in range(num_envs)]
+        self.device = next(model.parameters()).device
+
+    def reset(self, env_index: int | None = None) -> None:
+        super().reset(env_index)
+        for h in self.history if env_index is None else [self.history[env_index]]:
+            h.clear()
+
+    def select_action(self, observation: Mapping[str, np.ndarray], instructions: Sequence[str], env_indices: Sequence[int] | None = None) -> np.ndarray:
+        slots = self._slots(observation, env_indices)
+        if self.n_obs > 1:
+            for r, s in enumerate(slots):
+                frame = {k: np.array(observation[k][r]) for k in self.keys}
+                h = self.history[s]
+                while len(h) < self.n_obs - 1:
+                    h.append(frame)  # LeRobot fills the history with copies of the first frame
+                h.append(frame)
+        self._slots_now = slots
+        return super().select_action(observation, instructions, env_indices)
+
+    def _as_batch(self, observation: Mapping[str, np.ndarray], rows: Sequence[int] | None) -> dict[str, Any]:
+        feats = self.model.config.input_features
+        batch: dict[str, Any] = {}
+        for k in self.keys:
+            if self.n_obs > 1 and rows is not None:
+                arr = np.stack([np.stack([f[k] for f in self.history[s]]) for s in rows])
+            else:
+                arr = np.asarray(observation[k])
+            if feats[k].type.value == "VISUAL":
+                batch[k] = image_to_tensor(arr)
+            else:
+                batch[k] = torch.tensor(arr, dtype=torch.float32)
+        return batch
+
+    @torch.no_grad()
+    def predict_chunk(self, observation: Mapping[str, np.ndarray], instructions: Sequence[str]) -> np.ndarray:
+        # ChunkingActor asks for the slots whose queue ran dry, in slot order.
+        rows = [s for s in self._slots_now if self.queue.size(s) == 0] if self.n_obs > 1 else None
+        batch = self._as_batch(observation, rows)
+        batch["task"] = list(instructions)
+        self.model.eval()
+        self.model.reset()  # empty LeRobot's own queues: predict_action_chunk then uses the batch as given
+        batch = _tensors_only(self.model.sambar_preprocessor(batch))
+        chunk = self.model.predict_action_chunk({k: v.to(self.device) for k, v in batch.items()})
+        actions = self.model.sambar_postprocessor(chunk.float().cpu())
+        return actions.detach().float().cpu().numpy()
+
+
+# --------------------------------------------------------------------------- the family
+
+
+class LeRobotFamily(PolicyFamily):
+    """``lerobot``: a LeRobot ``PreTrainedPolicy`` of any type, as its checkpoint's config.json says."""
+
+    name = FAMILY
+    loss_name = "lerobot"
+
+    def __init__(self) -> None:
+        self.device = "cpu"
+
+    def default_config(self, features: Mapping[str, PolicyFeature], **overrides: Any) -> dict[str, Any]:
+        raise SambarError(
+            "the lerobot family starts from a LeRobot checkpoint: save it with policy.save_pretrained(DIR) and "
+            "preprocessor.save_pretrained(DIR) (or take a lerobot-train checkpoint), then `sambar init DIR --family lerobot`"
+        )
+
+    def build(self, config: dict[str, Any]) -> nn.Module:
+        policy = build_lerobot(config, device=self.device)
+        self.loss_name = f"lerobot-{policy.config.type}:{LOSS_NAMES.get(policy.config.type, 'forward')}"
+        return policy
+
+    def input_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        _check_blob(config)
+        return features_from_json(config["config"].get("input_features") or {}, "config.json input_features")
+
+    def output_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        _check_blob(config)
+        return features_from_json(config["config"].get("output_features") or {}, "config.json output_features")
+
+    def delta_indices(self, config: dict[str, Any]) -> dict[str, list[int]]:
+        cfg = lerobot_config(config)
+        out: dict[str, list[int]] = {}
+        obs = cfg.observation_delta_indices
+        if obs is not None:
+            for k in cfg.input_features:
+                out[k] = list(obs)
+        if cfg.action_delta_indices is not None:
+            out[ACTION] = list(cfg.action_delta_indices)
+        return out
+
+    def batches(self, model: nn.Module, demos: DemoSet, *, device: str | torch.device = "cpu") -> FrameBatches:
+        cfg = model.config
+        keys = [*cfg.input_features, *cfg.output_features]
+        deltas: dict[str, list[int]] = {}
+        if cfg.observation_delta_indices is not None:
+            deltas.update({k: list(cfg.observation_delta_indices) for k in cfg.input_features})
+        if cfg.action_delta_indices is not None:
+            deltas[ACTION] = list(cfg.action_delta_indices)
+        dev = torch.device(device)
+        return LeRobotFrames(model, demos, keys, deltas, None if dev.type == "cpu" else dev)
+
+    def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        loss, _ = model.forward(dict(batch))
+        return loss
+
+    def per_sample_loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        if "reduction" not in inspect.signature(model.forward).parameters:
+            return None  # ACT, Diffusion: importance falls back to one forward per sample
+        losses, _ = model.forward(dict(batch), reduction="none")
+        return losses
+
+    def actor(self, model: nn.Module, num_envs: int) -> LeRobotActor:
+        return LeRobotActor(model, num_envs)
+
+
+__all__ = [
+    "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
+    "require_lerobot", "write_checkpoint_folder",
+]
