@@ -49,4 +49,5 @@ echo "$SITE_BASE" > "$SITE_LANE/_sambar_lerobot_base.pth"
 
 export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
 export SAMBAR_LEROBOT_LANE=1  # tests/test_lerobot.py: lerobot missing here is a failure, not a skip
+[ "${SAMBAR_LANE_SETUP_ONLY:-}" = 1 ] && exit 0
 "$LANE/bin/python" -m pytest -q -m lerobot -p no:cacheprovider tests/ -rs "$@"

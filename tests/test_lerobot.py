@@ -1,0 +1,294 @@
+"""The lerobot policy family, end to end with real LeRobot 0.6.1 code (CI's second lane, Python 3.12).
+
+Tiny policies are built offline with random init (no Hub: HF_HUB_OFFLINE=1, no pretrained
+backbone), saved with LeRobot's own ``save_pretrained``, and taken through the CLI:
+init → fisher → init --importance → finetune sambar → verify → export → ``from_pretrained``.
+Demo sets are written by LeRobot's own ``LeRobotDataset.create/add_frame/save_episode/finalize``.
+
+In the main lane (Python 3.11, no lerobot) the lerobot-marked tests skip with the reason; in
+the LeRobot lane (.ci/lerobot-lane.sh sets SAMBAR_LEROBOT_LANE=1) a missing lerobot fails them.
+The image-refusal test runs in both lanes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.policies.lerobot import lerobot_available
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+HAVE_LEROBOT = lerobot_available()
+if not HAVE_LEROBOT and os.environ.get("SAMBAR_LEROBOT_LANE") == "1":
+    raise RuntimeError("SAMBAR_LEROBOT_LANE=1 but lerobot does not import: the LeRobot lane must not skip its tests")
+needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="lerobot is not installed (LeRobot lane only: .ci/lerobot-lane.sh, Python 3.12)")
+
+runner = CliRunner()
+
+
+def sambar(*args: str) -> str:
+    from sambar_cli.main import app
+
+    res = runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+    assert res.exit_code == 0, f"sambar {' '.join(map(str, args))} exited {res.exit_code}:\n{res.output}"
+    return res.output
+
+
+def sambar_fails(*args: str) -> str:
+    from sambar_cli.main import app
+
+    res = runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+    assert res.exit_code != 0, f"sambar {' '.join(map(str, args))} should have failed:\n{res.output}"
+    return res.output
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+def write_lerobot_dataset(root: Path, *, state_dim: int, act_dim: int, env_dim: int = 0, image: int = 0, lengths=(12, 9, 14), seed: int = 0) -> Path:
+    """A demo set written by LeRobot's own writer (two tasks)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = {"observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None}, "action": {"dtype": "float32", "shape": (act_dim,), "names": None}}
+    if env_dim:
+        feats["observation.environment_state"] = {"dtype": "float32", "shape": (env_dim,), "names": None}
+    if image:
+        feats["observation.images.top"] = {"dtype": "image", "shape": (image, image, 3), "names": ["height", "width", "channel"]}
+    ds = LeRobotDataset.create(repo_id="local/test", fps=10, features=feats, root=root, use_videos=False, robot_type="sawyer")
+    rng = np.random.default_rng(seed)
+    for e, n in enumerate(lengths):
+        for _ in range(n):
+            frame = {
+                "observation.state": rng.normal(size=state_dim).astype(np.float32),
+                "action": rng.uniform(-1, 1, size=act_dim).astype(np.float32),
+                "task": f"do task {e % 2}",
+            }
+            if env_dim:
+                frame["observation.environment_state"] = rng.normal(size=env_dim).astype(np.float32)
+            if image:
+                frame["observation.images.top"] = rng.integers(0, 256, (image, image, 3), dtype=np.uint8)
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def tiny_act_folder(out: Path, dataset: Path, *, image: bool = False, chunk: int = 4) -> Path:
+    """A random-init tiny ACT saved by LeRobot (weights, config, processors with the dataset's stats)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata("local/test", root=dataset)
+    inputs = {}
+    for key, ft in meta.features.items():
+        if key == "observation.state":
+            inputs[key] = PolicyFeature(FeatureType.STATE, tuple(ft["shape"]))
+        elif key == "observation.environment_state":
+            inputs[key] = PolicyFeature(FeatureType.ENV, tuple(ft["shape"]))
+        elif key.startswith("observation.images."):
+            h, w, c = ft["shape"]
+            inputs[key] = PolicyFeature(FeatureType.VISUAL, (c, h, w))
+    outputs = {"action": PolicyFeature(FeatureType.ACTION, tuple(meta.features["action"]["shape"]))}
+    torch.manual_seed(0)
+    cfg = ACTConfig(
+        input_features=inputs, output_features=outputs, chunk_size=chunk, n_action_steps=chunk, dim_model=16, n_heads=2,
+        dim_feedforward=32, n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=4,
+        pretrained_backbone_weights=None, device="cpu",
+    )
+    policy = ACTPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+def through_cli(tmp: Path, folder: Path, demos: Path, *, granularity: str = "batch") -> tuple[Path, Path]:
+    """init → fisher → init --importance → finetune sambar → verify → export; returns (child bundle, export dir)."""
+    tasks = tmp / "tasks.json"
+    tasks.write_text(json.dumps([{"name": "base", "instruction": "do task 0"}]))
+    sambar("init", folder, "--out", tmp / "b0", "--tasks", tasks)
+    b0 = Bundle.load(tmp / "b0")
+    assert b0.policy["family"] == "lerobot" and b0.policy["config"]["config"]["type"] == "act"
+    sambar("fisher", tmp / "b0", "--data", demos, "--out", tmp / "omega0.safetensors", "--batches", 2, "--batch-size", 4, "--granularity", granularity)
+    sambar("init", folder, "--out", tmp / "b1", "--tasks", tasks, "--importance", tmp / "omega0.safetensors")
+    sambar("finetune", tmp / "b1", "--data", demos, "--task", "new", "--instruction", "do task 1", "--out", tmp / "b2",
+           "--steps", 3, "--batch-size", 4, "--fisher-batches", 2, "--lr", 1e-3, "--no-progress")
+    assert "OK" in sambar("verify", tmp / "b2")
+    sambar("export", tmp / "b2", "--out", tmp / "exported")
+    return tmp / "b2", tmp / "exported"
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_image_sets_refused_without_lerobot_extra(tmp_path: Path) -> None:
+    """Main lane too: an image feature stored as video is refused with the install hint, never ignored."""
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.errors import DemoError
+    from sambar_artifacts.data import write_demos
+    from tests.factories import synthetic_demos
+
+    root = write_demos(tmp_path / "d", list(synthetic_demos({"reach-v3": "reach the goal"}, episodes=2, length=5).episodes()))
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.images.top"] = {"dtype": "video", "shape": [32, 32, 3], "names": ["height", "width", "channel"]}
+    info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    if HAVE_LEROBOT:
+        pytest.skip("lerobot is installed here; the refusal is for installs without the extra (main lane)")
+    with pytest.raises(DemoError, match=r"lerobot"):
+        load_demos(root)
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_tiny_act_state_env_through_cli(tmp_path: Path) -> None:
+    demos = write_lerobot_dataset(tmp_path / "demos", state_dim=6, act_dim=3, env_dim=5)
+    folder = tiny_act_folder(tmp_path / "act", demos)
+    child, exported = through_cli(tmp_path, folder, demos)
+    b = Bundle.load(child)
+    prov = b.manifest.importance_provenance
+    assert prov["loss"] == "lerobot-act:l1+kl" and prov["task_count"] == 2
+    # finetuning changed the weights; export holds them bit for bit, and LeRobot loads them strictly
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    before = load_file(str(folder / "model.safetensors"))
+    after = load_file(str(exported / "model.safetensors"))
+    assert set(before) == set(after) and any(not torch.equal(before[k], after[k]) for k in before)
+    loaded = ACTPolicy.from_pretrained(exported, strict=True)
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, after[k]), k
+    pre, post = make_pre_post_processors(loaded.config, pretrained_path=str(exported))
+    stats_before = load_file(str(folder / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
+    stats_after = load_file(str(exported / "policy_preprocessor_step_3_normalizer_processor.safetensors"))
+    assert all(torch.equal(stats_before[k], stats_after[k]) for k in stats_before)
+    obs = pre({"observation.state": torch.randn(2, 6), "observation.environment_state": torch.randn(2, 5)})
+    assert post(loaded.select_action(obs)).shape == (2, 3)
+    # Ω̄ covers exactly the trainable parameters, under LeRobot's names
+    assert set(b.importance) == {k for k, p in loaded.named_parameters() if p.requires_grad}
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_tiny_act_image_through_cli(tmp_path: Path) -> None:
+    demos = write_lerobot_dataset(tmp_path / "demos", state_dim=4, act_dim=2, image=32, lengths=(6, 5))
+    folder = tiny_act_folder(tmp_path / "act", demos, image=True, chunk=3)
+    child, exported = through_cli(tmp_path, folder, demos)
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    loaded = ACTPolicy.from_pretrained(exported, strict=True)
+    assert "observation.images.top" in loaded.config.image_features
+    # the child's Ω̄ covers the resnet backbone as well (nothing is frozen in ACT)
+    assert any(k.startswith("model.backbone.") for k in Bundle.load(child).importance)
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_init_refuses_weights_that_do_not_fit(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    demos = write_lerobot_dataset(tmp_path / "demos", state_dim=6, act_dim=3, env_dim=2, lengths=(5, 5))
+    folder = tiny_act_folder(tmp_path / "act", demos)
+    w = load_file(str(folder / "model.safetensors"))
+    dropped = sorted(w)[0]
+    del w[dropped]
+    save_file(w, str(folder / "model.safetensors"), metadata={"format": "pt"})
+    out = sambar_fails("init", folder, "--out", tmp_path / "b")
+    assert "1 missing" in out and "refusing a partly random policy" in out
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_windows_match_lerobot_delta_timestamps(tmp_path: Path) -> None:
+    """Training samples (chunks, pads, images) equal LeRobot's own dataloader's items, then its preprocessor."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.policies import get_family
+    from sambar_artifacts.policies.registry import build_policy
+    from sambar_artifacts.policies.lerobot import read_checkpoint_folder
+
+    demos_dir = write_lerobot_dataset(tmp_path / "demos", state_dim=4, act_dim=2, image=32, lengths=(7, 5, 9))
+    folder = tiny_act_folder(tmp_path / "act", demos_dir, image=True, chunk=10)
+    family = get_family("lerobot")
+    model = build_policy(family, read_checkpoint_folder(folder))
+    frames = family.batches(model, load_demos(demos_dir))
+    ref = LeRobotDataset("local/test", root=demos_dir, delta_timestamps={"action": [i / 10 for i in range(10)]})
+    idx = torch.arange(len(ref))
+    ours = frames[idx]
+    items = [ref[i] for i in range(len(ref))]
+    theirs = model.sambar_preprocessor({
+        "observation.state": torch.stack([it["observation.state"] for it in items]),
+        "observation.images.top": torch.stack([it["observation.images.top"] for it in items]),
+        "action": torch.stack([it["action"] for it in items]),
+        "action_is_pad": torch.stack([it["action_is_pad"] for it in items]),
+        "task": [it["task"] for it in items],
+    })
+    for key in ("observation.state", "observation.images.top", "action", "action_is_pad"):
+        assert torch.equal(ours[key], theirs[key]), key
+    assert int(ours["action_is_pad"].sum()) > 0  # chunks at episode ends are padded, not crossed
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_per_sample_fisher_on_lerobot_batch(tmp_path: Path) -> None:
+    """eq. (10) on a preprocessed LeRobot batch: equals the mean of squared one-sample gradients."""
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.importance import estimate_importance
+    from sambar_artifacts.policies import get_family
+    from sambar_artifacts.policies.registry import build_policy
+    from sambar_artifacts.policies.lerobot import read_checkpoint_folder
+
+    demos_dir = write_lerobot_dataset(tmp_path / "demos", state_dim=6, act_dim=3, env_dim=5, lengths=(6, 6))
+    folder = tiny_act_folder(tmp_path / "act", demos_dir)
+    family = get_family("lerobot")
+    model = build_policy(family, read_checkpoint_folder(folder))
+    model.load_state_dict(load_file(str(folder / "model.safetensors")))
+    batch = family.batches(model, load_demos(demos_dir))[torch.arange(5)]
+    assert all(isinstance(v, torch.Tensor) for v in batch.values())  # no 'task'/'info'/'next.reward' left to trip vmap
+    model.eval()  # no VAE sampling, no dropout: a deterministic loss, so gradients can be compared
+    omega = estimate_importance(model, family.loss, [batch], granularity="sample")
+    expected = {k: torch.zeros_like(p) for k, p in model.named_parameters() if p.requires_grad}
+    for j in range(5):
+        model.zero_grad()
+        family.loss(model, {k: v[j : j + 1] for k, v in batch.items()}).backward()
+        for k, p in model.named_parameters():
+            if p.requires_grad and p.grad is not None:
+                expected[k] += p.grad.float() ** 2 / 5
+    for k in expected:
+        torch.testing.assert_close(omega[k], expected[k], rtol=1e-4, atol=1e-12)
+
+
+def test_per_sample_importance_from_per_sample_losses() -> None:
+    """Both lanes: one forward with reduction="none" + B backwards equals B one-sample passes (eq. 10)."""
+    from sambar_artifacts.importance import estimate_importance
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Tanh(), torch.nn.Linear(4, 2))
+    batch = {"x": torch.randn(6, 3), "y": torch.randn(6, 2)}
+
+    def per_sample(m, b):
+        return ((m(b["x"]) - b["y"]) ** 2).sum(-1)
+
+    def mean_loss(m, b):
+        return per_sample(m, b).mean()
+
+    loop = estimate_importance(model, mean_loss, [batch], granularity="sample")
+    fast = estimate_importance(model, mean_loss, [batch], granularity="sample", per_sample_loss_fn=per_sample)
+    for k in loop:
+        torch.testing.assert_close(fast[k], loop[k], rtol=1e-5, atol=1e-9)
+    assert any(float(v.sum()) > 0 for v in fast.values())
