@@ -292,3 +292,55 @@ def test_per_sample_importance_from_per_sample_losses() -> None:
     for k in loop:
         torch.testing.assert_close(fast[k], loop[k], rtol=1e-5, atol=1e-9)
     assert any(float(v.sum()) > 0 for v in fast.values())
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_lerobot_train_with_sambar_optimizer(tmp_path: Path) -> None:
+    """lerobot-train's own entry point with --optimizer.type=sambar, then the child bundle by eq. (11)."""
+    import subprocess
+    import sys
+
+    from sambar_artifacts.importance import accumulate_importance
+
+    demos = write_lerobot_dataset(tmp_path / "demos", state_dim=6, act_dim=3, env_dim=5, lengths=(8, 8))
+    folder = tiny_act_folder(tmp_path / "act", demos)
+    tasks = tmp_path / "tasks.json"
+    tasks.write_text(json.dumps([{"name": "base", "instruction": "do task 0"}]))
+    sambar("init", folder, "--out", tmp_path / "b0", "--tasks", tasks)
+    sambar("fisher", tmp_path / "b0", "--data", demos, "--out", tmp_path / "prior.safetensors", "--batches", 2, "--batch-size", 4)
+    sambar("init", folder, "--out", tmp_path / "parent", "--tasks", tasks, "--importance", tmp_path / "prior.safetensors")
+    sambar("fisher", tmp_path / "parent", "--data", demos, "--out", tmp_path / "omega.safetensors", "--batches", 2, "--batch-size", 4, "--seed", 1)
+    sambar("export", tmp_path / "parent", "--out", tmp_path / "parent-policy")
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--policy.path={tmp_path / 'parent-policy'}", "--policy.device=cpu",
+        "--policy.push_to_hub=false", "--dataset.repo_id=local/test", f"--dataset.root={demos}", "--optimizer.type=sambar",
+        f"--optimizer.bundle={tmp_path / 'parent'}", f"--optimizer.importance={tmp_path / 'omega.safetensors'}", "--optimizer.lr=1e-3",
+        "--use_policy_training_preset=false", "--scheduler.type=constant_with_warmup", "--scheduler.num_warmup_steps=0",
+        "--steps=3", "--batch_size=4", "--save_freq=3", "--log_freq=1", f"--output_dir={run}", "--wandb.enable=false", "--num_workers=0",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpt = run / "checkpoints" / "last"
+    state = load_file(str(ckpt / "training_state" / "optimizer_state.safetensors"))
+    us = [v for k, v in state.items() if k.endswith("/sambar_u")]
+    assert us and sum(float(u.abs().sum()) for u in us) > 0  # the dual variable moved and is checkpointed
+    out = sambar("import-lerobot-checkpoint", ckpt, "--bundle", tmp_path / "parent", "--importance", tmp_path / "omega.safetensors",
+                 "--task", "new", "--instruction", "do task 1", "--out", tmp_path / "child")
+    assert "1 + 1 tasks" in out
+    assert "OK" in sambar("verify", tmp_path / "child")
+    child, parent = Bundle.load(tmp_path / "child"), Bundle.load(tmp_path / "parent")
+    expected = accumulate_importance(parent.importance.to_dict(), 1, load_file(str(tmp_path / "omega.safetensors")))
+    for k, v in child.importance.to_dict().items():
+        assert torch.equal(v, expected[k]), k
+    trained = load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
+    assert all(torch.equal(child.weights[k], trained[k]) for k in trained)
+    assert any(not torch.equal(trained[k], parent.weights[k]) for k in trained)
+    # an AdamW checkpoint is not passed off as a SAMBAR child
+    cfg = json.loads((ckpt / "pretrained_model" / "train_config.json").read_text())
+    cfg["optimizer"]["type"] = "adamw"
+    (ckpt / "pretrained_model" / "train_config.json").write_text(json.dumps(cfg))
+    out = sambar_fails("import-lerobot-checkpoint", ckpt, "--bundle", tmp_path / "parent", "--importance", tmp_path / "omega.safetensors",
+                       "--task", "new", "--out", tmp_path / "child2")
+    assert "not 'sambar'" in out

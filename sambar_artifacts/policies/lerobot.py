@@ -439,7 +439,12 @@ def import_training_checkpoint(
     tcfg = blob.get("train_config") or {}
     hyper = {"trainer": "lerobot-train", "optimizer": opt, "steps": tcfg.get("steps"), "batch_size": tcfg.get("batch_size"), "seed": tcfg.get("seed")}
     ds = tcfg.get("dataset") or {}
-    demos = {"repo_id": ds.get("repo_id"), "root": ds.get("root")} if ds else None
+    hyper["dataset"] = {"repo_id": ds.get("repo_id"), "root": ds.get("root"), "revision": ds.get("revision")}
+    demos = None
+    if ds.get("root") and Path(ds["root"]).is_dir():
+        from ..data import load_demos
+
+        demos = load_demos(ds["root"]).reference()  # the ledger pins the frames by their hash
     entry = task_entry(task, instruction or task, "finetune", demos=demos, method="sambar", hyperparameters=hyper)
     child = p.derive(
         operation={"kind": "finetune", "method": "sambar", "params": hyper},
