@@ -47,7 +47,7 @@ SITE_LANE=$("$LANE/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()
 echo "$SITE_BASE" > "$SITE_LANE/_sambar_lerobot_base.pth"
 "$LANE/bin/python" -m pip install -q --no-deps --no-build-isolation -e . -e plugins/lerobot_policy_sambar
 
-export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled
+export HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL=${MUJOCO_GL:-egl}
 export SAMBAR_LEROBOT_LANE=1  # tests/test_lerobot.py: lerobot missing here is a failure, not a skip
 [ "${SAMBAR_LANE_SETUP_ONLY:-}" = 1 ] && exit 0
 "$LANE/bin/python" -m pytest -q -m lerobot -p no:cacheprovider tests/ -rs "$@"

@@ -344,3 +344,88 @@ def test_lerobot_train_with_sambar_optimizer(tmp_path: Path) -> None:
     out = sambar_fails("import-lerobot-checkpoint", ckpt, "--bundle", tmp_path / "parent", "--importance", tmp_path / "omega.safetensors",
                        "--task", "new", "--out", tmp_path / "child2")
     assert "not 'sambar'" in out
+
+
+def tiny_diffusion_folder(out: Path, state_dim: int = 39, act_dim: int = 4, camera: str = "corner", size: int = 128) -> Path:
+    """A random-init tiny Diffusion policy (state + one camera, n_obs_steps=2) saved by LeRobot."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    torch.manual_seed(0)
+    cfg = DiffusionConfig(
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,)),
+            f"observation.images.{camera}": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (act_dim,))},
+        n_obs_steps=2, horizon=8, n_action_steps=4, down_dims=(16, 32), kernel_size=3, n_groups=4, crop_shape=None,
+        diffusion_step_embed_dim=16, num_inference_steps=2, pretrained_backbone_weights=None, device="cpu",
+    )
+    policy = DiffusionPolicy(cfg)
+    ones = lambda d: torch.ones(d)  # noqa: E731
+    stats = {
+        "observation.state": {"min": -ones(state_dim), "max": ones(state_dim), "mean": 0 * ones(state_dim), "std": ones(state_dim)},
+        "action": {"min": -ones(act_dim), "max": ones(act_dim), "mean": 0 * ones(act_dim), "std": ones(act_dim)},
+        f"observation.images.{camera}": {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)},
+    }
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_diffusion_bundle_acts_in_metaworld(tmp_path: Path) -> None:
+    """A LeRobot policy from a bundle acts on Meta-World's rendered camera for a few steps, with per-slot queues and resets."""
+    from sambar_artifacts.sim.metaworld.env import check_rendering
+
+    check_rendering()  # MUJOCO_GL=egl: fails with the fix in the message rather than skipping
+    from sambar_artifacts.policies.loading import load_policy
+    from sambar_artifacts.policies.lerobot import LeRobotActor
+    from sambar_artifacts.sim.base import get_suite
+
+    folder = tiny_diffusion_folder(tmp_path / "dp")
+    sambar("init", folder, "--out", tmp_path / "b")
+    family, model = load_policy(Bundle.load(tmp_path / "b"))
+    assert family.loss_name == "lerobot-diffusion:diffusion-mse"
+    calls = []
+
+    class Counting(LeRobotActor):
+        def predict_chunk(self, observation, instructions):
+            out = super().predict_chunk(observation, instructions)
+            calls.append(out.shape)
+            return out
+
+    suite = get_suite("metaworld")
+    env = suite.make_env("reach-v3", render=True)
+    actor = Counting(model, 2)
+    obs = [env.reset(seed=0), env.reset(seed=1)]
+    actions = []
+    for step in range(9):
+        if step == 5:
+            actor.reset(1)  # slot 1 restarts: its queue and history are dropped, slot 0 keeps playing its chunk
+            obs[1] = env.reset(seed=2)
+        batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        a = actor.select_action(batch, ["reach the goal"] * 2)
+        assert a.shape == (2, 4) and np.isfinite(a).all()
+        actions.append(a)
+        obs = [env.step(a[0])[0], obs[1]]
+    # both slots predict at steps 0 and 4; slot 1 again at 5 (its reset), slot 0 at 8 (queue of 4 ran dry)
+    assert [c[0] for c in calls] == [2, 2, 1, 1]
+
+
+@pytest.mark.lerobot
+@needs_lerobot
+def test_gpu_bench_runs_on_cpu_with_a_tiny_policy() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_gpu_lerobot", Path(__file__).parent.parent / "benchmarks" / "bench_gpu_lerobot.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = bench.run("cpu", "bf16", repeats=1, big=False)
+    assert res["device"] == "cpu" and res["precision"] == "bf16"
+    assert res["fisher_over_fwd_bwd"] > 0 and res["sambar_over_adamw"] > 0
