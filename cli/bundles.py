@@ -62,7 +62,13 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
         raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
     weights = open_checkpoint(checkpoint)
     cfg = _read_json_arg(config, "--config")
-    if config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
+    from sambar_artifacts.policies import lerobot as lerobot_family
+
+    if family == "generic" and config is None and lerobot_family.looks_like_checkpoint(checkpoint):
+        family = lerobot_family.FAMILY  # a LeRobot save_pretrained folder: keep its config and processors
+    if family == lerobot_family.FAMILY:
+        cfg = lerobot_family.checkpoint_policy_config(checkpoint, weights)
+    elif config is None and checkpoint.is_dir() and (checkpoint / "config.json").is_file():
         cfg = _read_json_arg(str(checkpoint / "config.json"), "config.json")
     ledger = read_task_list(tasks) if tasks else []
     imp = None

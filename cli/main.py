@@ -33,6 +33,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "push": ("hub", "app", "Verify a bundle and push it to ORG/NAME as one commit (unchanged files are not re-uploaded)."),
     "pull": ("hub", "app", "Download a bundle, verify every file's size and sha256, and write it to DIR."),
     "bench": ("bench", "bench_app", "Reproduce the paper's single-task and sequential tables (resumable)."),
+    "export": ("lerobot", "app", "Write a bundle's policy as a LeRobot folder that `from_pretrained` and `lerobot-train` load."),
+    "import-lerobot-checkpoint": ("lerobot", "app", "Turn the checkpoint of `lerobot-train --optimizer.type=sambar` into the child bundle (Ω̄ by eq. 11)."),
 }
 # Typer attributes that are command groups of their own (`sambar demos generate`).
 _GROUP_ATTRS = {"demos_app", "bench_app"}

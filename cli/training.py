@@ -24,7 +24,6 @@ _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
 ) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
 _STRATEGY_HELP = "none, or under torchrun: ddp or fsdp."
-_PRECISION_HELP = "fp32, or bf16 (ddp/fsdp)."
 
 
 @app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
@@ -37,9 +36,11 @@ def fisher(
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 (autocast forward/backward; importance accumulated in fp32).")] = "fp32",
+    num_workers: Annotated[int, typer.Option(help="Threads that gather each minibatch (0: the main thread).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
-    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
@@ -49,10 +50,10 @@ def fisher(
 
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
-    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
+    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed, device=device, precision=precision, num_workers=num_workers)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
     with StepProgress(f"importance of {data.name}", batches, enabled=progress and main) as bar:
-        omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code,
+        omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, trust_remote_code=trust_remote_code,
                                       progress=lambda done: bar.advance_to(done, batches))
     if not omega:  # a rank other than 0 of a distributed run: rank 0 writes
         return
@@ -91,6 +92,10 @@ def finetune(
     granularity: Annotated[str, typer.Option(help="Ω granularity: batch or sample.")] = "batch",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
+    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 (autocast forward/backward; importance accumulated in fp32).")] = "fp32",
+    num_workers: Annotated[int, typer.Option(help="Threads that gather each minibatch (0: the main thread).")] = 0,
+    grad_accum: Annotated[int, typer.Option(help="Minibatches whose gradients are averaged per optimizer step.")] = 1,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
     checkpoint_every: Annotated[int, typer.Option(help="Checkpoint OUT.ckpt every N steps.")] = 0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from OUT.ckpt.")] = False,
@@ -102,7 +107,6 @@ def finetune(
     log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
-    precision: Annotated[str, typer.Option(help=_PRECISION_HELP)] = "fp32",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     method_params: dict | None = None,
 ) -> None:
@@ -118,6 +122,7 @@ def finetune(
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
         fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
+        device=device, precision=precision, grad_accum=grad_accum, num_workers=num_workers,
     )
     kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
                   allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
@@ -140,7 +145,7 @@ def finetune(
 
     try:
         with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
-            child = run_finetune(bundle, data, **kwargs, progress=report, strategy=strategy, precision=precision)
+            child = run_finetune(bundle, data, **kwargs, progress=report, strategy=strategy)
     except KeyboardInterrupt:
         at = checkpoint_step(ckpt)
         if at is None:

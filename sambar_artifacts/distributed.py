@@ -114,8 +114,6 @@ def check_strategy(strategy: str, precision: str = "fp32") -> None:
         raise TrainingError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     if precision not in PRECISIONS:
         raise TrainingError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if strategy == "none" and precision != "fp32":
-        raise TrainingError(f"precision={precision!r} needs strategy 'ddp' or 'fsdp' (the single-process path trains in float32)")
 
 
 def init(strategy: str, precision: str = "fp32", timeout_s: float = 600.0) -> DistEnv:

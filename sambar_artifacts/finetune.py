@@ -23,6 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from . import hardware
 from .atomic import atomic_dir, locks_output
 from .bundle import Bundle, TaskCount, task_entry
 from .data import DemoSet, load_demos
@@ -71,8 +72,19 @@ class TrainConfig:
     checkpoint_every: int = 0
     log_every: int = 50
     threads: int | None = None
+    device: str = "cpu"
+    precision: str = "fp32"
+    grad_accum: int = 1
+    num_workers: int = 0
 
     def __post_init__(self) -> None:
+        # device / precision / grad_accum / num_workers: see sambar_artifacts.hardware.
+        hardware.check_device_spec(self.device)
+        hardware.check_precision(self.precision)
+        if self.grad_accum < 1:
+            raise TrainingError(f"grad_accum must be >= 1, got {self.grad_accum}")
+        if self.num_workers < 0:
+            raise TrainingError(f"num_workers must be >= 0, got {self.num_workers}")
         for name in ("steps", "batch_size", "fisher_batches"):
             if getattr(self, name) < 1:
                 raise TrainingError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -94,7 +106,8 @@ class Sampler:
     With ``replay``, half of each batch comes from the replay samples (co-training).
     """
 
-    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None):
+    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None, num_workers: int = 0):
+        self.num_workers = num_workers
         self.data = data
         self.replay = replay
         self.batch_size = batch_size
@@ -106,7 +119,7 @@ class Sampler:
     def __next__(self) -> dict[str, torch.Tensor]:
         if self.replay is None:
             idx = torch.randint(self.n, (self.batch_size,), generator=self.generator)
-            return self.data[idx]
+            return hardware.gather_parallel(self.data, idx, self.num_workers)
         half = self.batch_size // 2
         m = len(self.replay)
         a = torch.randint(self.n, (self.batch_size - half,), generator=self.generator)
@@ -120,7 +133,7 @@ class Sampler:
 
 def importance_batches(data: FrameBatches, cfg: TrainConfig) -> list[dict[str, torch.Tensor]]:
     """The N_B minibatches IMPORTANCE(θ, D) draws, from their own seeded stream."""
-    sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003)
+    sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003, num_workers=cfg.num_workers)
     return [next(sampler) for _ in range(cfg.fisher_batches)]
 
 
@@ -128,7 +141,11 @@ def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, 
     """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        return estimate_importance(model, family.loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress)
+        loss = hardware.with_autocast(family.loss, cfg.device, cfg.precision)
+        # Per-sample losses only where a batch couples its samples (batch norm): elsewhere the
+        # layer-wise hooks of estimate_importance are exact and far faster.
+        per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision) if family.samples_interact else None
+        return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress, per_sample_loss_fn=per_sample)
 
 
 def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
@@ -293,13 +310,25 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
     try:
         for step in range(start + 1, cfg.steps + 1):
             batch = next(sampler)
-            loss = loss_fn(model, batch)
+            with hardware.autocast(cfg.device, cfg.precision):
+                loss = loss_fn(model, batch)
             loss_val = float(loss.detach())
             if not math.isfinite(loss_val):
                 where = f"; the last good checkpoint is {checkpoint_dir}" if checkpoint_dir and (checkpoint_dir / _CKPT_JSON).exists() else ""
                 raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr){where}")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if cfg.grad_accum == 1:
+                loss.backward()
+            else:  # the mean over grad_accum minibatches: each backward adds loss / grad_accum
+                (loss / cfg.grad_accum).backward()
+                for _ in range(cfg.grad_accum - 1):
+                    with hardware.autocast(cfg.device, cfg.precision):
+                        more = loss_fn(model, next(sampler))
+                    loss_val += float(more.detach())
+                    (more / cfg.grad_accum).backward()
+                loss_val /= cfg.grad_accum
+                if not math.isfinite(loss_val):
+                    raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr)")
             method.augment_gradients()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -491,7 +520,6 @@ def finetune(
     allow_task_mismatch: bool = False,
     progress: ProgressFn | None = None,
     strategy: str = "none",
-    precision: str = "fp32",
     trust_remote_code: bool = False,
 ) -> Bundle | None:
     """Learn one new task into a bundle: Ωᵢ, the method's training stage, Ω̄ update (eq. 11).
@@ -519,20 +547,19 @@ def finetune(
         progress: Called as ``progress(step, total, metrics)``.
         strategy: ``none`` (this process), or ``ddp`` / ``fsdp`` on every rank of a torchrun job
             (:mod:`sambar_artifacts.distributed`).
-        precision: ``fp32``, or ``bf16`` (``ddp`` / ``fsdp`` only).
         trust_remote_code: Allow a ``"module:factory"`` policy family named by the bundle.
 
     Returns:
         The saved new bundle: weights θ*ᵢ, Ω̄ᵢ, the task appended (count m+i), lineage → parent
         (``None`` on the ranks other than 0 of a distributed run).
     """
-    if strategy != "none" or precision != "fp32":
+    if strategy != "none":
         from . import distributed
 
-        distributed.check_strategy(strategy, precision)
+        distributed.check_strategy(strategy, config.precision)
         return distributed.finetune_distributed(
             bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params, config=config,
-            replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=progress, strategy=strategy, precision=precision,
+            replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=progress, strategy=strategy, precision=config.precision,
             trust_remote_code=trust_remote_code,
         )
     p = _prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params,
@@ -542,19 +569,21 @@ def finetune(
     if restart and ckpt.exists():
         shutil.rmtree(ckpt)
     family, model = load_policy(parent, trust_remote_code=trust_remote_code)
+    device = hardware.resolve_device(config.device)
+    model.to(device)
     torch.manual_seed(config.seed)
-    data = family.batches(model, demo_set)
+    data = family.batches(model, demo_set, device=device)
     replay_data = None
     if replay_set is not None:
-        replay_data = family.batches(model, replay_set)
-    prior = parent.importance.to_dict() if parent.importance is not None else None
+        replay_data = family.batches(model, replay_set, device=device)
+    prior = hardware.to_device(parent.importance.to_dict(), device) if parent.importance is not None else None
     omega = task_importance(family, model, data, config) if prior is not None else None
     # The method may train another module (LoRA: the policy wrapped with adapters).
     train_model = m.prepare(model)
     anchor = {k: p.detach().clone() for k, p in train_model.named_parameters() if p.requires_grad}
     m.start(train_model, anchor, prior, omega)
 
-    sampler = Sampler(data, config.batch_size, config.seed, replay_data)
+    sampler = Sampler(data, config.batch_size, config.seed, replay_data, num_workers=config.num_workers)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = train_stage(
         train_model, family.loss, sampler, m, config,
@@ -567,12 +596,12 @@ def finetune(
     tc = parent.task_count
     new_importance = None
     if prior is not None:
-        new_importance = m.update_statistics(prior, tc.total, omega, lambda: task_importance(family, model, data, config))
+        new_importance = hardware.to_cpu(m.update_statistics(prior, tc.total, omega, lambda: task_importance(family, model, data, config)))
     hyper = {"method": m.hyperparameters(), **dataclasses.asdict(config), "final_loss": result.final_loss, "seconds": round(result.seconds, 3)}
     entry = task_entry(task, instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)
     child = parent.derive(
         operation={"kind": "finetune", "method": method, "params": hyper},
-        weights={k: v.detach().clone() for k, v in model.state_dict().items()},
+        weights=hardware.to_cpu(model.state_dict()),
         importance=new_importance,
         provenance={**provenance(family, config), "update_rule": m.statistics_rule} if new_importance is not None else None,
         new_tasks=[entry],
@@ -589,7 +618,6 @@ def fisher(
     demos: DemoSet | str | Path,
     config: TrainConfig = TrainConfig(),
     strategy: str = "none",
-    precision: str = "fp32",
     *,
     trust_remote_code: bool = False,
     progress: Callable[[int], None] | None = None,
@@ -600,17 +628,19 @@ def fisher(
     empty on the other ranks. ``trust_remote_code`` allows a ``"module:factory"`` policy family
     named by the bundle. ``progress(done)`` is called after each minibatch.
     """
-    if strategy != "none" or precision != "fp32":
+    if strategy != "none":
         from . import distributed
 
-        distributed.check_strategy(strategy, precision)
-        return distributed.fisher_distributed(bundle, demos, config, strategy=strategy, precision=precision, trust_remote_code=trust_remote_code)
+        distributed.check_strategy(strategy, config.precision)
+        return distributed.fisher_distributed(bundle, demos, config, strategy=strategy, precision=config.precision, trust_remote_code=trust_remote_code)
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
     family, model = load_policy(b, trust_remote_code=trust_remote_code)
     check_demos_fit(family, b.policy["config"], demo_set)
-    data = family.batches(model, demo_set)
-    omega = task_importance(family, model, data, config, progress)
+    device = hardware.resolve_device(config.device)
+    model.to(device)
+    data = family.batches(model, demo_set, device=device)
+    omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
 
 

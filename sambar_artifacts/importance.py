@@ -72,6 +72,7 @@ def estimate_importance(
     *,
     progress: Callable[[int], None] | None = None,
     sample_method: str = "hooks",
+    per_sample_loss_fn: Callable[[nn.Module, Batch], torch.Tensor | None] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Diagonal empirical Fisher of the BC loss, the importance Ω of Algorithm 1.
 
@@ -92,6 +93,10 @@ def estimate_importance(
             every other parameter. This assumes what the loss contract says: the batch loss is
             the mean of the samples' losses, samples do not interact (no batch norm in training
             mode). ``"vmap"``: vmap over the samples for every parameter (slow, for checking).
+        per_sample_loss_fn: Optional ``fn(model, batch)`` returning the ``(B,)`` per-sample
+            losses of one forward pass (LeRobot's ``reduction="none"``), or None where the
+            policy cannot. For ``"sample"`` it replaces B forward passes by one forward and B
+            backward passes.
 
     Returns:
         float32 tensors keyed like ``model.named_parameters()``, for the trainable parameters.
@@ -111,7 +116,7 @@ def estimate_importance(
     if granularity == "batch":
         count = _batch_fisher(model, loss_fn, batches, params, acc, progress)
     else:
-        count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method)
+        count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method, per_sample_loss_fn)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
     # One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite):
@@ -174,11 +179,19 @@ def _sample_fisher(
     acc: dict[str, torch.Tensor],
     progress: Callable[[int], None] | None,
     method: str,
+    per_sample_loss_fn: Callable[[nn.Module, Batch], torch.Tensor | None] | None = None,
 ) -> int:
     count = 0
     layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES) if method == "hooks" else None
     try:
         for i, batch in enumerate(batches):
+            # A policy that gives its per-sample losses from one forward (LeRobot's reduction="none").
+            losses = per_sample_loss_fn(model, batch) if per_sample_loss_fn is not None else None
+            if losses is not None:
+                count += _accumulate_from_losses(losses, params, acc, i)
+                if progress is not None:
+                    progress(i + 1)
+                continue
             n = _batch_size(batch)
             rest = params
             if layerwise is not None:
@@ -202,6 +215,25 @@ def _check_finite(loss: torch.Tensor, i: int) -> None:
     finite = math.isfinite(float(loss.detach())) if loss.numel() == 1 else bool(torch.isfinite(loss.detach()).all())
     if not finite:
         raise TrainingError(f"importance: loss is {float(loss.detach().sum())} on batch {i}; cannot estimate importance")
+
+
+def _accumulate_from_losses(losses: torch.Tensor, params: dict[str, nn.Parameter], acc: dict[str, torch.Tensor], batch_no: int) -> int:
+    """Squared gradients of each per-sample loss of one forward pass (one backward per sample)."""
+    if losses.ndim != 1:
+        raise TrainingError(f"importance: per-sample losses must have shape (B,), got {tuple(losses.shape)} on batch {batch_no}")
+    _check_finite(losses, batch_no)
+    inputs = list(params.values())
+    accs = list(acc.values())
+    n = losses.shape[0]
+    for j in range(n):
+        grads = torch.autograd.grad(losses[j], inputs, retain_graph=j < n - 1, allow_unused=True)
+        a_l = [a for a, g in zip(accs, grads) if g is not None]
+        g_l = [g.float() for g in grads if g is not None]
+        if any(not bool(torch.isfinite(g).all()) for g in g_l):
+            raise TrainingError(f"importance: non-finite per-sample gradient on batch {batch_no}")
+        if g_l:
+            torch._foreach_addcmul_(a_l, g_l, g_l)
+    return n
 
 
 def _accumulate_vmap(
@@ -236,7 +268,7 @@ def _accumulate_vmap(
         sl = slice(start, start + chunk)
         try:
             grads = per_sample_grad(detached, [leaves[j][sl] for j in batched])
-        except (RuntimeError, NotImplementedError, ValueError):
+        except (RuntimeError, NotImplementedError, ValueError, TypeError):
             grads = _loop_per_sample(model, loss_fn, leaves, spec, batched, range(n)[sl], params)
         for k in params:
             g = grads[f"model.{k}"].float()

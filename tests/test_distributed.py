@@ -192,8 +192,8 @@ def test_dcp_resume_is_bitwise_and_survives_a_change_of_world_size(world, monkey
 def test_strategy_errors_are_one_line():
     with pytest.raises(TrainingError, match="strategy must be one of"):
         D.check_strategy("zero3")
-    with pytest.raises(TrainingError, match="precision='bf16' needs strategy"):
-        D.check_strategy("none", "bf16")
+    with pytest.raises(TrainingError, match="precision must be one of"):
+        D.check_strategy("ddp", "fp8")
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")}
     r = subprocess.run([sys.executable, "-c", "from sambar_artifacts.distributed import init; init('ddp')"], env=env, capture_output=True, text=True)
     assert r.returncode != 0 and "needs the torchrun environment" in r.stderr and "torchrun --nproc-per-node" in r.stderr

@@ -297,10 +297,14 @@ class PolicyFamily:
     Attributes:
         name: The family name written into bundles (``policy.family``).
         loss_name: The BC loss, recorded in importance provenance (e.g. ``gaussian-nll``).
+        samples_interact: The batch loss couples its samples (batch norm in training mode), so a
+            per-sample Fisher must come from :meth:`per_sample_loss` rather than from
+            layer-wise hooks or vmap over one batched forward.
     """
 
     name: ClassVar[str] = ""
     loss_name: ClassVar[str] = ""
+    samples_interact: ClassVar[bool] = False
 
     def default_config(self, features: Mapping[str, PolicyFeature], **overrides: Any) -> dict[str, Any]:
         """A JSON-able config for a new policy on these features (inputs and ``action``)."""
