@@ -9,12 +9,12 @@ import typer
 
 from sambar_artifacts.bundle import Bundle
 
-from ._common import console, handle_errors
+from ._common import console, examples, handle_errors
 
 app = typer.Typer()
 
 
-@app.command("export")
+@app.command("export", epilog=examples("sambar export child --out child-policy"))
 @handle_errors
 def export(
     bundle: Annotated[Path, typer.Argument(help="A bundle of the lerobot family.")],
@@ -33,7 +33,9 @@ def export(
     console.print(f"[green]wrote[/] {out} ({b.policy['config']['config']['type']} policy of {b.content_id})", highlight=False, soft_wrap=True)
 
 
-@app.command("import-lerobot-checkpoint")
+@app.command("import-lerobot-checkpoint", epilog=examples(
+    "sambar import-lerobot-checkpoint last --bundle B --importance O --task T -o C",
+))
 @handle_errors
 def import_checkpoint(
     checkpoint: Annotated[Path, typer.Argument(help="A lerobot-train checkpoint (…/checkpoints/STEP or its pretrained_model/).")],

@@ -1,30 +1,25 @@
 """One training stage: bundle + demos + method → new bundle (and multi-task pretraining).
 
-The loop is written once for every method (see :mod:`sambar_artifacts.methods`): sample a
-minibatch, backward, ``augment_gradients``, AdamW step, ``after_step``. It is deterministic under
-a seed on CPU, writes metrics as JSONL, checkpoints its full state atomically (weights,
-optimizer, method state, RNG, step) and resumes bit-identically.
+This module is the stage: checks, Ωᵢ, the method's training run (:mod:`sambar_artifacts.training`:
+config, sampler, checkpoints, the loop written once for every method), the Ω̄ update, the child
+bundle.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
-import math
 import shutil
-import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 from torch import nn
 
 from . import hardware
-from .atomic import atomic_dir, locks_output
+from .atomic import locks_output
 from .bundle import Bundle, TaskCount, task_entry
 from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
@@ -34,107 +29,13 @@ from .policies import FrameBatches, PolicyFamily, PolicyFeature, build_policy, g
 from .policies import check_demos_fit as _check_features
 from .policies.base import feature_type_of
 from .spec import canonical_json
+from .training.checkpoint import _CKPT_JSON, _fields_and_hash, _jsonable, checkpoint_path, checkpoint_step, fingerprint_differences  # noqa: F401  (re-exported)
+from .training.config import TrainConfig
+from .training.loop import StageResult, train_stage  # noqa: F401  (re-exported)
+from .training.sampler import Sampler, importance_batches
 
 ProgressFn = Callable[[int, int, dict[str, float]], None]
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimization hyperparameters of a stage (all recorded in the bundle).
-
-    Attributes:
-        steps: Optimizer steps K.
-        batch_size: Minibatch size.
-        lr: AdamW learning rate η.
-        weight_decay: AdamW decoupled weight decay (0 by default: decay toward zero is itself
-            a form of forgetting).
-        seed: Seeds minibatch sampling (training and importance streams are separate).
-        grad_clip: Clip the (augmented) gradient norm; ``None`` for no clipping.
-        fisher_batches: N_B, minibatches for the importance estimate.
-        fisher_batch_size: Their size (default: ``batch_size``).
-        granularity: ``batch`` (Algorithm 1) or ``sample`` (eq. 10).
-        checkpoint_every: Save a resumable checkpoint every N steps (0: never).
-        log_every: Metrics line every N steps.
-        threads: torch intra-op threads while training; ``None`` picks 1 for small models
-            (under 2M parameters, where threading overhead outweighs the work) and the torch
-            default otherwise. Fixed per run, so results are reproducible.
-    """
-
-    steps: int = 3000
-    batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    seed: int = 0
-    grad_clip: float | None = None
-    fisher_batches: int = 50
-    fisher_batch_size: int | None = None
-    granularity: str = "batch"
-    checkpoint_every: int = 0
-    log_every: int = 50
-    threads: int | None = None
-    device: str = "cpu"
-    precision: str = "fp32"
-    grad_accum: int = 1
-    num_workers: int = 0
-
-    def __post_init__(self) -> None:
-        # device / precision / grad_accum / num_workers: see sambar_artifacts.hardware.
-        hardware.check_device_spec(self.device)
-        hardware.check_precision(self.precision)
-        if self.grad_accum < 1:
-            raise TrainingError(f"grad_accum must be >= 1, got {self.grad_accum}")
-        if self.num_workers < 0:
-            raise TrainingError(f"num_workers must be >= 0, got {self.num_workers}")
-        for name in ("steps", "batch_size", "fisher_batches"):
-            if getattr(self, name) < 1:
-                raise TrainingError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise TrainingError(f"--lr must be > 0, got {self.lr}")
-        if self.granularity not in ("batch", "sample"):
-            raise TrainingError(f"--granularity must be 'batch' or 'sample', got {self.granularity!r}")
-        if self.checkpoint_every < 0:
-            raise TrainingError("--checkpoint-every must be >= 0")
-
-
-# --------------------------------------------------------------------------- data
-
-
-class Sampler:
-    """Minibatches of frames drawn uniformly with replacement, from a seeded generator.
-
-    ``data`` is the family's :class:`FrameBatches` (episode-aware samples, indexed by frame).
-    With ``replay``, half of each batch comes from the replay samples (co-training).
-    """
-
-    def __init__(self, data: FrameBatches, batch_size: int, seed: int, replay: FrameBatches | None = None, num_workers: int = 0):
-        self.num_workers = num_workers
-        self.data = data
-        self.replay = replay
-        self.batch_size = batch_size
-        self.generator = torch.Generator().manual_seed(seed)
-        self.n = len(data)
-        if self.n == 0:
-            raise DemoError("the demo set has no frames")
-
-    def __next__(self) -> dict[str, torch.Tensor]:
-        if self.replay is None:
-            idx = torch.randint(self.n, (self.batch_size,), generator=self.generator)
-            return hardware.gather_parallel(self.data, idx, self.num_workers)
-        half = self.batch_size // 2
-        m = len(self.replay)
-        a = torch.randint(self.n, (self.batch_size - half,), generator=self.generator)
-        b = torch.randint(m, (half,), generator=self.generator)
-        first, second = self.data[a], self.replay[b]
-        return {k: torch.cat([first[k], second[k]]) for k in first}
-
-    def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
-        return self
-
-
-def importance_batches(data: FrameBatches, cfg: TrainConfig) -> list[dict[str, torch.Tensor]]:
-    """The N_B minibatches IMPORTANCE(θ, D) draws, from their own seeded stream."""
-    sampler = Sampler(data, cfg.fisher_batch_size or cfg.batch_size, seed=cfg.seed + 1_000_003, num_workers=cfg.num_workers)
-    return [next(sampler) for _ in range(cfg.fisher_batches)]
 
 
 def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig, progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
@@ -159,196 +60,6 @@ def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
         "seed": cfg.seed,
         "model_mode": "train",
     }
-
-
-# --------------------------------------------------------------------------- checkpoints
-
-_CKPT_TENSORS = "state.safetensors"
-_CKPT_JSON = "state.json"
-
-
-def _generator_state(g: torch.Generator) -> list[int]:
-    return g.get_state().tolist()
-
-
-def _fields_and_hash(fingerprint: str | Mapping[str, Any]) -> tuple[dict[str, Any] | None, str]:
-    if isinstance(fingerprint, Mapping):
-        fields = {k: _jsonable(v) for k, v in fingerprint.items()}
-        return fields, hashlib.sha256(canonical_json(fields)).hexdigest()
-    return None, fingerprint
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    return v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
-
-
-def fingerprint_differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-    """``"lr: checkpoint 0.0001, this run 0.0003"`` for every field that differs."""
-    out = []
-    for key in dict.fromkeys([*recorded, *current]):
-        a, b = recorded.get(key, "(absent)"), current.get(key, "(absent)")
-        if a != b:
-            out.append(f"{key}: checkpoint {a!r}, this run {b!r}" if isinstance(a, str) or isinstance(b, str) else f"{key}: checkpoint {a}, this run {b}")
-    return out
-
-
-def checkpoint_path(out: str | Path) -> Path:
-    """Where :func:`finetune` keeps the resumable checkpoint of ``out``: ``OUT.ckpt/`` beside it."""
-    out = Path(out)
-    return out.parent / f"{out.name}.ckpt"
-
-
-def checkpoint_step(path: str | Path) -> int | None:
-    """The step a checkpoint directory was saved at (``None``: no readable checkpoint there)."""
-    try:
-        return int(json.loads((Path(path) / _CKPT_JSON).read_text())["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
-    osd = opt.state_dict()
-    for i, st in osd["state"].items():
-        for key, val in st.items():
-            tensors[f"opt.{i}.{key}"] = val.detach().clone().contiguous() if torch.is_tensor(val) else torch.tensor(val)
-    tensors.update({f"method.{k}": v.detach().contiguous() for k, v in method.state_tensors().items()})
-    fields, digest = _fields_and_hash(fingerprint)
-    meta = {
-        "step": step,
-        "fingerprint": digest,
-        "fields": fields,  # what the fingerprint covers, so a mismatch can say what differs
-        "param_groups": osd["param_groups"],
-        "opt_keys": {str(i): sorted(st) for i, st in osd["state"].items()},
-        "generator": _generator_state(sampler.generator),
-        "torch_rng": torch.get_rng_state().tolist(),
-        "method": method.state_scalars(),
-        "metrics_lines": metrics_lines,
-    }
-    with atomic_dir(path, overwrite=True, what="checkpoint") as tmp:
-        save_file(tensors, str(tmp / _CKPT_TENSORS), metadata={"format": "pt"})
-        (tmp / _CKPT_JSON).write_text(json.dumps(meta))
-
-
-def _load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
-    try:
-        meta = json.loads((path / _CKPT_JSON).read_text())
-        tensors = load_file(str(path / _CKPT_TENSORS))
-    except (OSError, ValueError) as exc:
-        raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
-    fields, digest = _fields_and_hash(fingerprint)
-    if meta["fingerprint"] != digest:
-        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
-        what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
-        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
-    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
-    state = {int(i): {key: tensors[f"opt.{i}.{key}"] for key in keys} for i, keys in meta["opt_keys"].items()}
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-    method.load_state({k[len("method."):]: v for k, v in tensors.items() if k.startswith("method.")}, meta["method"])
-    sampler.generator.set_state(torch.tensor(meta["generator"], dtype=torch.uint8))
-    torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8))
-    return int(meta["step"]), int(meta["metrics_lines"])
-
-
-# --------------------------------------------------------------------------- the loop
-
-
-@dataclass
-class StageResult:
-    steps: int
-    final_loss: float
-    seconds: float
-    metrics: dict[str, float]
-
-
-def train_stage(
-    model: nn.Module,
-    loss_fn: Callable[[nn.Module, Any], torch.Tensor],
-    sampler: Sampler,
-    method: Method,
-    cfg: TrainConfig,
-    *,
-    fingerprint: str | Mapping[str, Any] = "",
-    checkpoint_dir: Path | None = None,
-    resume: bool = False,
-    metrics_path: Path | None = None,
-    progress: ProgressFn | None = None,
-) -> StageResult:
-    """Run K optimizer steps of ``method`` on ``model`` (already at θ*ᵢ₋₁ and ``method.start``-ed).
-
-    Raises:
-        TrainingError: A non-finite loss (the last good checkpoint is kept).
-    """
-    params = [p for p in model.parameters() if p.requires_grad]
-    with threads_for(model, cfg.threads):
-        return _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress)
-
-
-def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress) -> StageResult:
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, lines = 0, 0
-    if resume:
-        if checkpoint_dir is None or not (checkpoint_dir / _CKPT_JSON).is_file():
-            raise TrainingError(f"--resume: no checkpoint at {checkpoint_dir}")
-        start, lines = _load_checkpoint(checkpoint_dir, fingerprint, model, opt, method, sampler)
-    mfile = None
-    if metrics_path is not None:
-        if resume and metrics_path.exists():
-            kept = metrics_path.read_text().splitlines(keepends=True)[:lines]
-            metrics_path.write_text("".join(kept))
-        elif not resume:
-            metrics_path.write_text("")
-        mfile = open(metrics_path, "a")
-    model.train()
-    t0 = time.perf_counter()
-    loss_val = float("nan")
-    info: dict[str, float] = {}
-    try:
-        for step in range(start + 1, cfg.steps + 1):
-            batch = next(sampler)
-            with hardware.autocast(cfg.device, cfg.precision):
-                loss = loss_fn(model, batch)
-            loss_val = float(loss.detach())
-            if not math.isfinite(loss_val):
-                where = f"; the last good checkpoint is {checkpoint_dir}" if checkpoint_dir and (checkpoint_dir / _CKPT_JSON).exists() else ""
-                raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr){where}")
-            opt.zero_grad(set_to_none=True)
-            if cfg.grad_accum == 1:
-                loss.backward()
-            else:  # the mean over grad_accum minibatches: each backward adds loss / grad_accum
-                (loss / cfg.grad_accum).backward()
-                for _ in range(cfg.grad_accum - 1):
-                    with hardware.autocast(cfg.device, cfg.precision):
-                        more = loss_fn(model, next(sampler))
-                    loss_val += float(more.detach())
-                    (more / cfg.grad_accum).backward()
-                loss_val /= cfg.grad_accum
-                if not math.isfinite(loss_val):
-                    raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr)")
-            method.augment_gradients()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            method.after_step()
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                elapsed = time.perf_counter() - t0
-                info = {"loss": loss_val, **method.metrics(), "steps_per_s": (step - start) / max(elapsed, 1e-9)}
-                if mfile:
-                    mfile.write(json.dumps({"step": step, **info}) + "\n")
-                    mfile.flush()
-                    lines += 1
-            if progress:
-                progress(step, cfg.steps, info or {"loss": loss_val})
-            if checkpoint_dir is not None and cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                _save_checkpoint(checkpoint_dir, step, fingerprint, model, opt, method, sampler, lines)
-    finally:
-        if mfile:
-            mfile.close()
-    return StageResult(cfg.steps, loss_val, time.perf_counter() - t0, info)
 
 
 # --------------------------------------------------------------------------- bundle level

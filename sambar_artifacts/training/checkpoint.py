@@ -1,0 +1,115 @@
+"""Resumable checkpoints: weights, optimizer, method state, RNG and step, written atomically.
+
+A checkpoint stores the fingerprinted fields of its run, so a resume with other settings names each
+difference instead of a bare mismatch."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from ..atomic import atomic_dir
+from ..errors import TrainingError
+from ..methods import Method
+from ..spec import canonical_json
+from .sampler import Sampler
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+_CKPT_TENSORS = "state.safetensors"
+_CKPT_JSON = "state.json"
+
+
+def _generator_state(g: torch.Generator) -> list[int]:
+    return g.get_state().tolist()
+
+
+def _fields_and_hash(fingerprint: str | Mapping[str, Any]) -> tuple[dict[str, Any] | None, str]:
+    if isinstance(fingerprint, Mapping):
+        fields = {k: _jsonable(v) for k, v in fingerprint.items()}
+        return fields, hashlib.sha256(canonical_json(fields)).hexdigest()
+    return None, fingerprint
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
+
+
+def fingerprint_differences(recorded: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """``"lr: checkpoint 0.0001, this run 0.0003"`` for every field that differs."""
+    out = []
+    for key in dict.fromkeys([*recorded, *current]):
+        a, b = recorded.get(key, "(absent)"), current.get(key, "(absent)")
+        if a != b:
+            out.append(f"{key}: checkpoint {a!r}, this run {b!r}" if isinstance(a, str) or isinstance(b, str) else f"{key}: checkpoint {a}, this run {b}")
+    return out
+
+
+def checkpoint_path(out: str | Path) -> Path:
+    """Where :func:`finetune` keeps the resumable checkpoint of ``out``: ``OUT.ckpt/`` beside it."""
+    out = Path(out)
+    return out.parent / f"{out.name}.ckpt"
+
+
+def checkpoint_step(path: str | Path) -> int | None:
+    """The step a checkpoint directory was saved at (``None``: no readable checkpoint there)."""
+    try:
+        return int(json.loads((Path(path) / _CKPT_JSON).read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    osd = opt.state_dict()
+    for i, st in osd["state"].items():
+        for key, val in st.items():
+            tensors[f"opt.{i}.{key}"] = val.detach().clone().contiguous() if torch.is_tensor(val) else torch.tensor(val)
+    tensors.update({f"method.{k}": v.detach().contiguous() for k, v in method.state_tensors().items()})
+    fields, digest = _fields_and_hash(fingerprint)
+    meta = {
+        "step": step,
+        "fingerprint": digest,
+        "fields": fields,  # what the fingerprint covers, so a mismatch can say what differs
+        "param_groups": osd["param_groups"],
+        "opt_keys": {str(i): sorted(st) for i, st in osd["state"].items()},
+        "generator": _generator_state(sampler.generator),
+        "torch_rng": torch.get_rng_state().tolist(),
+        "method": method.state_scalars(),
+        "metrics_lines": metrics_lines,
+    }
+    with atomic_dir(path, overwrite=True, what="checkpoint") as tmp:
+        save_file(tensors, str(tmp / _CKPT_TENSORS), metadata={"format": "pt"})
+        (tmp / _CKPT_JSON).write_text(json.dumps(meta))
+
+
+def _load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+    try:
+        meta = json.loads((path / _CKPT_JSON).read_text())
+        tensors = load_file(str(path / _CKPT_TENSORS))
+    except (OSError, ValueError) as exc:
+        raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
+    fields, digest = _fields_and_hash(fingerprint)
+    if meta["fingerprint"] != digest:
+        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
+        what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
+        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    state = {int(i): {key: tensors[f"opt.{i}.{key}"] for key in keys} for i, keys in meta["opt_keys"].items()}
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    method.load_state({k[len("method."):]: v for k, v in tensors.items() if k.startswith("method.")}, meta["method"])
+    sampler.generator.set_state(torch.tensor(meta["generator"], dtype=torch.uint8))
+    torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8))
+    return int(meta["step"]), int(meta["metrics_lines"])
