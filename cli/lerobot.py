@@ -34,7 +34,7 @@ def export(
 
 
 @app.command("import-lerobot-checkpoint", epilog=examples(
-    "sambar import-lerobot-checkpoint ck --bundle B --importance O --task T -o C",
+    "sambar import-lerobot-checkpoint CKPT --bundle B --importance O --task T",
 ))
 @handle_errors
 def import_checkpoint(
