@@ -34,7 +34,7 @@ def export(
 
 
 @app.command("import-lerobot-checkpoint", epilog=examples(
-    "sambar import-lerobot-checkpoint CKPT --bundle B --importance O --task T",
+    "sambar import-lerobot-checkpoint C --bundle B --importance O --task T -o D",
 ))
 @handle_errors
 def import_checkpoint(
