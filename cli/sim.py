@@ -87,6 +87,7 @@ def pretrain(
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-3,
     hidden: Annotated[str, typer.Option(help="Hidden layer widths of the built-in policy.")] = "256,256",
     fisher_batches: Annotated[int, typer.Option(help="N_B per task for Ω̄₀.")] = 50,
+    estimator: Annotated[str, typer.Option(help="Importance estimator for Ω̄₀: empirical or expected (actions sampled from the policy).")] = "empirical",
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
@@ -107,7 +108,7 @@ def pretrain(
                 sets.append(cached_demos(s, t, cache / t, episodes, demo_seed, make_progress=lambda t=t: stage(f"demos {t}", episodes)))
             demos = concat_demos(sets)
         bar = stage("pretrain (multi-task BC)", steps)
-        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
+        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, estimator=estimator, seed=seed)
         bundle = run_pretrain(
             demos, out=out, config=cfg, overwrite=overwrite, policy_config={"hidden": [int(h) for h in hidden.split(",")]},
             progress=lambda st, n, m: bar(st, n),

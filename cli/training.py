@@ -32,18 +32,19 @@ def fisher(
     batches: Annotated[int, typer.Option("--batches", help="N_B, the number of minibatches.")] = 50,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
+    estimator: Annotated[str, typer.Option(help="Importance estimator: empirical (Algorithm 1: demonstrated actions) or expected (actions sampled from the policy).")] = "empirical",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
-    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed)
+    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, estimator=estimator, seed=seed)
     omega, prov = estimate_fisher(bundle, data, cfg)
     atomic_write_bytes(out, save(omega, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(prov)}))
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
-    console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
+    console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['estimator']}, {prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
 
 
 @app.command("finetune")
@@ -66,6 +67,7 @@ def finetune(
     alpha: Annotated[float, typer.Option(help="retain: interpolation α.")] = 0.9,
     fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
     granularity: Annotated[str, typer.Option(help="Importance granularity: batch or sample.")] = "batch",
+    estimator: Annotated[str, typer.Option(help="Importance estimator: empirical (Algorithm 1: demonstrated actions) or expected (actions sampled from the policy).")] = "empirical",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
@@ -78,7 +80,7 @@ def finetune(
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
-        fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
+        fisher_batches=fisher_batches, granularity=granularity, estimator=estimator, checkpoint_every=checkpoint_every,
     )
     params = {"rho": rho, "eps": eps, "lam": lam, "fisher": ewc_fisher, "alpha": alpha}
     with StepProgress(f"finetune {task} ({method})", steps, enabled=progress) as bar:

@@ -28,7 +28,8 @@ from .atomic import atomic_dir
 from .bundle import Bundle, TaskCount, task_entry
 from .demos import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
-from .importance import accumulate_importance, estimate_importance
+from .estimators import ESTIMATORS, PROVENANCE_NAMES, estimate, estimator_of
+from .importance import accumulate_importance
 from .methods import Method, get_method
 from .policies import PolicyFamily, get_family
 from .spec import canonical_json
@@ -51,6 +52,8 @@ class TrainConfig:
         fisher_batches: N_B, minibatches for the importance estimate.
         fisher_batch_size: Their size (default: ``batch_size``).
         granularity: ``batch`` (Algorithm 1) or ``sample`` (eq. 10).
+        estimator: ``empirical`` (Algorithm 1: the demonstrated actions) or ``expected`` (the
+            policy's own sampled actions); see :mod:`sambar_artifacts.estimators`.
         checkpoint_every: Save a resumable checkpoint every N steps (0: never).
         log_every: Metrics line every N steps.
         threads: torch intra-op threads while training; ``None`` picks 1 for small models
@@ -67,6 +70,7 @@ class TrainConfig:
     fisher_batches: int = 50
     fisher_batch_size: int | None = None
     granularity: str = "batch"
+    estimator: str = "empirical"
     checkpoint_every: int = 0
     log_every: int = 50
     threads: int | None = None
@@ -79,6 +83,8 @@ class TrainConfig:
             raise TrainingError(f"--lr must be > 0, got {self.lr}")
         if self.granularity not in ("batch", "sample"):
             raise TrainingError(f"--granularity must be 'batch' or 'sample', got {self.granularity!r}")
+        if self.estimator not in ESTIMATORS:
+            raise TrainingError(f"--estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         if self.checkpoint_every < 0:
             raise TrainingError("--checkpoint-every must be >= 0")
 
@@ -126,16 +132,17 @@ def importance_batches(data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> li
 
 
 def task_importance(family: PolicyFamily, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
+    """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with ``cfg.estimator`` (the BC loss by default), model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        return estimate_importance(model, family.loss, importance_batches(data, cfg), granularity=cfg.granularity)
+        return estimate(family, model, importance_batches(data, cfg), cfg.estimator, cfg.granularity, seed=cfg.seed + 2_000_003)
 
 
 def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
     """Importance provenance fields for a bundle written by this module."""
     return {
         "granularity": cfg.granularity,
+        "estimator": PROVENANCE_NAMES[cfg.estimator],
         "batch_size": cfg.fisher_batch_size or cfg.batch_size,
         "num_batches": cfg.fisher_batches,
         "loss": family.loss_name,
@@ -378,6 +385,8 @@ def finetune(
             raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
         instruction = demo_set.instructions[0]
     m = get_method(method, **dict(method_params or {}))
+    if getattr(m, "estimator", None):  # a method that fixes its importance estimator (sambar-xf)
+        config = dataclasses.replace(config, estimator=m.estimator)
     if m.needs_importance and parent.importance is None:
         raise TrainingError(f"--method {method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
     replay_set = None
@@ -394,6 +403,8 @@ def finetune(
         check_demos_fit(family, parent.policy["config"], replay_set)
         replay_data = family.dataset(model, replay_set.observations, replay_set.actions, _frame_instructions(replay_set))
     prior = parent.importance.to_dict() if parent.importance is not None else None
+    if prior is not None and estimator_of(parent.manifest.importance_provenance) != config.estimator:
+        raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {estimator_of(parent.manifest.importance_provenance)!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
     omega = task_importance(family, model, data, config) if prior is not None else None
     # The method may train another module (LoRA: the policy wrapped with adapters).
     train_model = m.prepare(model)

@@ -330,7 +330,23 @@ class CoTrain(Method):
     description: ClassVar[str] = "replay: half of every batch from earlier tasks' demos (needs old data)"
 
 
-METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain)}
+@dataclass
+class SambarExpected(SambarMethod):
+    """Variant: Algorithm 1 with the *expected* Fisher (sambar_artifacts.estimators) for Ωᵢ.
+
+    The empirical Fisher of a task not yet learned is orders of magnitude above that of the
+    learned tasks (docs/results.md), so w = Ω̄/(Ω̄ + Ω + ε) ≈ 0 and the anchor holds nothing. The
+    Fisher of the policy's own action distribution does not depend on the labels, so old and new
+    tasks are measured on one footing. The stage needs a parent Ω̄ from the same estimator
+    (``sambar pretrain --estimator expected``). Everything else is Algorithm 1.
+    """
+
+    name: ClassVar[str] = "sambar-xf"
+    description: ClassVar[str] = "variant: Algorithm 1 with the expected Fisher (actions sampled from the policy) as importance"
+    estimator: ClassVar[str | None] = "expected"
+
+
+METHODS: dict[str, type[Method]] = {m.name: m for m in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain, SambarExpected)}
 
 
 def get_method(name: str, **hyperparameters: Any) -> Method:

@@ -107,6 +107,18 @@ class MLPGaussianFamily(PolicyFamily):
         nll = 0.5 * z.square() + log_std + 0.5 * math.log(2 * math.pi)
         return nll.sum(-1).mean()
 
+    def sampled_loss(self, model: nn.Module, batch: dict[str, torch.Tensor], generator: torch.Generator) -> torch.Tensor:
+        """The NLL of actions sampled from the policy's own Gaussian (detached), for the expected Fisher.
+
+        Optional for families (``sambar_artifacts.estimators``, estimator ``expected``): its
+        squared gradient estimates the Fisher of the policy's action distribution, label-free.
+        """
+        with torch.no_grad():
+            mean, log_std = model(batch["obs"], batch["text"])
+            noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            action = mean + torch.exp(log_std) * noise
+        return self.loss(model, {**batch, "action": action})
+
     def fit_normalization(self, model: nn.Module, observations: np.ndarray, actions: np.ndarray) -> None:
         obs = torch.tensor(np.asarray(observations), dtype=torch.float32)
         with torch.no_grad():
