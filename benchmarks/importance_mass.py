@@ -4,7 +4,14 @@
 m·ΣΩ̄₀ / ((m+i)·ΣΩ̄ᵢ). Reads the stage bundles of a `sambar bench` folder (and, with
 ``--sweep LABEL``, those of a `bench_sweep.py --sequential` setting) and prints JSON.
 
+With ``--protocol``, BENCH_DIR is a `benchmarks/retention_protocol.py` root instead and
+``--labels`` names its settings: each is measured against the pretrained bundle of its own
+estimator (``sambar``: empirical, ``sambar-xf``: expected), on ``--sequence`` (default A).
+``--at-start`` adds, per estimator, the mass of each new task's Ω at the pretrained weights over
+the mean pretraining task's (no training; every drawn sequence).
+
 Usage: python benchmarks/importance_mass.py BENCH_DIR [--method sambar [sambar-post ...]] [--seed 0] [--sweep LABEL ...]
+       python benchmarks/importance_mass.py PROTOCOL_ROOT --protocol --labels sambar "sambar-xf rho=1" [--sequence A] [--at-start]
 """
 
 from __future__ import annotations
@@ -31,13 +38,57 @@ def shares(pre: Bundle, stages: list[Bundle]) -> list[dict[str, float]]:
     return out
 
 
+def protocol(args: argparse.Namespace) -> dict:
+    import dataclasses
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from retention_protocol import FT_CFG, SETTINGS, Protocol
+
+    from sambar_artifacts.finetune import _frame_instructions, load_policy, task_importance
+    from sambar_artifacts.methods import METHODS
+
+    p = Protocol(args.out, Path("docs/results/protocol"))
+    seqs = p.sequences()
+    res: dict = {"after_each_stage": {}, "at_start": {}}
+    for label in args.labels:
+        method = SETTINGS[label][0]
+        est = getattr(METHODS[method], "estimator", None) or "empirical"
+        base = args.out / "runs" / args.sequence / label.replace(" ", "_").replace("=", "") / f"seed{args.seed}"
+        stages = [Bundle.load(base / f"{i + 1}-{t}") for i, t in enumerate(seqs[args.sequence]) if (base / f"{i + 1}-{t}").exists()]
+        res["after_each_stage"][f"{label} ({est}, sequence {args.sequence}, seed {args.seed})"] = shares(p.pretrained(est), stages)
+    if args.at_start:
+        for est in ("empirical", "expected"):
+            pre = p.pretrained(est)
+            family, model = load_policy(pre)
+
+            def mass(task: str, cfg) -> float:
+                d = p.demos(task)
+                om = task_importance(family, model, family.dataset(model, d.observations, d.actions, _frame_instructions(d)), cfg)
+                return sum(float(v.double().sum()) for v in om.values())
+
+            cfg_new = dataclasses.replace(FT_CFG, estimator=est)
+            mean_pre = total(pre)  # Ω̄₀ is the mean of the pretraining tasks' Ω: its mass is the mean task's
+            res["at_start"][est] = {"mean_pretraining_task_mass": mean_pre,
+                                    "new_task_mass_over_mean_pretraining_task": {
+                                        name: {t: mass(t, cfg_new) / mean_pre for t in seq} for name, seq in seqs.items()}}
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("out", type=Path)
     ap.add_argument("--method", nargs="+", default=["sambar"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sweep", nargs="*", default=[])
+    ap.add_argument("--protocol", action="store_true")
+    ap.add_argument("--labels", nargs="+", default=["sambar"])
+    ap.add_argument("--sequence", default="A")
+    ap.add_argument("--at-start", action="store_true")
     args = ap.parse_args()
+    if args.protocol:
+        print(json.dumps(protocol(args), indent=2))
+        return
     bench = Bench(args.out, BenchConfig(methods=tuple(args.method)))
     pre = bench.pretrained()
     res = {f"{m} (bench, seed {args.seed})": shares(pre, [Bundle.load(bench.stage_dir(m, i, args.seed) / "bundle")

@@ -56,6 +56,7 @@ SETTINGS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     "sambar-xf rho=0.2": ("sambar-xf", {"rho": 0.2}, {}),
     "sambar-xf rho=1": ("sambar-xf", {"rho": 1.0}, {}),
     "sambar-xf rho=5": ("sambar-xf", {"rho": 5.0}, {}),
+    "sambar-xf rho=0.02 lr=3e-4": ("sambar-xf", {"rho": 0.02}, {"lr": 3e-4}),
     "sambar-xf rho=0.2 lr=3e-4": ("sambar-xf", {"rho": 0.2}, {"lr": 3e-4}),
     "sambar-xf rho=1 lr=3e-4": ("sambar-xf", {"rho": 1.0}, {"lr": 3e-4}),
     "sambar-xf rho=1 2x": ("sambar-xf", {"rho": 1.0}, {"steps": 6000}),

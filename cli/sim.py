@@ -203,7 +203,7 @@ def quickstart(
     overwrite: Annotated[bool, typer.Option(help="Retrain bundles that already exist in OUT (demos are reused).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
-    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft and sambar → evaluate → compare."""
+    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."""
     from dataclasses import replace
 
     from sambar_artifacts import quickstart as qs

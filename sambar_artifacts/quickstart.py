@@ -1,7 +1,8 @@
 """The main job on the embedded default, end to end (what ``sambar quickstart`` runs).
 
 demos for m pretraining tasks and one new task → pretrain bundle with Ω̄₀ → finetune the new
-task with ``sft`` and with ``sambar`` → evaluate all three → a side-by-side table.
+task with ``sft``, ``sambar`` and ``cotrain`` (replay of the pretraining demos: the ceiling a
+replay-free method is measured against) → evaluate all four → a side-by-side table.
 ``examples/quickstart.py`` makes the same library calls one by one.
 """
 
@@ -16,6 +17,7 @@ from typing import Any
 from .bundle import Bundle
 from .demos import DemoSet, concat_demos
 from .finetune import TrainConfig, finetune, pretrain
+from .methods import METHODS
 from .retention import evaluate_bundle
 from .sim import cached_demos
 
@@ -39,7 +41,7 @@ class QuickstartConfig:
     rho: float = 0.2
     eval_episodes: int = 10
     eval_seeds: int = 3
-    methods: tuple[str, ...] = ("sft", "sambar")
+    methods: tuple[str, ...] = ("sft", "sambar", "cotrain")
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -80,8 +82,9 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
         if overwrite or not path.exists():
             bar = stage(f"finetune {cfg.new_task} ({method})", steps)
             tc = TrainConfig(**{**asdict(cfg.finetune), "steps": steps})
+            replay = concat_demos(pre_sets) if METHODS[method].needs_replay else None  # cotrain: the old tasks' demos
             finetune(pre, new_set, task=cfg.new_task, method=method, method_params={"rho": cfg.rho}, config=tc, out=path, overwrite=True,
-                     progress=lambda s, n, m: bar(s, n))
+                     replay=replay, progress=lambda s, n, m: bar(s, n))
         bundles[method] = Bundle.load(path)
 
     tasks = [*cfg.pretrain_tasks, cfg.new_task]
