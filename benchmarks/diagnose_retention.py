@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from retention_protocol import PRE_CFG, PRETRAIN_TASKS, SETTINGS, Protocol  # noqa: E402
+from retention_protocol import PRE_CFG, PRETRAIN_TASKS, SETTINGS, VALIDATION_SEEDS, Protocol  # noqa: E402
 
 from sambar_artifacts.bundle import Bundle  # noqa: E402
 from sambar_artifacts.finetune import _frame_instructions, load_policy, task_importance  # noqa: E402
@@ -50,7 +50,21 @@ def per_task_fisher(p: Protocol, pre: Bundle, estimator: str) -> dict[str, dict[
     return out
 
 
-def diagnose(p: Protocol, seq: list[str], label: str, seed: int) -> dict[str, Any]:
+def stage_sr(p: Protocol, child: Bundle, path: Path, i: int, n: int, tasks: list[str], seq: list[str], eval_stages: set[int]) -> dict[str, float]:
+    """Per-task SR on the diagnosis seed after stage i+1: the last stage reuses the validation
+    evaluation's seed-100 episodes (same seed and episode count); other stages are evaluated
+    only when listed in ``eval_stages`` (the machine is slow), else {}."""
+    val = path.parent / "validation" / f"eval-{'-'.join(map(str, VALIDATION_SEEDS))}x{EVAL_EPISODES}-{len(tasks)}tasks.json"
+    if i + 1 == n and val.exists():
+        rec = json.loads(val.read_text())
+        return {t: rec["per_task"][t]["per_seed"][str(EVAL_SEED)] for t in tasks}
+    if i + 1 not in eval_stages:
+        return {}
+    ev = p.evaluate(child, path.parent / f"diag-stage{i + 1}", tasks, [EVAL_SEED], EVAL_EPISODES, seq)
+    return {t: ev["per_task"][t]["sr"] for t in tasks}
+
+
+def diagnose(p: Protocol, seq: list[str], label: str, seed: int, eval_stages: set[int]) -> dict[str, Any]:
     method = SETTINGS[label][0]
     estimator = getattr(METHODS[method], "estimator", None) or "empirical"
     pre = p.pretrained(estimator)
@@ -74,12 +88,13 @@ def diagnose(p: Protocol, seq: list[str], label: str, seed: int) -> dict[str, An
         for b, idx in enumerate(np.array_split(order, 10)):
             deciles.append({"decile": b + 1, "w_min": float(w[idx].min()), "w_max": float(w[idx].max()), "w_mean": float(w[idx].mean()),
                             "mean_abs_drift": float(np.abs(drift[idx]).mean()), "drift_sq_share": float((drift[idx] ** 2).sum() / (drift**2).sum())})
-        ev = p.evaluate(child, path.parent / f"diag-stage{i + 1}", tasks, [EVAL_SEED], EVAL_EPISODES, seq)
+        sr_after = stage_sr(p, child, path, i, len(paths), tasks, seq, eval_stages)
         per_task = []
         for t in PRETRAIN_TASKS:
             f = flat(fj[t], keys)
-            per_task.append({"task": t, "sr_before": base_sr[t], "sr_after": ev["per_task"][t]["sr"],
-                             "forgetting": base_sr[t] - ev["per_task"][t]["sr"],
+            after = sr_after.get(t)
+            per_task.append({"task": t, "sr_before": base_sr[t], "sr_after": after,
+                             "forgetting": None if after is None else base_sr[t] - after,
                              # Ω̄ᵢ₋₁ = (1/(m+i−1)) Σ over learned tasks; task j's part of its mass:
                              "share_of_prior": float(f.sum() / (m + i) / ob.sum()),
                              "anchored_fraction": float((w * f).sum() / f.sum())})
@@ -89,7 +104,8 @@ def diagnose(p: Protocol, seq: list[str], label: str, seed: int) -> dict[str, An
                        "w_quantiles": {q: float(np.quantile(w, q)) for q in (0.1, 0.5, 0.9, 0.99)},
                        "fraction_w_above_0.5": float((w > 0.5).mean()), "drift_norm": float(np.linalg.norm(drift)),
                        "deciles": deciles, "per_task": per_task, "curve": curve,
-                       "pretrain_sr_after": ev["metrics"]["pretrain_sr"]["mean"], "new_sr_after": {t: ev["per_task"][t]["sr"] for t in seq[: i + 1]}})
+                       "pretrain_sr_after": float(np.mean([sr_after[t] for t in PRETRAIN_TASKS])) if sr_after else None,
+                       "new_sr_after": {t: sr_after[t] for t in seq[: i + 1]} if sr_after else None})
         parent = child
     return {"label": label, "estimator": estimator, "seed": seed, "pretrain_sr_before": float(np.mean([base_sr[t] for t in PRETRAIN_TASKS])), "stages": stages}
 
@@ -146,10 +162,11 @@ def plot(res: list[dict[str, Any]], out: Path) -> None:
     axes = fig.subplots(1, 2)
     for r in res:
         for st in r["stages"]:
-            axes[0].scatter([t["share_of_prior"] * 100 for t in st["per_task"]], [100 * t["forgetting"] for t in st["per_task"]], s=12,
-                            label=f"{r['label']} st{st['stage']}")
-            axes[1].scatter([t["anchored_fraction"] * 100 for t in st["per_task"]], [100 * t["forgetting"] for t in st["per_task"]], s=12,
-                            label=f"{r['label']} st{st['stage']}")
+            pts = [t for t in st["per_task"] if t["forgetting"] is not None]
+            if not pts:
+                continue
+            axes[0].scatter([t["share_of_prior"] * 100 for t in pts], [100 * t["forgetting"] for t in pts], s=12, label=f"{r['label']} st{st['stage']}")
+            axes[1].scatter([t["anchored_fraction"] * 100 for t in pts], [100 * t["forgetting"] for t in pts], s=12, label=f"{r['label']} st{st['stage']}")
     axes[0].set_xlabel("task's share of Ω̄ᵢ₋₁ (%)", fontsize=8)
     axes[0].set_xscale("log")
     axes[1].set_xlabel("% of the task's Fisher on anchored entries (Σ w Ωⱼ / Σ Ωⱼ)", fontsize=8)
@@ -168,10 +185,12 @@ def main() -> None:
     ap.add_argument("--sequence", default="A")
     ap.add_argument("--labels", default="sambar")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--eval-stages", default="1", help="stages to evaluate besides the last (which reuses the validation episodes)")
     args = ap.parse_args()
+    eval_stages = {int(x) for x in args.eval_stages.split(",") if x.strip()}
     p = Protocol(args.root, args.out)
     seq = p.sequences()[args.sequence]
-    res = [diagnose(p, seq, lab.strip(), args.seed) for lab in args.labels.split(",") if lab.strip()]
+    res = [diagnose(p, seq, lab.strip(), args.seed, eval_stages) for lab in args.labels.split(",") if lab.strip()]
     slim = [{**r, "stages": [{**s, "curve": s["curve"][::10]} for s in r["stages"]]} for r in res]
     (args.out / "diagnosis.json").write_text(json.dumps(slim, indent=1))
     plot(res, args.out)
@@ -179,7 +198,7 @@ def main() -> None:
         print(r["label"], "pretrain SR before", r["pretrain_sr_before"])
         for s in r["stages"]:
             print(f"  stage {s['stage']} {s['task']}: Ω/Ω̄ mass {s['omega_over_prior_mass']:.3g}, w q10/50/90/99 "
-                  f"{[round(v, 4) for v in s['w_quantiles'].values()]}, w>0.5 {s['fraction_w_above_0.5']:.3f}, pretrain SR after {s['pretrain_sr_after']:.2f}, "
+                  f"{[round(v, 4) for v in s['w_quantiles'].values()]}, w>0.5 {s['fraction_w_above_0.5']:.3f}, pretrain SR after {s['pretrain_sr_after']}, "
                   f"new {s['new_sr_after']}, last violation {s['curve'][-1].get('violation') if s['curve'] else None}, u {s['curve'][-1].get('u_norm') if s['curve'] else None}")
             print("    drift² share by w decile:", [round(d["drift_sq_share"], 3) for d in s["deciles"]])
 

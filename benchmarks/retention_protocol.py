@@ -182,6 +182,18 @@ class Protocol:
             self._append("tune.jsonl", row)
             log(f"tune {label}: pre {row['pretrain_sr']:.2f} new {row['new']} wavg {row['weighted_avg_sr']:.3f}")
 
+    def select(self) -> str:
+        """The variant with the highest validation Weighted Avg SR (docs/protocol.md §7; ties: first tuned)."""
+        rows = [r for r in self._rows("tune.jsonl") if SETTINGS[r["label"]][0] not in ("sft", "sambar", "cotrain")]
+        best = max(rows, key=lambda r: r["weighted_avg_sr"])
+        ref = next((r for r in self._rows("tune.jsonl") if r["label"] == "sambar"), None)
+        verdict = {"selected": best["label"], "validation_weighted_avg_sr": best["weighted_avg_sr"],
+                   "sambar_validation_weighted_avg_sr": ref["weighted_avg_sr"] if ref else None,
+                   "wins": bool(ref and best["weighted_avg_sr"] >= ref["weighted_avg_sr"] + 0.05), "candidates": [r["label"] for r in rows]}
+        (self.root / "selection.json").write_text(json.dumps(verdict, indent=2))
+        self.copy("selection.json")
+        return best["label"]
+
     def report(self, labels: list[str], seq_names: list[str], runs: list[int]) -> None:
         seqs = self.sequences()
         done = {(r["sequence_name"], r["label"], r["run"]) for r in self._rows("report.jsonl")}
@@ -269,7 +281,7 @@ def _fmt(m: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("step", choices=["draw", "tune", "report", "table"])
+    ap.add_argument("step", choices=["draw", "tune", "select", "report", "table"])
     ap.add_argument("--root", type=Path, default=Path("out/protocol"))
     ap.add_argument("--docs", type=Path, default=Path("docs/results/protocol"))
     ap.add_argument("--only", default="", help="comma-separated setting labels")
@@ -285,6 +297,8 @@ def main(argv: list[str] | None = None) -> None:
         p.draw()
     elif args.step == "tune":
         p.tune(labels)
+    elif args.step == "select":
+        print(p.select())
     elif args.step == "report":
         p.report(labels, [s.strip() for s in args.sequences.split(",")], [int(r) for r in args.runs.split(",")])
     else:
