@@ -58,9 +58,10 @@ def stage_sr(p: Protocol, child: Bundle, path: Path, i: int, n: int, tasks: list
     if i + 1 == n and val.exists():
         rec = json.loads(val.read_text())
         return {t: rec["per_task"][t]["per_seed"][str(EVAL_SEED)] for t in tasks}
-    if i + 1 not in eval_stages:
+    where = path.parent / f"diag-stage{i + 1}"
+    if i + 1 not in eval_stages and not where.exists():  # an evaluation made before is always used
         return {}
-    ev = p.evaluate(child, path.parent / f"diag-stage{i + 1}", tasks, [EVAL_SEED], EVAL_EPISODES, seq)
+    ev = p.evaluate(child, where, tasks, [EVAL_SEED], EVAL_EPISODES, seq)
     return {t: ev["per_task"][t]["sr"] for t in tasks}
 
 
