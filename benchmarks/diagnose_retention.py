@@ -65,17 +65,21 @@ def stage_sr(p: Protocol, child: Bundle, path: Path, i: int, n: int, tasks: list
     return {t: ev["per_task"][t]["sr"] for t in tasks}
 
 
-def diagnose(p: Protocol, seq: list[str], label: str, seed: int, eval_stages: set[int]) -> dict[str, Any]:
+def diagnose(p: Protocol, seq: list[str], label: str, seed: int, eval_stages: set[int], seq_name: str = "A") -> dict[str, Any]:
     method = SETTINGS[label][0]
     estimator = getattr(METHODS[method], "estimator", None) or "empirical"
     pre = p.pretrained(estimator)
-    paths = p.train(label, "A", seq, seed)
+    paths = p.train(label, seq_name, seq, seed)
     tasks = [*PRETRAIN_TASKS, *seq]
     keys = list(pre.importance)
     m = pre.task_count.total
     fj = per_task_fisher(p, pre, estimator)
-    base_eval = p.evaluate(p.pretrained("empirical"), p.root / "runs" / "A" / "pretrained" / "diag", tasks, [EVAL_SEED], EVAL_EPISODES, seq)
-    base_sr = {t: base_eval["per_task"][t]["sr"] for t in tasks}
+    base_dir = p.root / "runs" / seq_name / "pretrained" / "diag"
+    if eval_stages or base_dir.exists():
+        base_eval = p.evaluate(p.pretrained("empirical"), base_dir, tasks, [EVAL_SEED], EVAL_EPISODES, seq)
+        base_sr = {t: base_eval["per_task"][t]["sr"] for t in tasks}
+    else:  # no evaluation at all (--eval-stages ""): importance and drift only
+        base_sr = {t: None for t in tasks}
     parent, stages = pre, []
     for i, path in enumerate(paths):
         child = Bundle.load(path)
@@ -95,7 +99,7 @@ def diagnose(p: Protocol, seq: list[str], label: str, seed: int, eval_stages: se
             f = flat(fj[t], keys)
             after = sr_after.get(t)
             per_task.append({"task": t, "sr_before": base_sr[t], "sr_after": after,
-                             "forgetting": None if after is None else base_sr[t] - after,
+                             "forgetting": None if after is None or base_sr[t] is None else base_sr[t] - after,
                              # Ω̄ᵢ₋₁ = (1/(m+i−1)) Σ over learned tasks; task j's part of its mass:
                              "share_of_prior": float(f.sum() / (m + i) / ob.sum()),
                              "anchored_fraction": float((w * f).sum() / f.sum())})
@@ -108,7 +112,7 @@ def diagnose(p: Protocol, seq: list[str], label: str, seed: int, eval_stages: se
                        "pretrain_sr_after": float(np.mean([sr_after[t] for t in PRETRAIN_TASKS])) if sr_after else None,
                        "new_sr_after": {t: sr_after[t] for t in seq[: i + 1]} if sr_after else None})
         parent = child
-    return {"label": label, "estimator": estimator, "seed": seed, "pretrain_sr_before": float(np.mean([base_sr[t] for t in PRETRAIN_TASKS])), "stages": stages}
+    return {"label": label, "estimator": estimator, "seed": seed, "pretrain_sr_before": None if base_sr[PRETRAIN_TASKS[0]] is None else float(np.mean([base_sr[t] for t in PRETRAIN_TASKS])), "stages": stages}
 
 
 def plot(res: list[dict[str, Any]], out: Path) -> None:
@@ -189,9 +193,10 @@ def main() -> None:
     ap.add_argument("--eval-stages", default="1", help="stages to evaluate besides the last (which reuses the validation episodes)")
     args = ap.parse_args()
     eval_stages = {int(x) for x in args.eval_stages.split(",") if x.strip()}
+    args.out.mkdir(parents=True, exist_ok=True)
     p = Protocol(args.root, args.out)
     seq = p.sequences()[args.sequence]
-    res = [diagnose(p, seq, lab.strip(), args.seed, eval_stages) for lab in args.labels.split(",") if lab.strip()]
+    res = [diagnose(p, seq, lab.strip(), args.seed, eval_stages, args.sequence) for lab in args.labels.split(",") if lab.strip()]
     slim = [{**r, "stages": [{**s, "curve": s["curve"][::10]} for s in r["stages"]]} for r in res]
     (args.out / "diagnosis.json").write_text(json.dumps(slim, indent=1))
     plot(res, args.out)
