@@ -93,6 +93,7 @@ def pretrain(
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-3,
     hidden: Annotated[Optional[str], typer.Option(help="Hidden layer widths, e.g. 256,256 (default: the family's).")] = None,
     fisher_batches: Annotated[int, typer.Option(help="N_B per task for Ω̄₀.")] = 50,
+    estimator: Annotated[str, typer.Option(help="Importance estimator for Ω̄₀: empirical or expected (actions sampled from the policy).")] = "empirical",
     seed: Annotated[int, typer.Option(help="Training seed.")] = 0,
     log_to: Annotated[Optional[str], typer.Option("--log-to", metavar="tensorboard|wandb", help="Also log metrics to TensorBoard (OUT.tb) or W&B.")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle.")] = False,
@@ -119,7 +120,7 @@ def pretrain(
                 sets.append(cached_demos(s, t, cache / t, episodes, demo_seed, make_progress=lambda t=t: stage(f"demos {t}", episodes)))
             demos = concat_demos(sets)
         bar = stage("pretrain (multi-task BC)", steps)
-        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, seed=seed)
+        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, estimator=estimator, seed=seed)
         bundle = run_pretrain(
             demos, out=out, config=cfg, overwrite=overwrite, tasks=wanted if data is not None else None,
             policy_config={"hidden": [int(h) for h in hidden.split(",")]} if hidden else None,
@@ -229,7 +230,7 @@ def quickstart(
     overwrite: Annotated[bool, typer.Option(help="Retrain bundles that already exist in OUT (demos are reused).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
-    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft and sambar → evaluate → compare."""
+    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."""
     from dataclasses import replace
 
     from sambar_artifacts import quickstart as qs

@@ -23,7 +23,7 @@ _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
     "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
 ) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
-_STRATEGY_HELP = "none, or under torchrun: ddp or fsdp."
+_STRATEGY_HELP = "none; torchrun: ddp, fsdp."
 
 
 @app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
@@ -35,9 +35,10 @@ def fisher(
     batches: Annotated[int, typer.Option("--batches", help="N_B, the number of minibatches.")] = 50,
     batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
     granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
+    estimator: Annotated[str, typer.Option(help="Importance estimator: empirical (Algorithm 1: demonstrated actions) or expected (actions sampled from the policy).")] = "empirical",
     seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
     device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast (Ω stays fp32).")] = "fp32",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast.")] = "fp32",
     num_workers: Annotated[int, typer.Option(help="Threads gathering each minibatch.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
@@ -50,7 +51,7 @@ def fisher(
 
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
-    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, seed=seed, device=device, precision=precision, num_workers=num_workers)
+    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, estimator=estimator, seed=seed, device=device, precision=precision, num_workers=num_workers)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
     with StepProgress(f"importance of {data.name}", batches, enabled=progress and main) as bar:
         omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, trust_remote_code=trust_remote_code,
@@ -60,7 +61,7 @@ def fisher(
     save_importance(out, omega, prov)
     total = sum(float(v.sum()) for v in omega.values())
     count = sum(v.numel() for v in omega.values())
-    console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
+    console.print(f"[green]wrote[/] {out}: Ω over {len(omega)} tensors, mean {total / max(count, 1):.3g} ({prov['estimator']}, {prov['granularity']}, {batches}×{prov['batch_size']})", highlight=False, soft_wrap=True)
 
 
 def _resume_command() -> str:
@@ -89,11 +90,12 @@ def finetune(
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
     weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 0.0,
     fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
-    granularity: Annotated[str, typer.Option(help="Ω granularity: batch or sample.")] = "batch",
+    granularity: Annotated[str, typer.Option(help="Ω: batch or sample.")] = "batch",
+    estimator: Annotated[str, typer.Option(help="Ω: empirical or expected.")] = "empirical",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
     seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
     device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast (Ω stays fp32).")] = "fp32",
+    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast.")] = "fp32",
     num_workers: Annotated[int, typer.Option(help="Threads gathering each minibatch.")] = 0,
     grad_accum: Annotated[int, typer.Option(help="Minibatches per optimizer step.")] = 1,
     grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
@@ -121,7 +123,7 @@ def finetune(
     params = split_known(method, get_method_class(method).params(), method_params or {})
     cfg = TrainConfig(
         steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
-        fisher_batches=fisher_batches, granularity=granularity, checkpoint_every=checkpoint_every,
+        fisher_batches=fisher_batches, granularity=granularity, estimator=estimator, checkpoint_every=checkpoint_every,
         device=device, precision=precision, grad_accum=grad_accum, num_workers=num_workers,
     )
     kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,

@@ -23,6 +23,7 @@ from .atomic import locks_output
 from .bundle import Bundle, TaskCount, task_entry
 from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
+from .estimators import PROVENANCE_NAMES, estimator_of, loss_for
 from .importance import accumulate_importance, estimate_importance
 from .methods import Method, get_method
 from .policies import FrameBatches, PolicyFamily, PolicyFeature, build_policy, get_family, load_policy, threads_for
@@ -39,13 +40,14 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]
 
 
 def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig, progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
-    """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with the family's BC loss, model in train mode."""
+    """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with ``cfg.estimator`` (the BC loss by default), model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        loss = hardware.with_autocast(family.loss, cfg.device, cfg.precision)
+        loss = hardware.with_autocast(loss_for(family, cfg.estimator, seed=cfg.seed + 2_000_003), cfg.device, cfg.precision)
         # Per-sample losses only where a batch couples its samples (batch norm): elsewhere the
         # layer-wise hooks of estimate_importance are exact and far faster.
-        per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision) if family.samples_interact else None
+        interact = family.samples_interact and cfg.estimator == "empirical"
+        per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision) if interact else None
         return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress, per_sample_loss_fn=per_sample)
 
 
@@ -53,6 +55,7 @@ def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:
     """Importance provenance fields for a bundle written by this module."""
     return {
         "granularity": cfg.granularity,
+        "estimator": PROVENANCE_NAMES[cfg.estimator],
         "batch_size": cfg.fisher_batch_size or cfg.batch_size,
         "num_batches": cfg.fisher_batches,
         "loss": family.loss_name,
@@ -123,6 +126,7 @@ class _Prepared:
     out: Path
     ckpt: Path
     fields: dict[str, Any]
+    config: TrainConfig
 
 
 def _prepare(bundle, demos, *, task, out, instruction, method, method_params, config, replay, allow_repeat, overwrite, resume, restart, allow_task_mismatch, trust_remote_code=False) -> _Prepared:
@@ -144,6 +148,11 @@ def _prepare(bundle, demos, *, task, out, instruction, method, method_params, co
         raise SambarError(f"--task: {task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
     if m.needs_importance and parent.importance is None:
         raise TrainingError(f"--method {method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
+    if m.estimator:  # a method that fixes its importance estimator (sambar-xf)
+        config = dataclasses.replace(config, estimator=m.estimator)
+    recorded = estimator_of(parent.manifest.importance_provenance) if parent.importance is not None else None
+    if recorded is not None and recorded != config.estimator:
+        raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {recorded!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
     if m.needs_replay and replay is None:
         raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
     demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
@@ -165,7 +174,7 @@ def _prepare(bundle, demos, *, task, out, instruction, method, method_params, co
         **{(k if k not in config_fields else f"method.{k}"): v for k, v in hyper.items()},
         **config_fields, "replay": replay_set.sha256 if replay_set else None,
     }
-    return _Prepared(parent, demo_set, replay_set, m, instruction, out, ckpt, fields)
+    return _Prepared(parent, demo_set, replay_set, m, instruction, out, ckpt, fields, config)
 
 
 def plan_finetune(
@@ -276,7 +285,7 @@ def finetune(
     p = _prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params,
                  config=config, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,
                  allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
-    parent, demo_set, replay_set, m, instruction, out, ckpt = p.parent, p.demo_set, p.replay_set, p.method, p.instruction, p.out, p.ckpt
+    parent, demo_set, replay_set, m, instruction, out, ckpt, config = p.parent, p.demo_set, p.replay_set, p.method, p.instruction, p.out, p.ckpt, p.config
     if restart and ckpt.exists():
         shutil.rmtree(ckpt)
     family, model = load_policy(parent, trust_remote_code=trust_remote_code)

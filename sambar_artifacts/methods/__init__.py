@@ -16,10 +16,10 @@ from .base import COUNT_WEIGHTED_MEAN, CoTrain, Method, SFT
 from .lora import LoRA
 from .penalties import EWC, L2
 from .retain import Retain
-from .sambar import SambarMethod, SambarNorm, SambarNormPost, SambarPost, SambarUniform
+from .sambar import SambarExpected, SambarMethod, SambarNorm, SambarNormPost, SambarPost, SambarUniform
 
 METHODS: Registry[type[Method]] = Registry("method", METHOD_ENTRY_POINT_GROUP)
-for _cls in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain):
+for _cls in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain, SambarExpected):
     METHODS.register()(_cls)
 
 
@@ -61,5 +61,5 @@ def methods_markdown() -> str:
 __all__ = [
     "methods_markdown",
     "COUNT_WEIGHTED_MEAN", "METHODS", "Method", "get_method", "get_method_class",
-    "SFT", "L2", "EWC", "SambarMethod", "SambarUniform", "SambarNorm", "SambarPost", "SambarNormPost", "LoRA", "Retain", "CoTrain",
+    "SFT", "L2", "EWC", "SambarExpected", "SambarMethod", "SambarUniform", "SambarNorm", "SambarPost", "SambarNormPost", "LoRA", "Retain", "CoTrain",
 ]

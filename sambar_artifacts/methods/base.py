@@ -48,6 +48,8 @@ class Method:
     needs_importance: ClassVar[bool] = False
     needs_replay: ClassVar[bool] = False
     statistics_rule: ClassVar[str] = COUNT_WEIGHTED_MEAN
+    # An importance estimator the method requires (sambar_artifacts.estimators), or None: the stage's.
+    estimator: ClassVar[str | None] = None
 
     def __post_init__(self) -> None:
         check_declared(self)

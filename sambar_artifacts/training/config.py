@@ -24,6 +24,8 @@ class TrainConfig:
         fisher_batches: N_B, minibatches for the importance estimate.
         fisher_batch_size: Their size (default: ``batch_size``).
         granularity: ``batch`` (Algorithm 1) or ``sample`` (eq. 10).
+        estimator: ``empirical`` (Algorithm 1: the demonstrated actions) or ``expected`` (the
+            policy's own sampled actions); see :mod:`sambar_artifacts.estimators`.
         checkpoint_every: Save a resumable checkpoint every N steps (0: never).
         log_every: Metrics line every N steps.
         threads: torch intra-op threads while training; ``None`` picks 1 for small models
@@ -40,6 +42,7 @@ class TrainConfig:
     fisher_batches: int = 50
     fisher_batch_size: int | None = None
     granularity: str = "batch"
+    estimator: str = "empirical"
     checkpoint_every: int = 0
     log_every: int = 50
     threads: int | None = None
@@ -63,5 +66,8 @@ class TrainConfig:
             raise TrainingError(f"--lr must be > 0, got {self.lr}")
         if self.granularity not in ("batch", "sample"):
             raise TrainingError(f"--granularity must be 'batch' or 'sample', got {self.granularity!r}")
+        from ..estimators import check_estimator
+
+        check_estimator(self.estimator)
         if self.checkpoint_every < 0:
             raise TrainingError("--checkpoint-every must be >= 0")
