@@ -22,7 +22,7 @@ import json
 import time
 from pathlib import Path
 
-from sambar_artifacts.bench import Bench, BenchConfig
+from sambar_artifacts.experiments.paper import Bench, BenchConfig
 from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.finetune import finetune
 from sambar_artifacts.retention import evaluate_bundle

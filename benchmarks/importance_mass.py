@@ -20,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sambar_artifacts.bench import Bench, BenchConfig
+from sambar_artifacts.experiments.paper import Bench, BenchConfig
 from sambar_artifacts.bundle import Bundle
 
 

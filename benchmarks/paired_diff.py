@@ -2,7 +2,7 @@
 
 Run s of every method shares its minibatch seed and its evaluation seed (goal layouts), so the
 per-run difference A(s) − B(s) removes the layout noise the two share; its Student-t 95% CI is
-over runs (``sambar_artifacts.bench.paired_differences``, which the bench also writes into
+over runs (``sambar_artifacts.experiments.paper.paired_differences``, which the bench also writes into
 results.md against ``sambar``). Prints a markdown table against any reference.
 
 Usage: python benchmarks/paired_diff.py RESULTS_JSON BASE OTHER [OTHER ...]
@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 
-from sambar_artifacts.bench import paired_differences
+from sambar_artifacts.experiments.paper import paired_differences
 
 
 def main() -> None:

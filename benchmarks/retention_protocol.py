@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from sambar_artifacts.bench import paired_differences
+from sambar_artifacts.experiments.paper import paired_differences
 from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.demos import DemoSet, concat_demos
 from sambar_artifacts.evaluate import mean_ci

@@ -42,7 +42,7 @@ def _config(
     suite: Optional[str] = None,
     demos: Optional[Path] = None,
 ) -> Any:
-    from sambar_artifacts import bench
+    from sambar_artifacts.experiments import paper as bench
 
     if config_file is not None:
         try:
@@ -96,7 +96,7 @@ def _config(
 
 
 def _run(out: Path, cfg: Any, progress: bool) -> None:
-    from sambar_artifacts import bench
+    from sambar_artifacts.experiments import paper as bench
 
     stage, close = _stage_bars(progress)
     try:

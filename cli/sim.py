@@ -233,7 +233,7 @@ def quickstart(
     """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."""
     from dataclasses import replace
 
-    from sambar_artifacts import quickstart as qs
+    from sambar_artifacts.experiments import quickstart as qs
 
     cfg = qs.QuickstartConfig()
     if pretrain_tasks:

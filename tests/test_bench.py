@@ -13,7 +13,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from sambar_artifacts.bench import parse_method
+from sambar_artifacts.experiments.paper import parse_method
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.methods import METHODS, get_method
 from sambar_artifacts.policies import FeatureType, PolicyFeature, get_family
@@ -123,7 +123,7 @@ def test_paired_runs_pool_one_value_per_training_seed(tmp_path):
     pytest.importorskip("metaworld")
     import dataclasses
 
-    from sambar_artifacts import bench
+    from sambar_artifacts.experiments import paper as bench
     from sambar_artifacts.finetune import TrainConfig
 
     cfg = bench.quick_config(

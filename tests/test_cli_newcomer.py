@@ -342,7 +342,7 @@ def test_eval_plot_legend_covers_no_bar_and_parent_is_beside_the_child():
 def test_quickstart_summary_error_bars_are_clipped(tmp_path, monkeypatch):
     from matplotlib.figure import Figure
 
-    from sambar_artifacts import quickstart as qs
+    from sambar_artifacts.experiments import quickstart as qs
 
     figs = []
     real = Figure.savefig
@@ -358,7 +358,7 @@ def test_quickstart_summary_error_bars_are_clipped(tmp_path, monkeypatch):
 
 def test_quickstart_uses_the_declared_rho():
     from sambar_artifacts.methods import METHODS
-    from sambar_artifacts.quickstart import QuickstartConfig
+    from sambar_artifacts.experiments.quickstart import QuickstartConfig
 
     assert QuickstartConfig().rho == METHODS.get("sambar").params()["rho"].default == 0.02
 

@@ -39,18 +39,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .bundle import Bundle
-from .demos import DemoSet, concat_demos, load_demos
-from .errors import SambarError
-from .evaluate import mean_ci, result_record
-from .finetune import TrainConfig, finetune, pretrain
-from .constants import MANIFEST_NAME
-from .methods import METHODS
-from .params import split_known
-from .retention import evaluate_bundle
-from .sim import cached_demos, demo_generation, get_suite
-from .spec import canonical_json
+from .. import __version__
+from ..bundle import Bundle
+from ..demos import DemoSet, concat_demos, load_demos
+from ..errors import SambarError
+from ..evaluate import mean_ci, result_record
+from ..finetune import TrainConfig, finetune, pretrain
+from ..constants import MANIFEST_NAME
+from ..methods import METHODS
+from ..params import split_known
+from ..retention import evaluate_bundle
+from ..sim import cached_demos, demo_generation, get_suite
+from ..spec import canonical_json
 
 # Held-out Meta-World tasks (not in MT10) whose scripted experts succeeded on 50/50 demo goals.
 DEFAULT_SEQUENCE = ("faucet-open-v3", "handle-press-v3", "door-unlock-v3")

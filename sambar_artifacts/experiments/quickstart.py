@@ -14,12 +14,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .bundle import Bundle
-from .demos import DemoSet, concat_demos
-from .finetune import TrainConfig, finetune, pretrain
-from .methods import METHODS
-from .retention import evaluate_bundle
-from .sim import cached_demos
+from ..bundle import Bundle
+from ..demos import DemoSet, concat_demos
+from ..finetune import TrainConfig, finetune, pretrain
+from ..methods import METHODS
+from ..retention import evaluate_bundle
+from ..sim import cached_demos
 
 # Chosen so that the whole run fits in ~10 minutes on 2 CPU cores; see docs/quickstart.md.
 PRETRAIN_TASKS = ("reach-v3", "push-v3", "drawer-open-v3", "button-press-topdown-v3", "window-open-v3")
