@@ -13,7 +13,7 @@ from sambar_artifacts.demos import write_demos
 from sambar_artifacts.errors import TrainingError
 from sambar_artifacts.estimators import estimate, estimator_of
 from sambar_artifacts.finetune import TrainConfig, finetune, pretrain
-from sambar_artifacts.policies import get_family
+from sambar_artifacts.policies import FeatureType, PolicyFeature, get_family
 from sambar_cli.main import app
 
 from .factories import synthetic_demos
@@ -29,7 +29,8 @@ def _total(omega: dict[str, torch.Tensor]) -> float:
 def family_and_model():
     family = get_family("mlp-gaussian")
     torch.manual_seed(0)
-    return family, family.build(family.default_config(6, 2, text_dim=8, hidden=[16, 16]))
+    features = {"observation.state": PolicyFeature(FeatureType.STATE, (6,)), "action": PolicyFeature(FeatureType.ACTION, (2,))}
+    return family, family.build(family.default_config(features, text_dim=8, hidden=[16, 16]))
 
 
 def _optimum_batches(family, model, n_batches=3, n=16):
@@ -43,7 +44,7 @@ def _optimum_batches(family, model, n_batches=3, n=16):
         with torch.no_grad():
             mean, log_std = model(obs, text)
         std = log_std.exp()
-        out.append({"obs": torch.cat([obs, obs]), "text": torch.cat([text, text]), "action": torch.cat([mean + std, mean - std])})
+        out.append({"observation.state": torch.cat([obs, obs]), "text": torch.cat([text, text]), "action": torch.cat([mean + std, mean - std])})
     return out
 
 
