@@ -220,8 +220,8 @@ class Protocol:
                 "new": {t: rec["per_task"][t]["sr"] for t in seq}, "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
                 "per_task": {t: v["sr"] for t, v in rec["per_task"].items()}, "seconds": round(seconds, 1)}
 
-    def table(self) -> None:
-        rows = self._rows("report.jsonl")
+    def table(self, runs: list[int] | None = None, name: str = "report") -> None:
+        rows = [r for r in self._rows("report.jsonl") if runs is None or r["run"] in runs]
         out_md, out_json = [], {}
         for seq_name in sorted({r["sequence_name"] for r in rows}):
             rs = [r for r in rows if r["sequence_name"] == seq_name]
@@ -256,8 +256,8 @@ class Protocol:
                 for m, d in paired["differences"].items():
                     out_md.append(f"| {m} | {100 * d['mean']:+.1f} ± {100 * d['ci']:.1f} | {', '.join(f'{100 * x:+.1f}' for x in d['per_run'])} |")
             out_md.append("")
-        (self.docs / "report.md").write_text("\n".join(out_md))
-        (self.docs / "report.json").write_text(json.dumps(out_json, indent=2))
+        (self.docs / f"{name}.md").write_text("\n".join(out_md))
+        (self.docs / f"{name}.json").write_text(json.dumps(out_json, indent=2))
         print("\n".join(out_md))
 
     # ------------------------------------------------------------------ jsonl
@@ -287,7 +287,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--only", default="", help="comma-separated setting labels")
     ap.add_argument("--sequences", default="B,C")
     ap.add_argument("--runs", default=",".join(map(str, REPORT_RUNS)))
+    ap.add_argument("--name", default="report", help="table: output name (report.md / .json)")
     args = ap.parse_args(argv)
+    args.runs_given = "--runs" in (argv if argv is not None else sys.argv)
     p = Protocol(args.root, args.docs)
     labels = [s.strip() for s in args.only.split(",") if s.strip()] or list(SETTINGS)
     unknown = [lab for lab in labels if lab not in SETTINGS]
@@ -302,7 +304,8 @@ def main(argv: list[str] | None = None) -> None:
     elif args.step == "report":
         p.report(labels, [s.strip() for s in args.sequences.split(",")], [int(r) for r in args.runs.split(",")])
     else:
-        p.table()
+        runs = [int(r) for r in args.runs.split(",")] if args.runs_given else None
+        p.table(runs, args.name)
 
 
 if __name__ == "__main__":
