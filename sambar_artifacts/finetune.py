@@ -212,10 +212,10 @@ def plan_finetune(
                   "episodes": p.demo_set.num_episodes, "frames": p.demo_set.num_frames},
         "task": {"name": task, "instruction": p.instruction},
         "method": {"name": method, **_jsonable(p.method.hyperparameters())},
-        "config": dataclasses.asdict(config),
+        "config": dataclasses.asdict(p.config),  # as the method resolved it (sambar-xf fixes the estimator)
         "replay": str(replay) if p.replay_set is not None and not isinstance(replay, DemoSet) else None,
         "writes": {"bundle": str(p.out), "metrics": str(p.out.parent / f"{p.out.name}.metrics.jsonl"),
-                   "checkpoint": str(p.ckpt) if (config.checkpoint_every or resume) else None},
+                   "checkpoint": str(p.ckpt) if (p.config.checkpoint_every or resume) else None},
         "resume_from_step": checkpoint_step(p.ckpt) if resume else None,
         "result_tasks": f"{tc.pretrain} + {tc.finetune + 1}",
     }
