@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -41,7 +42,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
 @app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors -o bundle", "sambar init ckpt-dir --tasks tasks.yaml --family mlp-gaussian -o bundle"))
 @handle_errors
 def init(
-    checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, or a directory with model.safetensors or a sharded index.")],
+    checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, a directory with model.safetensors or a sharded index, or a Hub repo ORG/NAME[@REV].")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The bundle directory to write.")],
     importance: Annotated[Optional[Path], typer.Option(help="Ω̄ as a safetensors file keyed like the weights (float32).")] = None,
     tasks: Annotated[Optional[Path], typer.Option(help="Task list (JSON/YAML): [{name, instruction, role}] or {name: instruction}.")] = None,
@@ -60,6 +61,12 @@ def init(
 def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite) -> None:
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    source = None
+    if not checkpoint.exists() and re.fullmatch(r"[\w.-]+/[\w.-]+(@[\w./-]+)?", str(checkpoint)):
+        from sambar_artifacts import hub
+
+        source = str(checkpoint)
+        checkpoint = hub.fetch_checkpoint(source)  # configs and safetensors only, at one commit
     weights = open_checkpoint(checkpoint)
     cfg = _read_json_arg(config, "--config")
     from sambar_artifacts.policies import lerobot as lerobot_family
@@ -92,7 +99,7 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
         provenance=prov,
         tasks=ledger,
         task_count=TaskCount(m, n),
-        operation={"kind": "init", "params": {"checkpoint": str(checkpoint), "importance": str(importance) if importance else None}},
+        operation={"kind": "init", "params": {"checkpoint": source or str(checkpoint), "importance": str(importance) if importance else None}},
     )
     bundle.save(out, overwrite=overwrite, max_shard_bytes=parse_size(max_shard_size))
     console.print(f"[green]wrote[/] {out} ({bundle.content_id})", soft_wrap=True, highlight=False)

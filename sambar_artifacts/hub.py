@@ -367,6 +367,53 @@ def _download(repo_id: str, filename: str, revision: str | None, *, token: str |
     )
 
 
+# What a checkpoint repo may give `sambar init`: configs, weights, processor states, the card.
+# Nothing else is fetched (no pickled .bin/.pt, no code: nothing in it is imported or run).
+CHECKPOINT_SUFFIXES = (".json", ".safetensors", ".md")
+
+
+def fetch_checkpoint(
+    ref: str,
+    revision: str | None = None,
+    *,
+    token: str | bool | None = None,
+    endpoint: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> Path:
+    """A model repo's checkpoint folder (e.g. LeRobot's ``save_pretrained`` layout) from the Hub cache.
+
+    Only the top-level ``.json``, ``.safetensors`` and ``.md`` files are downloaded, at one commit.
+
+    Args:
+        ref: ``ORG/NAME`` or ``ORG/NAME@REVISION``.
+        revision: Branch, tag or commit, when ``ref`` names none (default ``main``).
+
+    Returns:
+        The local snapshot directory holding those files.
+
+    Raises:
+        HubError: Bad repo id, unknown repo or revision, refused token, network errors, or a
+            repo with no safetensors weights (a pickled checkpoint is never loaded).
+    """
+    repo_id, rev = parse_repo_ref(ref)
+    rev = revision or rev
+    commit = _resolve_online(repo_id, rev, token, endpoint, action="fetch the checkpoint") or rev
+    with _hub_errors(repo_id, rev, "list the checkpoint"):
+        from huggingface_hub.hf_api import RepoFile
+
+        names = sorted(f.path for f in _api(token, endpoint).list_repo_tree(repo_id, revision=commit) if isinstance(f, RepoFile))
+    wanted = [n for n in names if "/" not in n and n.endswith(CHECKPOINT_SUFFIXES)]
+    if not any(n.endswith(".safetensors") for n in wanted):
+        pickles = [n for n in names if n.endswith((".bin", ".pt", ".pth", ".pkl", ".ckpt"))]
+        hint = f" (it has {pickles[0]}: pickled checkpoints are never loaded)" if pickles else ""
+        raise HubError(f"{repo_id}: no .safetensors weights at the top of the repo{hint}")
+    paths = []
+    with _hub_errors(repo_id, rev, "download the checkpoint"):
+        for name in wanted:
+            paths.append(Path(_download(repo_id, name, commit, token=token, endpoint=endpoint, cache_dir=cache_dir)))
+    return paths[0].parent
+
+
 def default_pull_dir(repo_id: str, commit: str) -> Path:
     """Where :func:`pull` puts a bundle when no directory is given: under ``HF_HOME``, per commit."""
     from huggingface_hub import constants

@@ -388,3 +388,33 @@ print(json.dumps({"lazy": lazy, "runs": [[r.exit_code, r.stdout, r.stderr] for r
     assert "not in the local cache" in stderr2 and stderr2.strip().count("\n") == 0
     assert not (tmp_path / "nothing").exists()
     assert sambar_hub.check_repo_id("org/name") == "org/name"
+
+
+def test_init_from_a_hub_checkpoint_repo_fetches_configs_and_safetensors_only(hub, hub_repo_id, tmp_path) -> None:
+    """`sambar init ORG/NAME` (a LeRobot-style save_pretrained folder on the Hub): no pickle is fetched."""
+    import json as _json
+
+    from huggingface_hub import HfApi
+    from safetensors.torch import save_file
+    from typer.testing import CliRunner
+
+    from sambar_cli.main import app
+
+    folder = tmp_path / "ckpt"
+    folder.mkdir()
+    sd = {"layer.weight": torch.randn(3, 4), "layer.bias": torch.randn(3)}
+    save_file(sd, str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(_json.dumps({"hidden": 3}))
+    (folder / "optimizer.bin").write_bytes(b"not a pickle we will ever open")
+    api = HfApi(endpoint=hub.url, token=hub.token)
+    api.create_repo(hub_repo_id)
+    api.upload_folder(repo_id=hub_repo_id, folder_path=str(folder))
+    local = sambar_hub.fetch_checkpoint(hub_repo_id, endpoint=hub.url, token=hub.token, cache_dir=tmp_path / "cache")
+    assert sorted(p.name for p in local.iterdir()) == ["config.json", "model.safetensors"]  # the .bin never came
+    r = CliRunner().invoke(app, ["init", hub_repo_id, "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    b = Bundle.load(tmp_path / "b")
+    assert b.policy["config"] == {"hidden": 3} and torch.equal(b.weights["layer.weight"], sd["layer.weight"])
+    assert b.lineage["operation"]["params"]["checkpoint"] == hub_repo_id
+    r = CliRunner().invoke(app, ["init", hub_repo_id + "-nope", "--out", str(tmp_path / "c")])
+    assert r.exit_code == 1 and "error:" in r.output and not (tmp_path / "c").exists()
