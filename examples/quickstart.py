@@ -44,8 +44,8 @@ def main() -> None:
     cfg = TrainConfig(steps=3000, lr=1e-4, batch_size=64)
     bundles = {"pretrained": pre}
     for method in ("sft", "sambar"):
-        bundles[method] = finetune(pre, sets[new_task], task=new_task, method=method, method_params={"rho": 0.2},
-                                   config=cfg, out=args.out / method, overwrite=True)
+        # Each method's declared defaults (`sambar methods`); sambar's ρ = 0.02 was picked on validation seeds.
+        bundles[method] = finetune(pre, sets[new_task], task=new_task, method=method, config=cfg, out=args.out / method, overwrite=True)
 
     # 4. Evaluate every task; the records go into each bundle's manifest.
     for name, bundle in bundles.items():

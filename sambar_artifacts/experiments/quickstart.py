@@ -83,7 +83,8 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
             bar = stage(f"finetune {cfg.new_task} ({method})", steps)
             tc = TrainConfig(**{**asdict(cfg.finetune), "steps": steps})
             replay = concat_demos(pre_sets) if METHODS[method].needs_replay else None  # cotrain: the old tasks' demos
-            finetune(pre, new_set, task=cfg.new_task, method=method, method_params={"rho": cfg.rho}, config=tc, out=path, overwrite=True,
+            params = {"rho": cfg.rho} if "rho" in METHODS[method].params() else {}  # only methods that declare ρ take it
+            finetune(pre, new_set, task=cfg.new_task, method=method, method_params=params, config=tc, out=path, overwrite=True,
                      replay=replay, progress=lambda s, n, m: bar(s, n))
         bundles[method] = Bundle.load(path)
 
