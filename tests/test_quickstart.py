@@ -1,0 +1,24 @@
+"""The main job, end to end at toy size: demos → pretrain → sft / sambar / cotrain → evaluate → summary."""
+
+from __future__ import annotations
+
+import json
+
+from sambar_artifacts.experiments.quickstart import QuickstartConfig, run
+from sambar_artifacts.finetune import TrainConfig
+
+
+def test_quickstart_runs_every_method_and_writes_the_summary(tmp_path):
+    cfg = QuickstartConfig(
+        pretrain_tasks=("reach-v3",), new_task="drawer-close-v3", demo_episodes=2,
+        pretrain=TrainConfig(steps=30, lr=1e-3, batch_size=32, fisher_batches=2),
+        finetune=TrainConfig(steps=20, lr=1e-4, batch_size=32, fisher_batches=2), sambar_steps=20,
+        eval_episodes=1, eval_seeds=1,
+    )
+    summary = run(tmp_path / "qs", cfg)
+    assert set(summary["results"]) == {"pretrained", "sft", "sambar", "cotrain"}
+    for row in summary["results"].values():
+        assert 0.0 <= row["weighted_avg_sr"]["mean"] <= 1.0
+    written = json.loads((tmp_path / "qs" / "summary.json").read_text())
+    assert set(written["results"]) == set(summary["results"])
+    assert (tmp_path / "qs" / "summary.png").stat().st_size > 0
