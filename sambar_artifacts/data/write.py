@@ -31,7 +31,7 @@ from .layout import (
     STATS_PATH,
     TASKS_PATH,
 )
-from .stats import feature_stats
+from .stats import dataset_stats
 
 
 def _looks_like_dataset(path: Path) -> bool:
@@ -126,11 +126,7 @@ def _info(demo: DemoSet, robot_type: str, extra: dict, where: str) -> str:
         raise DemoError(f"{where}: extra_info is not JSON-serialisable ({exc})") from None
 
 
-def _stat_columns(demo: DemoSet) -> dict[str, np.ndarray]:
-    return {k: demo.column(k) for k in [*demo.feature_keys, "timestamp", *INDEX_FEATURES]}
-
-
-def _episodes_table(demo: DemoSet, columns: dict[str, np.ndarray]) -> pa.Table:
+def _episodes_table(demo: DemoSet, per_ep: list[dict[str, dict[str, list]]]) -> pa.Table:
     """``meta/episodes/...parquet``: one row per episode with its frame range and stats."""
     bounds = demo.episode_bounds
     n = demo.num_episodes
@@ -143,8 +139,7 @@ def _episodes_table(demo: DemoSet, columns: dict[str, np.ndarray]) -> pa.Table:
         "dataset_from_index": bounds[:, 0].tolist(),
         "dataset_to_index": bounds[:, 1].tolist(),
     }
-    per_ep = [{k: feature_stats(v[a:b], nested=False) for k, v in columns.items()} for a, b in bounds.tolist()]
-    for k in columns:
+    for k in per_ep[0]:
         for stat in per_ep[0][k]:
             ep_cols[f"stats/{k}/{stat}"] = [s[k][stat] for s in per_ep]
     ep_cols["meta/episodes/chunk_index"] = [0] * n
@@ -155,7 +150,10 @@ def _episodes_table(demo: DemoSet, columns: dict[str, np.ndarray]) -> pa.Table:
             return pa.list_(pa.string())
         if c.endswith("/count"):
             return pa.list_(pa.int64())
-        return pa.list_(pa.float64()) if c.startswith("stats/") else pa.int64()
+        if c.startswith("stats/"):  # images' stats are (C, 1, 1), as LeRobot writes them
+            depth = np.ndim(ep_cols[c][0])
+            return pa.list_(pa.list_(pa.list_(pa.float64()))) if depth == 3 else pa.list_(pa.float64())
+        return pa.int64()
 
     return pa.table({c: pa.array(v, type=col_type(c)) for c, v in ep_cols.items()})
 
@@ -255,9 +253,9 @@ def write_demos(
     _check_target(path, overwrite)
     demo = gather(episodes, int(fps), where)
     info_text = _info(demo, robot_type, extra, where)
-    columns = _stat_columns(demo)
-    stats = {k: feature_stats(v) for k, v in columns.items()}
-    ep_table = _episodes_table(demo, columns)
+    per_ep, stats = dataset_stats(demo)
+    ep_table = _episodes_table(demo, per_ep)
+    columns = {k: demo.column(k) for k in [*demo.feature_keys, "timestamp", *INDEX_FEATURES]}
     schema = _data_schema(demo)
 
     # The existence/overwrite checks above already ran; atomic_dir swaps the old set out whole.
