@@ -437,34 +437,36 @@ def test_stats_match_lerobot_writer(tmp_path: Path) -> None:
     """The same frames written by LeRobot's writer and by write_demos carry the same stats.
 
     Every entry of meta/stats.json and every per-episode ``stats/...`` column: state, action, a
-    32×32 image, timestamp and the index columns; episodes of 1 frame (no histogram) and of
-    130 frames (images sampled: 100 of them).
+    32×32 image, a 160×300 one (LeRobot subsamples it 2×), timestamp and the index columns;
+    episodes of 1 frame (no histogram for vectors; numpy's float32 sums depend on the memory
+    layout, which differs for one image) and of 104 frames (images sampled: 100 of them).
     """
     import pyarrow.parquet as pq
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from sambar_artifacts.data import EPISODES_PATH, STATS_PATH, Episode, write_demos
 
-    cam, lengths, fps = "observation.images.top", (12, 9, 1, 130), 10
+    cam, wrist, lengths, fps = "observation.images.top", "observation.images.wrist", (12, 9, 1, 104), 10
     rng = np.random.default_rng(3)
     eps = [
         Episode(rng.normal(size=(n, 4)).astype(np.float32), rng.uniform(-1, 1, (n, 3)).astype(np.float32), f"t{e % 2}", f"do task {e % 2}",
-                {cam: rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8)})
+                {cam: rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8), wrist: rng.integers(0, 256, (n, 160, 300, 3), dtype=np.uint8)})
         for e, n in enumerate(lengths)
     ]
     feats = {"observation.state": {"dtype": "float32", "shape": (4,), "names": None}, "action": {"dtype": "float32", "shape": (3,), "names": None},
-             cam: {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channel"]}}
+             cam: {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channel"]},
+             wrist: {"dtype": "image", "shape": (160, 300, 3), "names": ["height", "width", "channel"]}}
     lr = LeRobotDataset.create(repo_id="local/stats", fps=fps, features=feats, root=tmp_path / "lerobot", use_videos=False, robot_type="sawyer")
     for e in eps:
         for t in range(len(e)):
-            lr.add_frame({"observation.state": e.observations[t], "action": e.actions[t], cam: e.features[cam][t], "task": e.instruction})
+            lr.add_frame({"observation.state": e.observations[t], "action": e.actions[t], cam: e.features[cam][t], wrist: e.features[wrist][t], "task": e.instruction})
         lr.save_episode()
     lr.finalize()
     ours = write_demos(tmp_path / "ours", eps, fps=fps)
 
     theirs_json = json.loads((tmp_path / "lerobot" / STATS_PATH).read_text())
     ours_json = json.loads((ours / STATS_PATH).read_text())
-    assert set(ours_json) == set(theirs_json) and {"observation.state", "action", cam, "timestamp", "index"} <= set(theirs_json)
+    assert set(ours_json) == set(theirs_json) and {"observation.state", "action", cam, wrist, "timestamp", "index"} <= set(theirs_json)
     worst = 0.0
     for feat, by_stat in theirs_json.items():
         assert set(ours_json[feat]) == set(by_stat), feat
@@ -478,7 +480,7 @@ def test_stats_match_lerobot_writer(tmp_path: Path) -> None:
 
     theirs_eps, ours_eps = pq.read_table(tmp_path / "lerobot" / EPISODES_PATH), pq.read_table(ours / EPISODES_PATH)
     stat_cols = sorted(c for c in theirs_eps.column_names if c.startswith("stats/"))
-    assert stat_cols == sorted(c for c in ours_eps.column_names if c.startswith("stats/")) and len(stat_cols) == 8 * 10  # 8 features × 10 stats
+    assert stat_cols == sorted(c for c in ours_eps.column_names if c.startswith("stats/")) and len(stat_cols) == 9 * 10  # 9 features × 10 stats
     for c in stat_cols:
         assert ours_eps.schema.field(c).type == theirs_eps.schema.field(c).type, c
         got, want = ours_eps.column(c).to_pylist(), theirs_eps.column(c).to_pylist()
@@ -486,5 +488,6 @@ def test_stats_match_lerobot_writer(tmp_path: Path) -> None:
             assert got == want, c
         np.testing.assert_allclose(np.array(got, dtype=np.float64), np.array(want, dtype=np.float64), rtol=1e-6, atol=0, err_msg=c)
         worst = max(worst, float(np.max(np.abs(np.subtract(got, want, dtype=np.float64)))))
-    assert theirs_eps.column(f"stats/{cam}/count").to_pylist() == [[12], [9], [1], [100]]  # LeRobot samples 100 of 130 frames
+    for key in (cam, wrist):  # LeRobot samples 100 of 104 frames
+        assert theirs_eps.column(f"stats/{key}/count").to_pylist() == [[12], [9], [1], [100]]
     print(f"max |ours - LeRobot| over all stats: {worst:.3g}")

@@ -39,10 +39,12 @@ QUANTILE_KEYS = [f"q{int(q * 100):02d}" for q in QUANTILES]
 # --------------------------------------------------------------------------- one batch of vectors
 
 
-def _quantile_from_histogram(hist: np.ndarray, edges: np.ndarray, target_count: float) -> float:
-    """LeRobot's ``_compute_single_quantile``: interpolate inside the bin that reaches ``target_count``."""
-    cumsum = np.cumsum(hist)
-    idx = np.searchsorted(cumsum, target_count)
+def _quantile_from_histogram(cumsum: np.ndarray, edges: np.ndarray, idx: int, target_count: float) -> float:
+    """LeRobot's ``_compute_single_quantile``: interpolate inside the bin that reaches ``target_count``.
+
+    ``cumsum`` is the histogram's running count and ``idx`` ``searchsorted(cumsum, target_count)``
+    (computed once for all quantiles; the scalar arithmetic, and so its dtype, is LeRobot's).
+    """
     if idx == 0:
         return edges[0]
     if idx >= len(cumsum):
@@ -65,15 +67,17 @@ def _histogram_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
     lo, hi = np.min(batch, axis=0), np.max(batch, axis=0)
     # LeRobot then adds (batch_mean - mean) * 1.0 to these, which is + 0: left out.
     edges = [np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, NUM_QUANTILE_BINS + 1) for i in range(batch.shape[1])]
-    hists = []
+    targets = [q * count for q in QUANTILES]
+    per_dim = []  # (cumsum, searchsorted index of each target) per dimension
     for i in range(batch.shape[1]):
         hist = np.zeros(NUM_QUANTILE_BINS)
         hist += np.histogram(batch[:, i], bins=edges[i])[0]
-        hists.append(hist)
+        cumsum = np.cumsum(hist)
+        per_dim.append((cumsum, np.searchsorted(cumsum, targets).tolist()))
     variance = mean_of_squares - mean**2
     stats = {"min": lo.copy(), "max": hi.copy(), "mean": mean.copy(), "std": np.sqrt(np.maximum(0, variance)), "count": np.array([count])}
-    for q, key in zip(QUANTILES, QUANTILE_KEYS):
-        stats[key] = np.array([_quantile_from_histogram(h, e, q * count) for h, e in zip(hists, edges)])
+    for j, key in enumerate(QUANTILE_KEYS):
+        stats[key] = np.array([_quantile_from_histogram(cs, e, idx[j], targets[j]) for (cs, idx), e in zip(per_dim, edges)])
     return stats
 
 
@@ -127,7 +131,9 @@ def _downsample(images: np.ndarray, target_size: int = 150, max_size_threshold: 
 
 def image_episode_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     """Stats of one episode's uint8 ``(T, H, W, C)`` frames as LeRobot computes them: ``(3, 1, 1)`` in [0, 1]."""
-    sampled = _downsample(_as_rgb_channel_first(np.asarray(images)[sample_indices(len(images))]))
+    # Contiguous, as LeRobot's np.empty buffer: for one frame the reshape below is then a view in
+    # the same (F-like) layout as LeRobot's, and numpy's float32 sums depend on that layout.
+    sampled = np.ascontiguousarray(_downsample(_as_rgb_channel_first(np.asarray(images)[sample_indices(len(images))])))
     n, c = sampled.shape[:2]
     rows = sampled.transpose(0, 2, 3, 1).reshape(-1, c)
     stats = _batch_stats(rows, n)
