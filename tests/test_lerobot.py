@@ -26,13 +26,18 @@ from typer.testing import CliRunner
 from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.policies.lerobot import lerobot_available
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
 HAVE_LEROBOT = lerobot_available()
 if not HAVE_LEROBOT and os.environ.get("SAMBAR_LEROBOT_LANE") == "1":
     raise RuntimeError("SAMBAR_LEROBOT_LANE=1 but lerobot does not import: the LeRobot lane must not skip its tests")
 needs_lerobot = pytest.mark.skipif(not HAVE_LEROBOT, reason="lerobot is not installed (LeRobot lane only: .ci/lerobot-lane.sh, Python 3.12)")
 
 runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def _offline(monkeypatch):
+    """These tests never reach a hub; set per test, so the Hub tests of the same session keep their server."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
 
 
 def sambar(*args: str) -> str:
