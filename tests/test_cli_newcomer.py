@@ -45,7 +45,10 @@ def tty(args: list[str], cols: int = 80, timeout: float = 120, until: callable |
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, cols, 0, 0))
     e = {**os.environ, "COLUMNS": str(cols), "LINES": "50", "TERM": "xterm-256color", **(env or {})}
     e.pop("NO_COLOR", None)
-    p = subprocess.Popen([SAMBAR, *args], stdin=slave, stdout=slave, stderr=slave, env=e, close_fds=True, start_new_session=True)
+    # SIGINT back to its default in the child: a runner started in the background (no job
+    # control) ignores it, and an ignored signal stays ignored across exec.
+    p = subprocess.Popen([SAMBAR, *args], stdin=slave, stdout=slave, stderr=slave, env=e, close_fds=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     os.close(slave)
     chunks, sent, deadline = [], False, time.monotonic() + timeout
     while True:
