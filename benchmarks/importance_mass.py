@@ -11,7 +11,7 @@ estimator (``sambar``: empirical, ``sambar-xf``: expected), on ``--sequence`` (d
 the mean pretraining task's (no training; every drawn sequence).
 
 Usage: python benchmarks/importance_mass.py BENCH_DIR [--method sambar [sambar-post ...]] [--seed 0] [--sweep LABEL ...]
-       python benchmarks/importance_mass.py PROTOCOL_ROOT --protocol --labels sambar "sambar-xf rho=1" [--sequence A] [--at-start]
+       python benchmarks/importance_mass.py PROTOCOL_ROOT --protocol --labels sambar "sambar-xf rho=1" [--sequence A] [--at-start [--granularity sample --fisher-batches 10]]
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def protocol(args: argparse.Namespace) -> dict:
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from retention_protocol import FT_CFG, SETTINGS, Protocol
+    from retention_protocol import FT_CFG, PRETRAIN_TASKS, SETTINGS, Protocol
 
     from sambar_artifacts.finetune import _frame_instructions, load_policy, task_importance
     from sambar_artifacts.methods import METHODS
@@ -67,8 +67,11 @@ def protocol(args: argparse.Namespace) -> dict:
                 om = task_importance(family, model, family.dataset(model, d.observations, d.actions, _frame_instructions(d)), cfg)
                 return sum(float(v.double().sum()) for v in om.values())
 
-            cfg_new = dataclasses.replace(FT_CFG, estimator=est)
-            mean_pre = total(pre)  # Ω̄₀ is the mean of the pretraining tasks' Ω: its mass is the mean task's
+            cfg_new = dataclasses.replace(FT_CFG, estimator=est, granularity=args.granularity, fisher_batches=args.fisher_batches)
+            if args.granularity == "batch" and args.fisher_batches == FT_CFG.fisher_batches:
+                mean_pre = total(pre)  # Ω̄₀ is the mean of the pretraining tasks' Ω: its mass is the mean task's
+            else:  # another estimate than the bundle's Ω̄₀: the pretraining tasks' Ω the same way
+                mean_pre = sum(mass(t, cfg_new) for t in PRETRAIN_TASKS) / len(PRETRAIN_TASKS)
             res["at_start"][est] = {"mean_pretraining_task_mass": mean_pre,
                                     "new_task_mass_over_mean_pretraining_task": {
                                         name: {t: mass(t, cfg_new) / mean_pre for t in seq} for name, seq in seqs.items()}}
@@ -85,6 +88,8 @@ def main() -> None:
     ap.add_argument("--labels", nargs="+", default=["sambar"])
     ap.add_argument("--sequence", default="A")
     ap.add_argument("--at-start", action="store_true")
+    ap.add_argument("--granularity", default="batch", help="--at-start: batch or sample")
+    ap.add_argument("--fisher-batches", type=int, default=50, help="--at-start: N_B")
     args = ap.parse_args()
     if args.protocol:
         print(json.dumps(protocol(args), indent=2))
