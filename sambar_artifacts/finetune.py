@@ -48,7 +48,11 @@ def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, 
         # layer-wise hooks of estimate_importance are exact and far faster.
         interact = family.samples_interact and cfg.estimator == "empirical"
         per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision) if interact else None
-        return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress, per_sample_loss_fn=per_sample)
+        # Where samples interact (or a layer keeps the batch off dim 0, as ACT's transformer does),
+        # the layer hooks do not apply: vmap, or one backward per sample, is exact.
+        sample_method = "vmap" if family.samples_interact else "hooks"
+        return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress,
+                                   per_sample_loss_fn=per_sample, sample_method=sample_method)
 
 
 def provenance(family: PolicyFamily, cfg: TrainConfig) -> dict[str, Any]:

@@ -266,7 +266,9 @@ def test_per_sample_fisher_on_lerobot_batch(tmp_path: Path) -> None:
     batch = family.batches(model, load_demos(demos_dir))[torch.arange(5)]
     assert all(isinstance(v, torch.Tensor) for v in batch.values())  # no 'task'/'info'/'next.reward' left to trip vmap
     model.eval()  # no VAE sampling, no dropout: a deterministic loss, so gradients can be compared
-    omega = estimate_importance(model, family.loss, [batch], granularity="sample")
+    # the library's path for this family (finetune.task_importance): vmap, as its samples may interact
+    assert family.samples_interact
+    omega = estimate_importance(model, family.loss, [batch], granularity="sample", sample_method="vmap")
     expected = {k: torch.zeros_like(p) for k, p in model.named_parameters() if p.requires_grad}
     for j in range(5):
         model.zero_grad()
