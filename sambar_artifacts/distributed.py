@@ -470,6 +470,7 @@ def train_stage(model: nn.Module, loss_fn: LossFn, sampler: Any, method: Any, cf
     split across the ranks, metrics and progress on rank 0, and DCP checkpoints.
     """
     from .finetune import StageResult, threads_for
+    from .training.loop import open_metrics
 
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -478,14 +479,7 @@ def train_stage(model: nn.Module, loss_fn: LossFn, sampler: Any, method: Any, cf
         if checkpoint_dir is None or not (checkpoint_dir / _CKPT_JSON).is_file():
             raise TrainingError(f"--resume: no checkpoint at {checkpoint_dir}")
         start, lines = load_checkpoint(checkpoint_dir, fingerprint, model, opt, method, sampler.generator, env)
-    mfile = None
-    if metrics_path is not None and env.is_main:
-        if resume and metrics_path.exists():
-            kept = metrics_path.read_text().splitlines(keepends=True)[:lines]
-            metrics_path.write_text("".join(kept))
-        elif not resume:
-            metrics_path.write_text("")
-        mfile = open(metrics_path, "a")
+    mfile = open_metrics(metrics_path if env.is_main else None, resume, lines)  # rank 0 alone logs
     model.train()
     t0 = time.perf_counter()
     loss_val = float("nan")

@@ -61,6 +61,19 @@ def train_stage(
         return _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress)
 
 
+def open_metrics(metrics_path: Path | None, resume: bool, lines: int) -> Any:
+    """The metrics JSONL opened for appending: emptied for a new run, cut back to the checkpoint's
+    ``lines`` on resume (so lines logged after the checkpoint are not repeated); None without a path."""
+    if metrics_path is None:
+        return None
+    if resume and metrics_path.exists():
+        kept = metrics_path.read_text().splitlines(keepends=True)[:lines]
+        metrics_path.write_text("".join(kept))
+    elif not resume:
+        metrics_path.write_text("")
+    return open(metrics_path, "a")
+
+
 def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress) -> StageResult:
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, lines = 0, 0
@@ -68,14 +81,7 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
         if checkpoint_dir is None or not (checkpoint_dir / _CKPT_JSON).is_file():
             raise TrainingError(f"--resume: no checkpoint at {checkpoint_dir}")
         start, lines = _load_checkpoint(checkpoint_dir, fingerprint, model, opt, method, sampler)
-    mfile = None
-    if metrics_path is not None:
-        if resume and metrics_path.exists():
-            kept = metrics_path.read_text().splitlines(keepends=True)[:lines]
-            metrics_path.write_text("".join(kept))
-        elif not resume:
-            metrics_path.write_text("")
-        mfile = open(metrics_path, "a")
+    mfile = open_metrics(metrics_path, resume, lines)
     model.train()
     t0 = time.perf_counter()
     loss_val = float("nan")
