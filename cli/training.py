@@ -130,13 +130,14 @@ def finetune(
                   allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
                   trust_remote_code=trust_remote_code)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
-    if strategy == "none":  # the distributed path checks on every rank itself
+    if strategy == "none" or dry_run:  # a torchrun job runs the same checks on every rank itself
         plan = plan_finetune(bundle, data, **kwargs)
         if dry_run:
             import yaml
 
-            console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
-            typer.echo(yaml.safe_dump(plan, sort_keys=False, allow_unicode=True).rstrip())
+            if main:
+                console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
+                typer.echo(yaml.safe_dump(plan if strategy == "none" else {**plan, "strategy": strategy}, sort_keys=False, allow_unicode=True).rstrip())
             return
     logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
     ckpt = checkpoint_path(out)

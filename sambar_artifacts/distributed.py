@@ -57,7 +57,7 @@ import torch.distributed as dist
 from torch import nn
 
 from .atomic import atomic_dir
-from .errors import SambarError, TrainingError
+from .errors import TrainingError
 from .importance import _batch_fisher, _sample_fisher
 
 STRATEGIES = ("none", "ddp", "fsdp")
@@ -305,7 +305,16 @@ def global_norms(metrics: Mapping[str, float], env: DistEnv) -> dict[str, float]
 # --------------------------------------------------------------------------- Fisher
 
 
-def importance_replicated(model: nn.Module, loss_fn: LossFn, batches: Sequence[Batch], env: DistEnv, granularity: str = "batch") -> dict[str, torch.Tensor]:
+def importance_replicated(
+    model: nn.Module,
+    loss_fn: LossFn,
+    batches: Sequence[Batch],
+    env: DistEnv,
+    granularity: str = "batch",
+    *,
+    sample_method: str = "hooks",
+    per_sample_loss_fn: Callable[[nn.Module, Batch], torch.Tensor | None] | None = None,
+) -> dict[str, torch.Tensor]:
     """Ω on a whole (unwrapped) replica: batches dealt round-robin, squares summed per rank, one all_reduce.
 
     Args:
@@ -314,6 +323,9 @@ def importance_replicated(model: nn.Module, loss_fn: LossFn, batches: Sequence[B
         batches: All N_B minibatches (the same list on every rank).
         env: The job.
         granularity: ``batch`` or ``sample``.
+        sample_method: How ``sample`` gets per-sample gradients (as in
+            :func:`~sambar_artifacts.importance.estimate_importance`).
+        per_sample_loss_fn: Per-sample losses for families whose samples interact.
 
     Returns:
         Whole float32 Ω on every rank, keyed like ``model.named_parameters()`` (trainable ones).
@@ -330,7 +342,7 @@ def importance_replicated(model: nn.Module, loss_fn: LossFn, batches: Sequence[B
         if granularity == "batch":
             count = _batch_fisher(model, loss_fn, mine, params, acc, None)
         else:
-            count = _sample_fisher(model, loss_fn, mine, params, acc, None, "hooks")
+            count = _sample_fisher(model, loss_fn, mine, params, acc, None, sample_method, per_sample_loss_fn)
     # Sums of squares, then one reduction and one division: exact up to float32 rounding.
     flat = torch.cat([a.reshape(-1) for a in acc.values()] + [torch.tensor([float(count)], device=env.device)])
     dist.all_reduce(flat)
@@ -380,11 +392,12 @@ def _global_loss(scaled_loss: torch.Tensor, env: DistEnv) -> float:
 
 def task_importance(family: Any, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: Any, env: DistEnv) -> dict[str, torch.Tensor]:
     """Ωᵢ on a whole replica (any strategy; the FSDP batch path is :func:`importance_sharded`)."""
-    from .finetune import importance_batches, threads_for
+    from .finetune import importance_batches, importance_losses, threads_for
 
     model.to(env.device).train()
     with threads_for(model, cfg.threads):
-        return importance_replicated(model, family.loss, importance_batches(data, cfg), env, cfg.granularity)
+        loss, per_sample, sample_method = importance_losses(family, cfg, seed_offset=env.rank)
+        return importance_replicated(model, loss, importance_batches(data, cfg), env, cfg.granularity, sample_method=sample_method, per_sample_loss_fn=per_sample)
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -538,6 +551,7 @@ class DistStage:
         sampler: The single-process minibatch stream (every rank draws it, keeps its slice).
         prior: Ω̄ᵢ₋₁ laid out like the parameters (``None`` without importance).
         omega: Ωᵢ laid out like the parameters (``None`` without importance).
+        config: The TrainConfig in force (a method may fix the estimator, as sambar-xf does).
     """
 
     parent: Any
@@ -551,43 +565,32 @@ class DistStage:
     omega: dict[str, torch.Tensor] | None
     instruction: str
     fingerprint: str
+    config: Any
 
 
-def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str | None, method: str, method_params: Mapping[str, Any] | None, config: Any, env: DistEnv, replay: Any = None, allow_repeat: bool = False, trust_remote_code: bool = False) -> DistStage:
-    """Checks, Ωᵢ (exact, see the module docstring), the wrapped model and the ``start``-ed method on this rank."""
+def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str | None, method: str, method_params: Mapping[str, Any] | None, config: Any, env: DistEnv, replay: Any = None, allow_repeat: bool = False, allow_task_mismatch: bool = False, trust_remote_code: bool = False) -> DistStage:
+    """Checks, Ωᵢ (exact, see the module docstring), the wrapped model and the ``start``-ed method on this rank.
+
+    The input checks are :func:`sambar_artifacts.finetune.finetune`'s own (every rank runs them and
+    fails alike); the checks below them are the ones a torchrun job adds.
+    """
     from . import finetune as ft
-    from .demos import DemoSet, load_demos
     from .methods import Method, get_method
 
-    cfg = config
-    if task in {t["name"] for t in parent.tasks} and not allow_repeat:
-        raise SambarError(f"--task: {task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
-    if instruction is None:
-        if len(set(demo_set.instructions)) != 1:
-            raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
-        instruction = demo_set.instructions[0]
     m = get_method(method, **dict(method_params or {}))
+    p = ft._check_inputs(parent, demo_set, m, Path(), Path(), task=task, instruction=instruction, method=method, config=config, replay=replay,
+                         allow_repeat=allow_repeat, allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
+    parent, demo_set, replay_set, instruction, cfg = p.parent, p.demo_set, p.replay_set, p.instruction, p.config
     _check_method(m, env)
-    if m.needs_importance and parent.importance is None:
-        raise TrainingError(f"--method {method} needs the bundle's importance Ω̄, and {parent.path} has none")
     refits = type(m).update_statistics is not Method.update_statistics
     if env.strategy == "fsdp" and refits and cfg.granularity == "sample":
         raise TrainingError(f"method {method!r} with granularity 'sample' recomputes a per-sample Fisher on the finetuned weights, which strategy 'fsdp' does not hold whole; use granularity 'batch' or strategy 'ddp'")
     if cfg.batch_size < env.world_size:
         raise TrainingError(f"batch_size ({cfg.batch_size}) must be >= the world size ({env.world_size}): every rank needs a slice of each minibatch")
-    replay_set = None
-    if m.needs_replay:
-        if replay is None:
-            raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
-        replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
     family, model = ft.load_policy(parent, trust_remote_code=trust_remote_code)
-    ft.check_demos_fit(family, parent.policy["config"], demo_set)
     torch.manual_seed(cfg.seed)
     data = family.batches(model, demo_set)
-    replay_data = None
-    if replay_set is not None:
-        ft.check_demos_fit(family, parent.policy["config"], replay_set)
-        replay_data = family.batches(model, replay_set)
+    replay_data = family.batches(model, replay_set) if replay_set is not None else None
     prior_full = parent.importance.to_dict() if parent.importance is not None else None
     sharded_fisher = env.strategy == "fsdp" and cfg.granularity == "batch"
     omega = None
@@ -606,7 +609,7 @@ def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str 
     del anchor
     fingerprint = ft._fingerprint(parent.content_id, demo_set.sha256, task, instruction, method, m.hyperparameters(), dataclasses.asdict(cfg), replay_set.sha256 if replay_set else None, "distributed", env.strategy, env.precision)
     sampler = ft.Sampler(data, cfg.batch_size, cfg.seed, replay_data)
-    return DistStage(parent, demo_set, family, wrapped, m, sampler, data, prior, omega, instruction, fingerprint)
+    return DistStage(parent, demo_set, family, wrapped, m, sampler, data, prior, omega, instruction, fingerprint, cfg)
 
 
 def finetune_distributed(
@@ -623,6 +626,8 @@ def finetune_distributed(
     allow_repeat: bool = False,
     overwrite: bool = False,
     resume: bool = False,
+    restart: bool = False,
+    allow_task_mismatch: bool = False,
     progress: Callable[[int, int, dict[str, float]], None] | None = None,
     strategy: str = "ddp",
     precision: str = "fp32",
@@ -634,20 +639,22 @@ def finetune_distributed(
         The saved bundle on rank 0, ``None`` on the other ranks (rank 0 alone writes it).
     """
     from . import finetune as ft
-    from .bundle import Bundle, TaskCount, task_entry
-    from .demos import DemoSet, load_demos
+    from .bundle import TaskCount, task_entry
 
+    cfg = config or ft.TrainConfig()
+    # finetune's own checks, before a process group exists (every rank fails alike, at once).
+    p = ft._prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params, config=cfg,
+                    replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,
+                    allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
     env = init(strategy, precision)
     try:
-        cfg = config or ft.TrainConfig()
-        parent = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-        demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-        out = Path(out)
-        if out.exists() and not overwrite:
-            raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
-        st = prepare_finetune(parent, demo_set, task=task, instruction=instruction, method=method, method_params=method_params, config=cfg, env=env, replay=replay, allow_repeat=allow_repeat, trust_remote_code=trust_remote_code)
+        parent, demo_set, out, ckpt = p.parent, p.demo_set, p.out, p.ckpt
+        if restart and ckpt.exists() and env.is_main:
+            shutil.rmtree(ckpt)
+        st = prepare_finetune(parent, demo_set, task=task, instruction=p.instruction, method=method, method_params=method_params, config=cfg, env=env,
+                              replay=p.replay_set, allow_repeat=allow_repeat, allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
+        cfg = st.config
         m, family = st.method, st.family
-        ckpt = out.parent / f"{out.name}.ckpt"
         if env.is_main:
             out.parent.mkdir(parents=True, exist_ok=True)
         dist.barrier()
@@ -684,14 +691,15 @@ def finetune_distributed(
 
 def _fisher_on_wrapped(family: Any, wrapped: nn.Module, data: Mapping[str, torch.Tensor], cfg: Any, env: DistEnv) -> dict[str, torch.Tensor]:
     """Ω on the wrapped model, laid out like its parameters (FSDP: sharded; DDP: on the module)."""
-    from .finetune import importance_batches, threads_for
+    from .finetune import importance_batches, importance_losses, threads_for
 
     batches = importance_batches(data, cfg)
     wrapped.train()
+    loss, per_sample, sample_method = importance_losses(family, cfg, seed_offset=env.rank)
     with threads_for(inner(wrapped), cfg.threads):
         if env.strategy == "fsdp":
-            return importance_sharded(wrapped, family.loss, batches, env)
-        return importance_replicated(inner(wrapped), family.loss, batches, env, cfg.granularity)
+            return importance_sharded(wrapped, loss, batches, env)
+        return importance_replicated(inner(wrapped), loss, batches, env, cfg.granularity, sample_method=sample_method, per_sample_loss_fn=per_sample)
 
 
 def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy: str = "ddp", precision: str = "fp32", trust_remote_code: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

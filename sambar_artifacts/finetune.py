@@ -39,18 +39,30 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]
 
 
 
+def importance_losses(family: PolicyFamily, cfg: TrainConfig, seed_offset: int = 0) -> tuple[Callable[..., torch.Tensor], Callable[..., torch.Tensor | None] | None, str]:
+    """What Ωᵢ is estimated from, for ``cfg``: (loss, per-sample loss or None, per-sample method).
+
+    One choice for the single-process and the torchrun paths. ``seed_offset`` gives each rank
+    its own action samples under ``estimator='expected'``.
+    """
+    loss = loss_for(family, cfg.estimator, seed=cfg.seed + 2_000_003 + seed_offset)
+    # Per-sample losses only where a batch couples its samples (batch norm): elsewhere the
+    # layer-wise hooks of estimate_importance are exact and far faster.
+    per_sample = family.per_sample_loss if family.samples_interact and cfg.estimator == "empirical" else None
+    # Where samples interact (or a layer keeps the batch off dim 0, as ACT's transformer does),
+    # the layer hooks do not apply: vmap, or one backward per sample, is exact.
+    sample_method = "vmap" if family.samples_interact else "hooks"
+    return loss, per_sample, sample_method
+
+
 def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig, progress: Callable[[int], None] | None = None) -> dict[str, torch.Tensor]:
     """Ωᵢ ← IMPORTANCE(θ*ᵢ₋₁, Dᵢ) with ``cfg.estimator`` (the BC loss by default), model in train mode."""
     model.train()
     with threads_for(model, cfg.threads):
-        loss = hardware.with_autocast(loss_for(family, cfg.estimator, seed=cfg.seed + 2_000_003), cfg.device, cfg.precision)
-        # Per-sample losses only where a batch couples its samples (batch norm): elsewhere the
-        # layer-wise hooks of estimate_importance are exact and far faster.
-        interact = family.samples_interact and cfg.estimator == "empirical"
-        per_sample = hardware.with_autocast(family.per_sample_loss, cfg.device, cfg.precision) if interact else None
-        # Where samples interact (or a layer keeps the batch off dim 0, as ACT's transformer does),
-        # the layer hooks do not apply: vmap, or one backward per sample, is exact.
-        sample_method = "vmap" if family.samples_interact else "hooks"
+        loss, per_sample, sample_method = importance_losses(family, cfg)
+        loss = hardware.with_autocast(loss, cfg.device, cfg.precision)
+        if per_sample is not None:
+            per_sample = hardware.with_autocast(per_sample, cfg.device, cfg.precision)
         return estimate_importance(model, loss, importance_batches(data, cfg), granularity=cfg.granularity, progress=progress,
                                    per_sample_loss_fn=per_sample, sample_method=sample_method)
 
@@ -147,6 +159,12 @@ def _prepare(bundle, demos, *, task, out, instruction, method, method_params, co
         raise TrainingError(f"--resume: no checkpoint at {ckpt}")
     if step is not None and not (resume or restart):
         raise TrainingError(f"{ckpt}: a checkpoint of an interrupted run (step {step}) exists; pass --resume to continue it or --restart to discard it")
+    return _check_inputs(bundle, demos, m, out, ckpt, task=task, instruction=instruction, method=method, config=config, replay=replay,
+                         allow_repeat=allow_repeat, allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
+
+
+def _check_inputs(bundle, demos, m: Method, out: Path, ckpt: Path, *, task, instruction, method, config, replay, allow_repeat, allow_task_mismatch, trust_remote_code) -> _Prepared:
+    """The checks of the inputs (bundle, demos, method, estimator), shared with the torchrun path."""
     parent = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
     if task in {t["name"] for t in parent.tasks} and not allow_repeat:
         raise SambarError(f"--task: {task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
@@ -283,8 +301,8 @@ def finetune(
         distributed.check_strategy(strategy, config.precision)
         return distributed.finetune_distributed(
             bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params, config=config,
-            replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, progress=progress, strategy=strategy, precision=config.precision,
-            trust_remote_code=trust_remote_code,
+            replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
+            progress=progress, strategy=strategy, precision=config.precision, trust_remote_code=trust_remote_code,
         )
     p = _prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params,
                  config=config, replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,

@@ -273,6 +273,13 @@ def test_finetune_dry_run_prints_the_resolved_plan_and_writes_nothing(world, tmp
     assert plan["method"] == {"name": "sambar", "rho": 0.02, "eps": 1e-08, **{k: v for k, v in plan["method"].items() if k not in ("name", "rho", "eps")}}
     assert plan["result_tasks"] == "2 + 1" and plan["config"]["steps"] == 3000
     assert list(tmp_path.iterdir()) == []
+    # Under a strategy too: the checks run (no torchrun environment is needed for a dry run).
+    r = runner.invoke(app, [*_ft(world, tmp_path / "d"), "--dry-run", "--strategy", "ddp"])
+    assert r.exit_code == 0, r.output
+    assert yaml.safe_load(r.output.split("\n", 1)[1])["strategy"] == "ddp"
+    r = runner.invoke(app, [*_ft(world, tmp_path / "d", "--method", "sambar-xf"), "--dry-run", "--strategy", "ddp"])
+    assert r.exit_code == 1 and "only averages importances of one estimator" in r.output, r.output
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_log_to_an_uninstalled_backend_is_a_clear_error_before_work(world, tmp_path):

@@ -70,6 +70,11 @@ def _worker(rank: int, world: int, port: int, root: str) -> None:
                 (root_p / f"fisher-{strategy}-{gran}.json").write_text(json.dumps(prov))
             else:
                 assert omega == {}
+    # The estimator is the config's on every path (the torchrun one once ignored it).
+    omega, prov = D.fisher_distributed(parent, demos, ft.TrainConfig(estimator="expected", **FISHER), strategy="ddp")
+    if rank == 0:
+        save_file(omega, str(root_p / "fisher-ddp-expected.safetensors"))
+        (root_p / "fisher-ddp-expected.json").write_text(json.dumps(prov))
     cfg = ft.TrainConfig(**TRAIN)
     for strategy in ("ddp", "fsdp"):
         env = D.init(strategy)
@@ -126,6 +131,30 @@ def test_fisher_under_ddp_and_fsdp_equals_one_process(world, gran):
         prov = json.loads((world / f"fisher-{strategy}-{gran}.json").read_text())
         assert prov["distributed"] == {"strategy": strategy, "world_size": 2, "nnodes": 1, "backend": "gloo", "precision": "fp32"}
         assert prov["granularity"] == gran and prov["num_batches"] == 5 and prov["batch_size"] == 9
+
+
+def test_expected_fisher_under_ddp_is_the_expected_estimator(world):
+    """Each rank samples its own actions, so it is not one process's draw; it is that estimator, not the BC loss's."""
+    omega = load_file(str(world / "fisher-ddp-expected.safetensors"))
+    empirical = load_file(str(world / "fisher-ddp-batch.safetensors"))
+    single, _ = ft.fisher(world / "pre", world / "new-demos", ft.TrainConfig(estimator="expected", **FISHER))
+    assert json.loads((world / "fisher-ddp-expected.json").read_text())["estimator"] == "diagonal-expected-fisher"
+    assert _rel(omega, empirical) > 0.5  # the BC loss's Fisher is another quantity altogether
+    ratio = sum(float(v.sum()) for v in omega.values()) / sum(float(v.sum()) for v in single.values())
+    assert 0.5 < ratio < 2.0, ratio  # same estimator, other samples: same scale
+
+
+def test_finetune_under_a_strategy_runs_finetunes_checks_first(world, tmp_path):
+    """Refused before any process group exists, with the single-process messages."""
+    out = tmp_path / "child"
+    with pytest.raises(TrainingError, match="eq. \\(11\\) only averages importances of one estimator"):
+        ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, method="sambar-xf", strategy="ddp")
+    ft.checkpoint_path(out).mkdir()
+    (ft.checkpoint_path(out) / "state.json").write_text(json.dumps({"step": 3}))
+    with pytest.raises(TrainingError, match="pass --resume to continue it or --restart"):
+        ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, strategy="ddp")
+    with pytest.raises(TrainingError, match="resume and restart exclude each other"):
+        ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, strategy="ddp", resume=True, restart=True)
 
 
 def test_squaring_the_averaged_gradient_would_be_wrong(world):
