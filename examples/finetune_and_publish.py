@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
                      method_params={"rho": args.rho}, config=TrainConfig(steps=args.steps), out=work / "child", overwrite=True)
     parent_tasks = [t["name"] for t in parent.tasks]
     before = evaluate_bundle(parent, tasks=parent_tasks, episodes=args.episodes, seeds=args.seeds, record=False)
-    after = evaluate_bundle(child, tasks="all", episodes=args.episodes, seeds=args.seeds)     # recorded in the bundle
+    after = evaluate_bundle(child, tasks="all", episodes=args.episodes, seeds=args.seeds, record=True)  # recorded in the bundle
     broken = check_retention(after, before, max_drop=args.max_drop, min_finetune_sr=args.min_finetune_sr)
     for msg in broken:
         print(f"gate: {msg}", file=sys.stderr)

@@ -50,7 +50,7 @@ def main() -> None:
     # 4. Evaluate every task; the records go into each bundle's manifest.
     for name, bundle in bundles.items():
         rec = evaluate_bundle(Bundle.load(bundle.path), tasks=[*pretrain_tasks, new_task], episodes=10, seeds=3,
-                              finetune_tasks=[new_task])
+                              finetune_tasks=[new_task], record=True)
         m = rec["metrics"]
         print(f"{name:>10}: Pretrain SR {m['pretrain_sr']['mean']:.2f}  Finetune SR {m['finetune_sr']['mean']:.2f}  "
               f"Weighted Avg SR {m['weighted_avg_sr']['mean']:.2f}")

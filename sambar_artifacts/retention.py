@@ -36,7 +36,7 @@ def evaluate_bundle(
     episodes: int = 10,
     seeds: int | Sequence[int] = 5,
     workers: int | None = None,
-    record: bool = True,
+    record: bool = False,
     progress: Callable[[int, int], None] | None = None,
     finetune_tasks: Sequence[str] | None = None,
     trust_remote_code: bool = False,
@@ -54,7 +54,8 @@ def evaluate_bundle(
         episodes: Episodes per task and seed.
         seeds: Number of seeds (0..n−1) or explicit seeds.
         workers: Rollout processes (default: the suite's default, all cores).
-        record: Append the result to the bundle's manifest (the content id stays the same).
+        record: Append the result to the bundle's manifest (the content id stays the same). Off by
+            default: evaluating a bundle does not write into it unless asked.
         progress: ``progress(done_episodes, total_episodes)``.
         finetune_tasks: Count these as finetuning tasks instead of the ledger's (to compare a
             parent that has not learned a task yet with its children on equal terms).

@@ -55,6 +55,18 @@ def test_pretrained_policy_reaches_expert_behaviour_on_a_task(toy):
     assert b.manifest.evaluations[-1]["episodes"] == 5 and b.verify() == []
 
 
+def test_library_evaluation_writes_nothing_unless_asked(toy):
+    from sambar_artifacts.constants import MANIFEST_NAME
+    from sambar_artifacts.retention import evaluate_bundle
+
+    manifest = toy / "forgot" / MANIFEST_NAME
+    before = manifest.read_bytes()
+    rec = evaluate_bundle(Bundle.load(toy / "forgot"), tasks="reach-v3", episodes=1, seeds=1, workers=1)
+    assert rec["episodes"] == 1 and manifest.read_bytes() == before
+    evaluate_bundle(Bundle.load(toy / "forgot"), tasks="reach-v3", episodes=1, seeds=1, workers=1, record=True)
+    assert Bundle.load(toy / "forgot").manifest.evaluations[-1]["episodes"] == 1
+
+
 def test_gate_fails_a_bundle_that_forgot_and_passes_its_parent(toy, tmp_path):
     r = runner.invoke(app, ["eval", str(toy / "forgot"), "--tasks", "pretrain", "--episodes", "5", "--seeds", "2",
                             "--against", str(toy / "pre"), "--max-drop", "20", "--no-progress"])

@@ -93,7 +93,7 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
     for name, b in bundles.items():
         bar = stage(f"evaluate {name}", len(tasks) * cfg.eval_episodes * cfg.eval_seeds)
         rec = evaluate_bundle(b, suite=cfg.suite, tasks=tasks, episodes=cfg.eval_episodes, seeds=cfg.eval_seeds, progress=bar,
-                              finetune_tasks=[cfg.new_task])
+                              finetune_tasks=[cfg.new_task], record=True)  # bundles this run made
         rows[name] = rec
     summary = {
         "config": {**asdict(cfg), "pretrain": asdict(cfg.pretrain), "finetune": asdict(cfg.finetune)},
