@@ -4,6 +4,7 @@
 * :mod:`.demoset` — :class:`Episode`, :class:`DemoSet` (columns, episode-aware ``window``), ``concat_demos``;
 * :mod:`.write` / :mod:`.read` — ``write_demos`` / ``load_demos`` (atomic, validated);
 * :mod:`.images` — PNG-in-parquet image columns; :mod:`.stats` — LeRobot's feature stats;
+* :mod:`.video` — ``video`` features decoded on access by LeRobot's decoder (needs lerobot);
 * :mod:`.hashing` — the content hash over every feature.
 """
 

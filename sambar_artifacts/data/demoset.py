@@ -17,6 +17,8 @@ import numpy as np
 
 from ..errors import DemoError
 from .layout import ACTION_KEY, FORMAT, IMAGE_NAMES, INDEX_FEATURES, STATE_KEY
+from .video import VideoColumn
+from .video import concat as concat_video
 
 
 @dataclass(frozen=True, eq=False)  # eq on arrays is ambiguous; compare fields explicitly
@@ -42,14 +44,21 @@ class Episode:
         return int(self.observations.shape[0])
 
 
-def feature_info(key: str, values: np.ndarray) -> dict[str, Any]:
-    """The ``info.json`` entry of a per-frame array: uint8 ``(N, H, W, C)`` is an image, else float32 vectors."""
+def feature_info(key: str, values: np.ndarray | VideoColumn) -> dict[str, Any]:
+    """The ``info.json`` entry of a per-frame array: uint8 ``(N, H, W, C)`` is an image, a
+    :class:`~.video.VideoColumn` a video, else float32 vectors."""
+    if isinstance(values, VideoColumn):
+        return {"dtype": "video", "shape": list(values.frame_shape), "names": list(IMAGE_NAMES)}
     if values.dtype == np.uint8 and values.ndim == 4:
         return {"dtype": "image", "shape": list(values.shape[1:]), "names": list(IMAGE_NAMES)}
     return {"dtype": "float32", "shape": list(values.shape[1:]), "names": None}
 
 
-def _as_column(key: str, values: np.ndarray, where: str) -> np.ndarray:
+def _as_column(key: str, values: np.ndarray | VideoColumn, where: str) -> np.ndarray | VideoColumn:
+    if isinstance(values, VideoColumn):  # decoded on access, never held whole
+        if values.frame_shape[2] not in (1, 3, 4):
+            raise DemoError(f"{where}: video feature {key!r} must have 1, 3 or 4 channels, got {list(values.frame_shape)}")
+        return values
     arr = np.asarray(values)
     if arr.dtype == np.uint8 and arr.ndim == 4:
         if arr.shape[3] not in (1, 3, 4):
@@ -67,7 +76,8 @@ class DemoSet:
         path: Directory it was loaded from, or ``None`` for sets built in memory.
         observations: ``(N, obs_dim)`` float32, ``observation.state`` of all frames.
         actions: ``(N, act_dim)`` float32.
-        columns: Every other feature by key (images uint8 ``(N, H, W, C)``, vectors float32).
+        columns: Every other feature by key (images uint8 ``(N, H, W, C)``, vectors float32;
+            video features a lazy :class:`~.video.VideoColumn` that indexes like the uint8 array).
         episode_index: ``(N,)`` int64, contiguous episodes numbered 0..E-1 in order.
         task_index: ``(N,)`` int64 into ``instructions`` / ``task_names``.
         instructions: task_index -> instruction (LeRobot "task" string).
@@ -89,7 +99,7 @@ class DemoSet:
         path: str | Path | None = None,
         sources: Sequence[dict] = (),
         *,
-        columns: Mapping[str, np.ndarray] | None = None,
+        columns: Mapping[str, np.ndarray | VideoColumn] | None = None,
         feature_names: Mapping[str, Any] | None = None,
     ) -> None:
         where = str(path) if path is not None else "demo set"
@@ -140,6 +150,8 @@ class DemoSet:
 
     def __repr__(self) -> str:
         extra = f", features={list(self.columns)}" if self.columns else ""
+        if self.video_backends:
+            extra += f", video_backend={'/'.join(self.video_backends)}"
         return (
             f"DemoSet(path={str(self.path) if self.path else None!r}, episodes={self.num_episodes}, "
             f"frames={self.num_frames}, tasks={self.task_names!r}{extra})"
@@ -167,13 +179,23 @@ class DemoSet:
         out.update({k: {"dtype": "int64", "shape": [1], "names": None} for k in INDEX_FEATURES})
         return out
 
+    @property
+    def video_backends(self) -> list[str]:
+        """The decoder backends of the video features (empty when there are none)."""
+        out: list[str] = []
+        for v in self.columns.values():
+            if isinstance(v, VideoColumn):
+                out.extend(b for b in v.backends if b not in out)
+        return out
+
     @cached_property
     def frame_index(self) -> np.ndarray:
         """``(N,)`` int64 position of each frame in its episode."""
         return np.arange(self.num_frames, dtype=np.int64) - np.repeat(self._from, self._to - self._from)
 
-    def column(self, key: str) -> np.ndarray:
-        """All frames of one feature (frames on dim 0; images uint8 ``(N, H, W, C)``).
+    def column(self, key: str) -> np.ndarray | VideoColumn:
+        """All frames of one feature (frames on dim 0; images uint8 ``(N, H, W, C)``; video
+        features a :class:`~.video.VideoColumn`, which decodes the frames it is indexed with).
 
         Raises:
             DemoError: The set has no such feature.
@@ -258,7 +280,8 @@ class DemoSet:
 
         ``ref`` is the directory the set was loaded from, or ``None`` for a set built in memory
         (then ``sources`` lists the sets it was built from). ``features`` lists the features
-        beyond state and action, when there are any.
+        beyond state and action, when there are any; ``video_backend`` which decoder read
+        the video features, when there are any.
         """
         ref: dict[str, Any] = {
             "ref": str(self.path) if self.path is not None else None,
@@ -271,6 +294,8 @@ class DemoSet:
         }
         if self.columns:
             ref["features"] = list(self.columns)
+        if self.video_backends:
+            ref["video_backend"] = "/".join(self.video_backends)
         if self.sources:
             ref["sources"] = self.sources
         return ref
@@ -311,7 +336,7 @@ class DemoSet:
             [self.task_names[keep_tasks[i]] for i in used],
             fps=self.fps,
             sources=[{**self.reference(), "subset": wanted}],
-            columns={k: v[mask] for k, v in self.columns.items()},
+            columns={k: v.take(mask) if isinstance(v, VideoColumn) else v[mask] for k, v in self.columns.items()},
             feature_names=self._names,
         )
 
@@ -382,6 +407,12 @@ def check_arrays(where: str, demo: DemoSet) -> None:
 # combining sets
 
 
+def _concat_column(parts: list[np.ndarray | VideoColumn]) -> np.ndarray | VideoColumn:
+    if all(isinstance(p, VideoColumn) for p in parts):
+        return concat_video(parts)
+    return np.concatenate(parts)  # concat_demos refuses a video feature beside an image one
+
+
 def concat_demos(sets: Sequence[DemoSet]) -> DemoSet:
     """Concatenate demo sets (multi-task pretraining, co-training).
 
@@ -429,6 +460,6 @@ def concat_demos(sets: Sequence[DemoSet]) -> DemoSet:
         [instr_to_name[i] for i in instructions],
         fps=first.fps,
         sources=[s.reference() for s in sets],
-        columns={k: np.concatenate([s.columns[k] for s in sets]) for k in first.columns},
+        columns={k: _concat_column([s.columns[k] for s in sets]) for k in first.columns},
         feature_names=first._names,
     )

@@ -2,7 +2,8 @@
 
 The steps: ``info.json`` (version, fps, features), the task table, the data files (every
 feature), the episodes table, then the cross-checks that the episodes tile the frames and the
-indices, timestamps and totals agree. Only JSON and parquet are read; nothing is unpickled.
+indices, timestamps and totals agree. Only JSON and parquet are read (and, for video
+features, mp4 files through LeRobot's decoder); nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from .layout import (
     STATS_PATH,
     TASKS_PATH,
     TIMESTAMP_TOLERANCE_S,
-    VIDEO_HINT,
 )
+from .video import DEFAULT_CACHE_BYTES, lerobot_video_import_error, open_video_columns, refuse_video
 
 # --------------------------------------------------------------------------- files
 
@@ -164,8 +165,8 @@ def _read_info(root: Path) -> _Info:
         if specs[key][0] not in ("float32", "float64"):
             raise DemoError(f"{info_file}: features[{key!r}].dtype is {specs[key][0]!r}, expected float32")
     videos = [k for k, (dtype, _) in specs.items() if dtype == "video"]
-    if videos:
-        raise DemoError(f"{info_file}: feature(s) {', '.join(videos)} are stored as video; {VIDEO_HINT}")
+    if videos and lerobot_video_import_error() is not None:
+        raise refuse_video(info_file, videos)
     return _Info(info, int(fps), specs, None)
 
 
@@ -205,6 +206,8 @@ def _read_frames(root: Path, info: _Info) -> _Frames:
     for key, (dtype, shape) in info.specs.items():
         if dtype == "image":
             values[key] = read_image_column(data, key, shape, dfile)
+        elif dtype == "video":
+            continue  # in mp4 files, opened once the frames are validated
         else:
             values[key] = _vector_column(data, key, shape[0], dfile)
     if "timestamp" not in data.column_names:
@@ -341,7 +344,7 @@ def read_task_table(file: str | Path) -> list[str]:
     return out
 
 
-def load_demos(path: str | Path) -> DemoSet:
+def load_demos(path: str | Path, *, video_backend: str | None = None, video_cache_bytes: int = DEFAULT_CACHE_BYTES) -> DemoSet:
     """Load and validate a LeRobotDataset v3 demo set with all its features.
 
     Checks: all metadata files present; ``codebase_version`` v3.x; every feature's width (or
@@ -349,7 +352,14 @@ def load_demos(path: str | Path) -> DemoSet:
     (``dataset_from_index``/``dataset_to_index``/``length``, ``frame_index`` restarting at 0,
     timestamps on the 1/fps grid, global ``index``); totals agree; no NaN/inf; non-empty.
     Plain ``list<float>`` columns are accepted as well as ``fixed_size_list``; images are
-    read from PNG bytes in parquet. Video features are refused (they need lerobot).
+    read from PNG bytes in parquet. Video features are decoded on access by LeRobot's own
+    decoder when ``lerobot`` imports here (:mod:`.video`), and refused otherwise.
+
+    Args:
+        path: The dataset directory.
+        video_backend: Decoder of video features: ``"torchcodec"``, ``"pyav"`` or ``None``
+            (torchcodec when it decodes here, else pyav).
+        video_cache_bytes: Decoded video frames kept in memory per feature (whole episodes).
 
     Raises:
         DemoError: One line naming the file and the problem.
@@ -368,6 +378,12 @@ def load_demos(path: str | Path) -> DemoSet:
     _check_frames(frames, e_from, e_to, efile, info.fps)
     _check_totals(info, info_file, frames, len(e_from), instructions)
     values = dict(frames.values)
+    videos = {k: shape for k, (dtype, shape) in info.specs.items() if dtype == "video"}
+    if videos:
+        values.update(open_video_columns(
+            root, videos, frames.ts.astype(np.float32), np.stack([e_from, e_to], axis=1),
+            backend=video_backend, cache_bytes=video_cache_bytes,
+        ))
     names = {k: v.get("names") for k, v in info.raw["features"].items() if isinstance(v, dict) and v.get("names") is not None}
     return DemoSet(
         values.pop(STATE_KEY), values.pop(ACTION_KEY), frames.ep, frames.ti, instructions, task_names,
