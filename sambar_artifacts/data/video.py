@@ -121,6 +121,8 @@ class VideoSource:
     ) -> None:
         self.root, self.key, self.shape = Path(root), key, tuple(int(s) for s in shape)
         self.info = dict(meta.features[key])
+        if key in meta.depth_keys:
+            raise DemoError(f"{self.root / 'meta/info.json'}: feature {key!r} is a depth-map video; only RGB video features are read (uint8 frames)")
         self.video_path_template = meta.video_path
         self.timestamps = np.ascontiguousarray(timestamps, dtype=np.float32)  # as stored: LeRobot queries these
         self.bounds = np.asarray(bounds, dtype=np.int64)
@@ -360,9 +362,9 @@ def open_video_columns(
             os.environ["HF_HUB_OFFLINE"] = before
     if meta.episodes is None or len(meta.episodes) != len(bounds):
         raise DemoError(f"{root / 'meta/episodes'}: LeRobot reads {0 if meta.episodes is None else len(meta.episodes)} episodes, the files hold {len(bounds)}")
-    for e in range(len(bounds)):
-        row = meta.episodes[e]
-        if (int(row["episode_index"]), int(row["dataset_from_index"]), int(row["dataset_to_index"])) != (e, *(int(x) for x in bounds[e])):
+    rows = meta.episodes.select_columns(["episode_index", "dataset_from_index", "dataset_to_index"]).to_pydict()
+    for e, got in enumerate(zip(rows["episode_index"], rows["dataset_from_index"], rows["dataset_to_index"])):
+        if tuple(int(x) for x in got) != (e, *(int(x) for x in bounds[e])):
             raise DemoError(f"{root / 'meta/episodes'}: row {e} is not episode {e} (LeRobot addresses videos by row)")
     if not meta.video_path:
         raise DemoError(f"{root / 'meta/info.json'}: video features but no video_path")
