@@ -362,7 +362,7 @@ def open_video_columns(
             os.environ["HF_HUB_OFFLINE"] = before
     if meta.episodes is None or len(meta.episodes) != len(bounds):
         raise DemoError(f"{root / 'meta/episodes'}: LeRobot reads {0 if meta.episodes is None else len(meta.episodes)} episodes, the files hold {len(bounds)}")
-    rows = meta.episodes.select_columns(["episode_index", "dataset_from_index", "dataset_to_index"]).to_pydict()
+    rows = meta.episodes.select_columns(["episode_index", "dataset_from_index", "dataset_to_index"]).to_dict()
     for e, got in enumerate(zip(rows["episode_index"], rows["dataset_from_index"], rows["dataset_to_index"])):
         if tuple(int(x) for x in got) != (e, *(int(x) for x in bounds[e])):
             raise DemoError(f"{root / 'meta/episodes'}: row {e} is not episode {e} (LeRobot addresses videos by row)")
