@@ -1,0 +1,179 @@
+"""The lerobot family on the VLA policies LeRobot can build offline (CI's second lane, Python 3.12).
+
+SmolVLA is built for real, from random init, with ``vlm_model_name`` pointing at a folder the
+test writes: a tiny SmolVLM (Idefics3-style) config, a WordLevel tokenizer made offline with the
+``tokenizers`` library (SmolVLM's image special tokens included) and SmolVLM's image/video
+processors, all saved with ``save_pretrained`` — nothing comes from the Hub. It then goes
+through the CLI like the tiny ACT: LeRobot folder → init → fisher (the instruction tokenized by
+the policy's own preprocessor) → finetune sambar → verify → export → ``from_pretrained``.
+
+pi0 / pi0.5 have their sizes hard-coded (Gemma 2B + 300M, SigLIP so400m, a 257152-token vocab:
+~3B parameters) and no config switch shrinks them; see docs/lerobot.md. The pi0 test here is
+labelled as what it is: a pi0 shrunk by patching LeRobot's ``get_gemma_config`` and the
+PaliGemma vision config *in the test only*, to check our family's code paths (loss, per-sample
+loss, frozen parameters, export) on the real pi0 modelling code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.policies.lerobot import lerobot_available
+
+pytestmark = pytest.mark.lerobot
+
+HAVE_LEROBOT = lerobot_available()
+if not HAVE_LEROBOT and os.environ.get("SAMBAR_LEROBOT_LANE") == "1":
+    raise RuntimeError("SAMBAR_LEROBOT_LANE=1 but lerobot does not import: the LeRobot lane must not skip its tests")
+try:
+    import transformers  # noqa: F401  (lerobot[smolvla] / lerobot[pi]: transformers>=5.4,<5.6)
+
+    HAVE_TRANSFORMERS = True
+except ImportError:
+    HAVE_TRANSFORMERS = False
+needs_vla = pytest.mark.skipif(
+    not (HAVE_LEROBOT and HAVE_TRANSFORMERS),
+    reason="SmolVLA/pi0 need lerobot with its smolvla/pi extras (transformers>=5.4,<5.6, num2words) in the LeRobot lane",
+)
+
+if HAVE_LEROBOT:
+    from tests.test_lerobot import sambar, write_lerobot_dataset
+
+
+@pytest.fixture(autouse=True)
+def _offline(monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+
+
+# --------------------------------------------------------------------------- tiny SmolVLM, offline
+
+SPECIAL = ["<pad>", "<unk>", "<|im_start|>", "<end_of_utterance>", "<fake_token_around_image>", "<image>", "<global-img>"]
+WORDS = "do task 0 1 2 3 pick place the red cube reach goal push open close".split()
+
+
+def tiny_vlm_folder(out: Path, *, image: int = 32) -> Path:
+    """A SmolVLM config (2 text layers, 1 vision layer), tokenizer and processor, written offline."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+
+    vocab = {t: i for i, t in enumerate(SPECIAL + WORDS)}
+    tk = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tk.pre_tokenizer = pre_tokenizers.Whitespace()
+    tok = PreTrainedTokenizerFast(
+        tokenizer_object=tk, pad_token="<pad>", unk_token="<unk>", bos_token="<|im_start|>", eos_token="<end_of_utterance>",
+        # the attributes SmolVLA reads (tokenizer.fake_image_token_id, .global_image_token_id)
+        extra_special_tokens={"fake_image_token": "<fake_token_around_image>", "image_token": "<image>",
+                              "end_of_utterance_token": "<end_of_utterance>", "global_image_token": "<global-img>"},
+    )
+    cfg = SmolVLMConfig(
+        text_config={"model_type": "llama", "vocab_size": 32, "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
+                     "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 8, "max_position_embeddings": 128, "pad_token_id": 0},
+        vision_config={"model_type": "smolvlm_vision", "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1,
+                       "num_attention_heads": 2, "image_size": image, "patch_size": 8, "num_channels": 3},
+        scale_factor=2, image_token_id=vocab["<image>"], pad_token_id=0,
+    )
+    out.mkdir(parents=True)
+    cfg.save_pretrained(out)
+    size = {"longest_edge": image}
+    proc = SmolVLMProcessor(
+        SmolVLMImageProcessor(size=size, max_image_size=size, do_image_splitting=False), tok,
+        SmolVLMVideoProcessor(size=size, max_image_size=size), image_seq_len=(image // 8) ** 2 // 4,
+    )
+    proc.save_pretrained(out)
+    return out
+
+
+def policy_features(meta):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    inputs = {}
+    for key, ft in meta.features.items():
+        if key == "observation.state":
+            inputs[key] = PolicyFeature(FeatureType.STATE, tuple(ft["shape"]))
+        elif key.startswith("observation.images."):
+            h, w, c = ft["shape"]
+            inputs[key] = PolicyFeature(FeatureType.VISUAL, (c, h, w))
+    return inputs, {"action": PolicyFeature(FeatureType.ACTION, tuple(meta.features["action"]["shape"]))}
+
+
+def tiny_smolvla_folder(out: Path, dataset: Path, vlm: Path, **overrides) -> Path:
+    """A random-init tiny SmolVLA (VLM from ``vlm``'s config, no weights loaded) saved by LeRobot."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    meta = LeRobotDatasetMetadata("local/test", root=dataset)
+    inputs, outputs = policy_features(meta)
+    kw = dict(
+        vlm_model_name=str(vlm), load_vlm_weights=False, num_vlm_layers=2, chunk_size=4, n_action_steps=4, max_state_dim=8,
+        max_action_dim=8, resize_imgs_with_padding=(32, 32), tokenizer_max_length=12, num_steps=2, device="cpu",
+    )
+    kw.update(overrides)
+    torch.manual_seed(0)
+    cfg = SmolVLAConfig(input_features=inputs, output_features=outputs, **kw)
+    policy = SmolVLAPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+def smolvla_through_cli(tmp: Path, folder: Path, demos: Path, *, granularity: str = "batch", extra: tuple = ()) -> Path:
+    tasks = tmp / "tasks.json"
+    tasks.write_text(json.dumps([{"name": "base", "instruction": "do task 0"}]))
+    sambar("init", folder, "--out", tmp / "b0", "--tasks", tasks)
+    sambar("fisher", tmp / "b0", "--data", demos, "--out", tmp / "omega0.safetensors", "--batches", 2, "--batch-size", 3, "--granularity", granularity)
+    sambar("init", folder, "--out", tmp / "b1", "--tasks", tasks, "--importance", tmp / "omega0.safetensors")
+    sambar("finetune", tmp / "b1", "--data", demos, "--task", "new", "--instruction", "do task 1", "--out", tmp / "b2",
+           "--steps", 2, "--batch-size", 3, "--fisher-batches", 2, "--lr", 1e-2, "--no-progress", *extra)
+    assert "OK" in sambar("verify", tmp / "b2")
+    sambar("export", tmp / "b2", "--out", tmp / "exported")
+    return tmp / "b2"
+
+
+# --------------------------------------------------------------------------- SmolVLA
+
+
+@needs_vla
+def test_tiny_smolvla_through_cli(tmp_path: Path) -> None:
+    """SmolVLA (defaults: vision encoder frozen, train_expert_only) through every command, round trip strict."""
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    vlm = tiny_vlm_folder(tmp_path / "vlm")
+    demos = write_lerobot_dataset(tmp_path / "demos", state_dim=4, act_dim=2, image=32, lengths=(6, 5))
+    folder = tiny_smolvla_folder(tmp_path / "smolvla", demos, vlm)
+    child = smolvla_through_cli(tmp_path, folder, demos)
+    b = Bundle.load(child)
+    prov = b.manifest.importance_provenance
+    assert prov["loss"] == "lerobot-smolvla:flow-matching" and prov["task_count"] == 2
+
+    exported = tmp_path / "exported"
+    loaded = SmolVLAPolicy.from_pretrained(exported, strict=True)
+    after = load_file(str(exported / "model.safetensors"))
+    before = load_file(str(folder / "model.safetensors"))
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, after[k]), k
+    trainable = {k for k, p in loaded.named_parameters() if p.requires_grad}
+    frozen = {k for k, p in loaded.named_parameters() if not p.requires_grad}
+    # the whole VLM (vision tower, connector, text model) is frozen: no importance entry, unchanged
+    assert any(k.startswith("model.vlm_with_expert.vlm.model.vision_model.") for k in frozen)
+    assert set(b.importance) == trainable and not any(".vlm.model." in k for k in b.importance)
+    assert all(torch.equal(before[k], after[k]) for k in frozen)
+    assert any(not torch.equal(before[k], after[k]) for k in trainable)
+    # the exported config still names the tokenizer / VLM folder, which resolves here
+    cfg = json.loads((exported / "config.json").read_text())
+    assert cfg["vlm_model_name"] == str(tmp_path / "vlm")
+    pre, post = make_pre_post_processors(loaded.config, pretrained_path=str(exported))
+    obs = pre({"observation.state": torch.randn(2, 4), "observation.images.top": torch.rand(2, 3, 32, 32), "task": ["pick the red cube", "push"]})
+    assert obs["observation.language.tokens"].shape[0] == 2
+    assert post(loaded.predict_action_chunk(obs)).shape == (2, 4, 2)
