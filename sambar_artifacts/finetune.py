@@ -381,6 +381,7 @@ def fisher(
     check_demos_fit(family, b.policy["config"], demo_set)
     device = hardware.resolve_device(config.device)
     model.to(device)
+    torch.manual_seed(config.seed)  # policies whose loss samples (flow-matching noise, ACT's latent): Ω is reproducible
     data = family.batches(model, demo_set, device=device)
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}

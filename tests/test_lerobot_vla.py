@@ -177,3 +177,94 @@ def test_tiny_smolvla_through_cli(tmp_path: Path) -> None:
     obs = pre({"observation.state": torch.randn(2, 4), "observation.images.top": torch.rand(2, 3, 32, 32), "task": ["pick the red cube", "push"]})
     assert obs["observation.language.tokens"].shape[0] == 2
     assert post(loaded.predict_action_chunk(obs)).shape == (2, 4, 2)
+
+
+def write_vla_dataset(root: Path, tasks: list[str], lengths=(6, 5, 6), seed: int = 0) -> Path:
+    """A LeRobot-written set (state 4, action 2, a 32×32 camera) whose instructions differ in length."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    feats = {"observation.state": {"dtype": "float32", "shape": (4,), "names": None}, "action": {"dtype": "float32", "shape": (2,), "names": None},
+             "observation.images.top": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channel"]}}
+    ds = LeRobotDataset.create(repo_id="local/test", fps=10, features=feats, root=root, use_videos=False, robot_type="sawyer")
+    rng = np.random.default_rng(seed)
+    for e, n in enumerate(lengths):
+        for _ in range(n):
+            ds.add_frame({"observation.state": rng.normal(size=4).astype(np.float32), "action": rng.uniform(-1, 1, size=2).astype(np.float32),
+                          "observation.images.top": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8), "task": tasks[e % len(tasks)]})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+@needs_vla
+def test_smolvla_vlm_trainable_bf16_checkpoint(tmp_path: Path) -> None:
+    """train_expert_only=False (the text model trains, the vision tower stays frozen), weights stored in bf16.
+
+    Per-sample Fisher (reduction="none"), minibatches gathered in 2 parts although the tokenizer
+    pads to the longest instruction, Ω reproducible under the seed, frozen parts exported in bf16.
+    """
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from safetensors.torch import save_file
+
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.policies import get_family
+    from sambar_artifacts.policies.loading import load_policy
+
+    vlm = tiny_vlm_folder(tmp_path / "vlm")
+    demos = write_vla_dataset(tmp_path / "demos", ["push", "pick the red cube", "do task 1"])
+    folder = tiny_smolvla_folder(tmp_path / "smolvla", demos, vlm, train_expert_only=False)
+    w = load_file(str(folder / "model.safetensors"))
+    save_file({k: v.to(torch.bfloat16) for k, v in w.items()}, str(folder / "model.safetensors"), metadata={"format": "pt"})
+    stored = load_file(str(folder / "model.safetensors"))
+
+    tasks = tmp_path / "tasks.json"
+    tasks.write_text(json.dumps([{"name": "base", "instruction": "push"}]))
+    sambar("init", folder, "--out", tmp_path / "b0", "--tasks", tasks)
+    family, model = load_policy(Bundle.load(tmp_path / "b0"))
+    frozen = {k for k, p in model.named_parameters() if not p.requires_grad}
+    trainable = {k for k, p in model.named_parameters() if p.requires_grad}
+    assert any(".vision_model." in k for k in frozen) and not any(".vision_model." in k for k in trainable)
+    assert any(".text_model.layers.0." in k for k in trainable)  # the VLM's text model trains now
+    params = dict(model.named_parameters())
+    assert {p.dtype for p in params.values()} == {torch.float32}  # bf16 weights load into fp32 (exact)
+    assert Bundle.load(tmp_path / "b0").policy["config"]["lerobot"]["frozen_dtypes"] == {"bfloat16": sorted(frozen)}
+
+    # language: instructions of 1, 4 and 3 tokens; the minibatch is padded to tokenizer_max_length
+    batch = family.batches(model, load_demos(demos))[torch.tensor([0, 7, 12])]
+    assert batch["observation.language.tokens"].shape == (3, 12)
+    assert batch["observation.language.attention_mask"].sum(1).tolist() == [1, 4, 3]
+    # ... which changes no loss: the same noise and time on the unpadded (longest) batch
+    lens = int(batch["observation.language.attention_mask"].sum(1).max())
+    short = {**batch, "observation.language.tokens": batch["observation.language.tokens"][:, :lens],
+             "observation.language.attention_mask": batch["observation.language.attention_mask"][:, :lens]}
+    noise, time = torch.randn(3, 4, 8), torch.rand(3)
+    model.train()
+    torch.testing.assert_close(model.forward(dict(batch), noise=noise, time=time)[0], model.forward(short, noise=noise, time=time)[0])
+
+    fisher = ("fisher", tmp_path / "b0", "--data", demos, "--batches", 2, "--batch-size", 4, "--granularity", "sample", "--num-workers", 2)
+    sambar(*fisher, "--out", tmp_path / "o1.safetensors")
+    sambar(*fisher, "--out", tmp_path / "o2.safetensors")
+    o1, o2 = load_file(str(tmp_path / "o1.safetensors")), load_file(str(tmp_path / "o2.safetensors"))
+    assert set(o1) == trainable and all(torch.equal(o1[k], o2[k]) for k in o1)
+    assert all(v.dtype == torch.float32 for v in o1.values())
+    assert float(o1["model.vlm_with_expert.vlm.model.text_model.embed_tokens.weight"].sum()) > 0  # the instruction's tokens got gradients
+
+    sambar("init", folder, "--out", tmp_path / "b1", "--tasks", tasks, "--importance", tmp_path / "o1.safetensors")
+    sambar("finetune", tmp_path / "b1", "--data", demos, "--task", "new", "--instruction", "do task 1", "--out", tmp_path / "b2",
+           "--steps", 2, "--batch-size", 4, "--fisher-batches", 1, "--lr", 1e-2, "--no-progress", "--granularity", "sample", "--num-workers", 2)
+    assert "OK" in sambar("verify", tmp_path / "b2")
+    sambar("export", tmp_path / "b2", "--out", tmp_path / "exported")
+    out = load_file(str(tmp_path / "exported" / "model.safetensors"))
+    for k in frozen:  # frozen parts: bit-identical, still bf16
+        assert out[k].dtype == torch.bfloat16 and torch.equal(out[k], stored[k]), k
+    assert all(out[k].dtype == torch.float32 for k in trainable)  # trained in fp32, exported in fp32
+    assert any(not torch.equal(out[k].to(torch.bfloat16), stored[k]) for k in trainable)
+    loaded = SmolVLAPolicy.from_pretrained(tmp_path / "exported", strict=True)
+    sd = loaded.state_dict()
+    assert all(torch.equal(sd[k].to(out[k].dtype), out[k]) for k in trainable)
+
+    # acting: the instruction reaches the policy through its own tokenizer, per env slot
+    actor = family.actor(model, 2)
+    obs = {"observation.state": torch.randn(2, 4).numpy(), "observation.images.top": (torch.rand(2, 32, 32, 3) * 255).byte().numpy()}
+    assert actor.select_action(obs, ["push", "pick the red cube"]).shape == (2, 2)

@@ -209,6 +209,7 @@ def write_checkpoint_folder(config: Mapping[str, Any], folder: Path, weights: Ma
     if config.get("train_config") is not None:
         (folder / TRAIN_CONFIG_NAME).write_text(json.dumps(config["train_config"], indent=4))
     if weights is not None:
+        weights = _stored_dtypes(config, weights)
         save_file({k: v.detach().contiguous() for k, v in weights.items()}, str(folder / WEIGHTS_NAME), metadata={"format": "pt"})
 
 
@@ -272,12 +273,71 @@ def build_lerobot(config: Mapping[str, Any], device: str = "cpu") -> nn.Module:
     except Exception as exc:
         raise SambarError(f"LeRobot has no policy type {cfg.type!r} here ({exc})") from None
     with _offline_env():
-        policy = cls(cfg)
-        with _folder_of(config, device=device) as folder:
-            pre, post = make_pre_post_processors(cfg, pretrained_path=str(folder))
+        try:
+            policy = cls(cfg)
+            with _folder_of(config, device=device) as folder:
+                pre, post = make_pre_post_processors(cfg, pretrained_path=str(folder))
+        except (OSError, ValueError) as exc:
+            names = _named_assets(config)
+            if not names:
+                raise
+            raise SambarError(
+                f"cannot build the {cfg.type} policy offline: {', '.join(f'{k}={v!r}' for k, v in names.items())} must be a local "
+                f"folder or already in the Hugging Face cache (hf download it first) ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+            ) from None
     object.__setattr__(policy, "sambar_preprocessor", pre)
     object.__setattr__(policy, "sambar_postprocessor", post)
     return policy
+
+
+def _named_assets(config: Mapping[str, Any]) -> dict[str, str]:
+    """The sub-models and tokenizers a config names (built from at construction: they must resolve offline)."""
+    out = {}
+    cfg = config.get("config") or {}
+    if isinstance(cfg.get("vlm_model_name"), str):
+        out["vlm_model_name"] = cfg["vlm_model_name"]
+    for pipe in (config.get("processors") or {}).values():
+        for step in pipe.get("steps", []) if isinstance(pipe, dict) else []:
+            name = (step.get("config") or {}).get("tokenizer_name") if isinstance(step, dict) else None
+            if isinstance(name, str):
+                out["tokenizer_name"] = name
+    return out
+
+
+def frozen_dtypes(model: nn.Module, weights: Mapping[str, Any]) -> dict[str, list[str]]:
+    """Names of the frozen tensors the checkpoint stores in a floating dtype other than float32, by dtype.
+
+    They are loaded in float32 like every parameter (a bf16 frozen module feeding a float32
+    trainable one breaks SmolVLA's forward: its vision tower → connector with
+    ``train_expert_only=False``), and written back in the checkpoint's dtype on export, which is
+    exact because they did not train: the exported folder keeps them bit-identical and half the
+    size. Trainable parameters train and export in float32.
+    """
+    names = {"BF16": "bfloat16", "F16": "float16"}
+    params = dict(model.named_parameters())
+    out: dict[str, list[str]] = {}
+    for k, info in weights.items():
+        dtype = names.get(str(getattr(info, "dtype", "")))
+        p = params.get(k)
+        if dtype is not None and p is not None and not p.requires_grad:
+            out.setdefault(dtype, []).append(k)
+    return {d: sorted(v) for d, v in sorted(out.items())}
+
+
+def _stored_dtypes(config: Mapping[str, Any], weights: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Frozen tensors back in the checkpoint's dtype, where that is exact (they did not train)."""
+    out = dict(weights)
+    for dtype, names in ((config.get("lerobot") or {}).get("frozen_dtypes") or {}).items():
+        dt = getattr(torch, str(dtype), None)
+        if not isinstance(dt, torch.dtype) or not dt.is_floating_point:
+            raise SambarError(f"policy config lerobot.frozen_dtypes: unknown dtype {dtype!r}")
+        for k in names:
+            t = out.get(k)
+            if t is not None and t.dtype != dt:
+                low = t.to(dt)
+                if torch.equal(low.to(t.dtype), t):  # a tensor that trained after all keeps float32
+                    out[k] = low
+    return out
 
 
 def check_weights(model: nn.Module, weights: Mapping[str, Any], where: str) -> None:
@@ -345,7 +405,11 @@ def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]
     """
     blob = read_checkpoint_folder(folder)
     model = build_lerobot(blob)
-    check_weights(model, weights.infos(), str(Path(folder) / WEIGHTS_NAME))
+    infos = weights.infos()
+    check_weights(model, infos, str(Path(folder) / WEIGHTS_NAME))
+    dtypes = frozen_dtypes(model, infos)
+    if dtypes:
+        blob["lerobot"]["frozen_dtypes"] = dtypes
     return blob
 
 
@@ -465,6 +529,38 @@ def _tensors_only(batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
     return {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
 
 
+LANGUAGE_TOKENS = "observation.language.tokens"
+LANGUAGE_MASK = "observation.language.attention_mask"
+
+
+def _language_padding(pipeline: Any) -> tuple[int, int, str] | None:
+    """(max_length, pad id, side) of a tokenizer step that pads to the longest instruction, else None.
+
+    SmolVLA tokenizes with ``padding="longest"``: a minibatch's token length then depends on
+    which samples it holds, and minibatches gathered in parts (``num_workers``) would not
+    concatenate. Padding to ``max_length`` instead changes no loss: padded tokens are masked out
+    of attention and of the position ids.
+    """
+    for step in getattr(pipeline, "steps", []):
+        if type(step).__name__ == "TokenizerProcessorStep" and getattr(step, "padding", None) != "max_length":
+            tok = getattr(step, "input_tokenizer", None)
+            pad_id = getattr(tok, "pad_token_id", None)
+            return int(step.max_length), int(pad_id if pad_id is not None else 0), str(getattr(step, "padding_side", "right"))
+    return None
+
+
+def _pad_language(batch: dict[str, torch.Tensor], max_length: int, pad_id: int, side: str) -> dict[str, torch.Tensor]:
+    tokens, mask = batch.get(LANGUAGE_TOKENS), batch.get(LANGUAGE_MASK)
+    if tokens is None or mask is None or tokens.shape[-1] >= max_length:
+        return batch
+    n = max_length - tokens.shape[-1]
+    pad = (n, 0) if side == "left" else (0, n)
+    out = dict(batch)
+    out[LANGUAGE_TOKENS] = torch.nn.functional.pad(tokens, pad, value=pad_id)
+    out[LANGUAGE_MASK] = torch.nn.functional.pad(mask, pad, value=False)
+    return out
+
+
 class LeRobotFrames(FrameBatches):
     """Episode-aware windows (LeRobot's ``delta_timestamps`` semantics) passed through the preprocessor.
 
@@ -478,6 +574,7 @@ class LeRobotFrames(FrameBatches):
         self.instructions = list(demos.instructions)
         self.model = model
         self.device = device
+        self.pad_language = _language_padding(model.sambar_preprocessor)
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -489,6 +586,8 @@ class LeRobotFrames(FrameBatches):
         # Preprocess on the CPU (the processors' device step says "cpu"), then move to where the
         # model is now: a policy moved to a GPU after loading takes its batches there.
         out = _tensors_only(self.model.sambar_preprocessor(raw))
+        if self.pad_language is not None:
+            out = _pad_language(out, *self.pad_language)
         device = self.device or next(self.model.parameters()).device
         return {k: v.to(device, non_blocking=True) for k, v in out.items()}
 
@@ -628,6 +727,6 @@ class LeRobotFamily(PolicyFamily):
 
 __all__ = [
     "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
-    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
     "require_lerobot", "write_checkpoint_folder",
 ]
