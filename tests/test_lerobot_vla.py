@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -44,7 +45,7 @@ needs_vla = pytest.mark.skipif(
 )
 
 if HAVE_LEROBOT:
-    from tests.test_lerobot import sambar, write_lerobot_dataset
+    from tests.test_lerobot import sambar, sambar_fails, write_lerobot_dataset
 
 
 @pytest.fixture(autouse=True)
@@ -177,6 +178,10 @@ def test_tiny_smolvla_through_cli(tmp_path: Path) -> None:
     obs = pre({"observation.state": torch.randn(2, 4), "observation.images.top": torch.rand(2, 3, 32, 32), "task": ["pick the red cube", "push"]})
     assert obs["observation.language.tokens"].shape[0] == 2
     assert post(loaded.predict_action_chunk(obs)).shape == (2, 4, 2)
+    # without the VLM folder the policy cannot be built offline: one line naming what is missing
+    shutil.rmtree(vlm)
+    out = sambar_fails("init", folder, "--out", tmp_path / "b-missing")
+    assert "vlm_model_name" in out and "hf download" in out and not (tmp_path / "b-missing").exists()
 
 
 def write_vla_dataset(root: Path, tasks: list[str], lengths=(6, 5, 6), seed: int = 0) -> Path:
