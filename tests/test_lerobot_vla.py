@@ -56,13 +56,19 @@ def _offline(monkeypatch):
 # --------------------------------------------------------------------------- tiny SmolVLM, offline
 
 SPECIAL = ["<pad>", "<unk>", "<|im_start|>", "<end_of_utterance>", "<fake_token_around_image>", "<image>", "<global-img>"]
-WORDS = "do task 0 1 2 3 pick place the red cube reach goal push open close".split()
+WORDS = ["do", "task", "0", "1", "2", "3", "pick", "place", "the", "red", "cube", "reach", "goal", "push", "open", "close"]
 
 
 def tiny_vlm_folder(out: Path, *, image: int = 32) -> Path:
     """A SmolVLM config (2 text layers, 1 vision layer), tokenizer and processor, written offline."""
     from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+    from transformers import (
+        PreTrainedTokenizerFast,
+        SmolVLMConfig,
+        SmolVLMImageProcessor,
+        SmolVLMProcessor,
+        SmolVLMVideoProcessor,
+    )
 
     vocab = {t: i for i, t in enumerate(SPECIAL + WORDS)}
     tk = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
@@ -113,10 +119,10 @@ def tiny_smolvla_folder(out: Path, dataset: Path, vlm: Path, **overrides) -> Pat
 
     meta = LeRobotDatasetMetadata("local/test", root=dataset)
     inputs, outputs = policy_features(meta)
-    kw = dict(
-        vlm_model_name=str(vlm), load_vlm_weights=False, num_vlm_layers=2, chunk_size=4, n_action_steps=4, max_state_dim=8,
-        max_action_dim=8, resize_imgs_with_padding=(32, 32), tokenizer_max_length=12, num_steps=2, device="cpu",
-    )
+    kw = {
+        "vlm_model_name": str(vlm), "load_vlm_weights": False, "num_vlm_layers": 2, "chunk_size": 4, "n_action_steps": 4, "max_state_dim": 8,
+        "max_action_dim": 8, "resize_imgs_with_padding": (32, 32), "tokenizer_max_length": 12, "num_steps": 2, "device": "cpu",
+    }
     kw.update(overrides)
     torch.manual_seed(0)
     cfg = SmolVLAConfig(input_features=inputs, output_features=outputs, **kw)
@@ -213,7 +219,6 @@ def test_smolvla_vlm_trainable_bf16_checkpoint(tmp_path: Path) -> None:
     from safetensors.torch import save_file
 
     from sambar_artifacts.data import load_demos
-    from sambar_artifacts.policies import get_family
     from sambar_artifacts.policies.loading import load_policy
 
     vlm = tiny_vlm_folder(tmp_path / "vlm")
