@@ -278,3 +278,118 @@ def test_smolvla_vlm_trainable_bf16_checkpoint(tmp_path: Path) -> None:
     actor = family.actor(model, 2)
     obs = {"observation.state": torch.randn(2, 4).numpy(), "observation.images.top": (torch.rand(2, 32, 32, 3) * 255).byte().numpy()}
     assert actor.select_action(obs, ["push", "pick the red cube"]).shape == (2, 2)
+
+
+# --------------------------------------------------------------------------- pi0 / pi0.5, shrunk by patching (test only)
+
+TINY_VOCAB = len(SPECIAL) + len(WORDS)
+TINY_GEMMA = {"width": 32, "depth": 1, "mlp_dim": 64, "num_heads": 8, "num_kv_heads": 1, "head_dim": 4}  # 8 heads: hard-coded in LeRobot
+
+
+@pytest.fixture
+def shrunk_pi(monkeypatch, tmp_path):
+    """PATCHES LEROBOT INTERNALS, in this test only (never in the library): a pi0/pi0.5 small enough for this CPU.
+
+    LeRobot 0.6.1 has no config switch below 1.8 B parameters: ``get_gemma_config`` knows only
+    gemma_300m/gemma_2b and ``PaliGemmaWithExpertModel`` fixes the SigLIP tower (4304 wide,
+    projection 2048) and the 257152-token vocabulary. Patched: ``get_gemma_config`` (a 1-layer
+    Gemma of width 32), the configs the PaliGemma and Gemma-expert constructors receive (vision:
+    1 layer of width 16, patch 8, projection = text width; vocabulary: the tiny tokenizer's), and,
+    while the test makes the checkpoint, the PaliGemma tokenizer name LeRobot's processor
+    factory hard-codes (``google/paligemma-3b-pt-224``) → the local tiny tokenizer. The saved
+    preprocessor then names the local tokenizer, as a user's would.
+    """
+    import lerobot.policies.pi0.modeling_pi0 as m0
+    import lerobot.policies.pi05.modeling_pi05 as m05
+    import lerobot.processor.tokenizer_processor as tp
+    from transformers import AutoTokenizer
+
+    tok = tiny_vlm_folder(tmp_path / "tokenizer")
+    for mod in (m0, m05):
+        orig_vlm, orig_expert = mod.PaliGemmaForConditionalGenerationWithPiGemma, mod.PiGemmaForCausalLM
+
+        def tiny_paligemma(config, _orig=orig_vlm):
+            vc = config.vision_config
+            vc.hidden_size, vc.intermediate_size, vc.num_hidden_layers, vc.num_attention_heads, vc.patch_size = 16, 32, 1, 2, 8
+            vc.projection_dim = config.text_config.hidden_size
+            config.text_config.vocab_size = TINY_VOCAB
+            return _orig(config=config)
+
+        def tiny_expert(config, _orig=orig_expert):
+            config.vocab_size = TINY_VOCAB
+            return _orig(config=config)
+
+        monkeypatch.setattr(mod, "get_gemma_config", lambda variant, _m=mod: _m.GemmaConfig(**TINY_GEMMA))
+        monkeypatch.setattr(mod, "PaliGemmaForConditionalGenerationWithPiGemma", tiny_paligemma)
+        monkeypatch.setattr(mod, "PiGemmaForCausalLM", tiny_expert)
+
+    class LocalTokenizer:
+        @staticmethod
+        def from_pretrained(name, *args, **kwargs):
+            return AutoTokenizer.from_pretrained(str(tok) if name == "google/paligemma-3b-pt-224" else name, *args, **kwargs)
+
+    return tok, lambda: monkeypatch.setattr(tp, "AutoTokenizer", LocalTokenizer), lambda: monkeypatch.setattr(tp, "AutoTokenizer", AutoTokenizer)
+
+
+def tiny_pi_folder(out: Path, dataset: Path, shrunk, policy: str, **overrides) -> Path:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import (
+        get_policy_class,
+        make_policy_config,
+        make_pre_post_processors,
+    )
+
+    tok, patch_tokenizer, unpatch_tokenizer = shrunk
+    meta = LeRobotDatasetMetadata("local/test", root=dataset)
+    inputs, outputs = policy_features(meta)
+    torch.manual_seed(0)
+    cfg = make_policy_config(policy, input_features=inputs, output_features=outputs, device="cpu", image_resolution=(32, 32), chunk_size=4,
+                             n_action_steps=4, max_state_dim=8, max_action_dim=8, tokenizer_max_length=16, num_inference_steps=2, **overrides)
+    model = get_policy_class(policy)(cfg)
+    patch_tokenizer()
+    pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    unpatch_tokenizer()
+    model.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    pipe = json.loads((out / "policy_preprocessor.json").read_text())
+    for step in pipe["steps"]:
+        if "tokenizer_name" in step.get("config", {}):
+            step["config"]["tokenizer_name"] = str(tok)  # what a user without the Hub does: a local tokenizer folder
+    (out / "policy_preprocessor.json").write_text(json.dumps(pipe, indent=2))
+    return out
+
+
+@needs_vla
+@pytest.mark.parametrize(("policy", "overrides", "granularity"), [
+    ("pi0", {"freeze_vision_encoder": True, "dtype": "bfloat16"}, "batch"),
+    ("pi05", {"train_expert_only": True}, "sample"),
+])
+def test_shrunk_pi_through_cli(tmp_path: Path, shrunk_pi, policy: str, overrides: dict, granularity: str) -> None:
+    """pi0 / pi0.5 code paths of the family on a PATCHED, shrunk model: loss, per-sample loss, frozen parameters, export."""
+    from lerobot.policies.factory import get_policy_class
+
+    demos = write_vla_dataset(tmp_path / "demos", ["push", "pick the red cube"], lengths=(5, 5))
+    folder = tiny_pi_folder(tmp_path / policy, demos, shrunk_pi, policy, **overrides)
+    stored = {str(v.dtype) for v in load_file(str(folder / "model.safetensors")).values()}
+    assert stored == ({"torch.bfloat16", "torch.float32"} if overrides.get("dtype") == "bfloat16" else {"torch.float32"})
+    import time
+
+    t0 = time.perf_counter()
+    child = smolvla_through_cli(tmp_path, folder, demos, granularity=granularity)
+    print(f"{policy}: {sum(p.numel() for p in get_policy_class(policy).from_pretrained(folder).parameters())} parameters, CLI {time.perf_counter() - t0:.1f} s")
+    b = Bundle.load(child)
+    assert b.manifest.importance_provenance["loss"] == f"lerobot-{policy}:flow-matching"
+    exported = tmp_path / "exported"
+    loaded = get_policy_class(policy).from_pretrained(exported, strict=True)
+    before, after = load_file(str(folder / "model.safetensors")), load_file(str(exported / "model.safetensors"))
+    trainable = {k for k, p in loaded.named_parameters() if p.requires_grad}
+    frozen = {k for k, p in loaded.named_parameters() if not p.requires_grad}
+    vision = {k for k in before if ".vision_tower." in k}
+    assert vision and vision <= frozen and set(b.importance) == trainable
+    if overrides.get("train_expert_only"):
+        assert not any(".paligemma." in k for k in b.importance)
+    for k in frozen:  # unchanged, and in the checkpoint's dtype
+        assert after[k].dtype == before[k].dtype and torch.equal(after[k], before[k]), k
+    assert all(after[k].dtype == torch.float32 for k in trainable)  # trained in float32 even where LeRobot built bf16
+    assert any(not torch.equal(after[k].float(), before[k].float()) for k in trainable)

@@ -285,6 +285,10 @@ def build_lerobot(config: Mapping[str, Any], device: str = "cpu") -> nn.Module:
                 f"cannot build the {cfg.type} policy offline: {', '.join(f'{k}={v!r}' for k, v in names.items())} must be a local "
                 f"folder or already in the Hugging Face cache (hf download it first) ({type(exc).__name__}: {str(exc).splitlines()[0]})"
             ) from None
+    # pi0/pi0.5 with dtype="bfloat16" build most parameters in bf16; parameters, gradients and the
+    # SAMBAR/AdamW state train in float32 here (bf16 is autocast: --precision bf16). LeRobot's own
+    # float32 mode of these policies is the same modules in float32, so the forward is supported.
+    policy.float()
     object.__setattr__(policy, "sambar_preprocessor", pre)
     object.__setattr__(policy, "sambar_postprocessor", post)
     return policy
