@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
 # The LeRobot lane: Python 3.12 + lerobot 0.6.1 (torch 2.11), beside the main 3.11 lane.
 #
-# LeRobot and its torch (~5 GB) are installed once into a venv cached outside the repo, named by
-# the hash of requirements/lerobot-lane.txt, and reused while that file is unchanged. This repo
-# (and its lerobot-train plug-in) goes into a small per-checkout venv layered on top of the
-# cached one through a .pth file, so two checkouts never fight over one editable install.
+# LeRobot and its torch (~5 GB), with the offline LIBERO backend (~1 GB), are installed once into
+# a venv cached outside the repo, named by the hash of requirements/lerobot-lane{,-nodeps}.txt and
+# reused while they are unchanged. This repo (and its lerobot-train plug-in) goes into a small
+# per-checkout venv layered on top of the cached one through a .pth file, so two checkouts never
+# fight over one editable install.
 # Then the lerobot-marked tests run; a skip in this lane is a failure (nothing is skipped silently).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
 REQ=requirements/lerobot-lane.txt
+NODEPS=requirements/lerobot-lane-nodeps.txt  # the LIBERO backend, whose opencv-python would clobber lerobot's cv2
 CACHE=${SAMBAR_CACHE:-$HOME/.cache/sambar}
-HASH=$(sha256sum "$REQ" | cut -c1-12)
+HASH=$(cat "$REQ" "$NODEPS" | sha256sum | cut -c1-12)
 BASE="$CACHE/venv-lerobot-$HASH"
 PY312=${SAMBAR_PY312:-}
 if [ -z "$PY312" ]; then
@@ -22,13 +24,17 @@ fi
 if [ -z "$PY312" ]; then echo "lerobot lane: no Python 3.12 (set SAMBAR_PY312)" >&2; exit 1; fi
 
 if [ ! -f "$BASE/.complete" ]; then
-  echo "lerobot lane: building $BASE from $REQ (once; several minutes)"
+  echo "lerobot lane: building $BASE from $REQ and $NODEPS (once; several minutes)"
   mkdir -p "$CACHE"
   TMP="$BASE.tmp.$$"
   rm -rf "$TMP"
   "$PY312" -m venv "$TMP"
   "$TMP/bin/python" -m pip install -q --upgrade pip
   "$TMP/bin/python" -m pip install -q -r "$REQ"
+  "$TMP/bin/python" -m pip install -q --no-deps -r "$NODEPS"
+  # Consistent apart from the one requirement left out on purpose (cv2 is opencv-python-headless).
+  ISSUES=$("$TMP/bin/python" -m pip check 2>&1 | grep -v "requires opencv-python, which is not installed" || true)
+  if [ -n "$ISSUES" ]; then echo "lerobot lane: inconsistent venv:" >&2; echo "$ISSUES" >&2; exit 1; fi
   rm -rf "$BASE"
   # Renaming a venv is safe when it is only ever run as $BASE/bin/python -m ... (console-script
   # shebangs keep the old path; nothing here uses them).
