@@ -202,9 +202,12 @@ def test_library_eval_of_a_lerobot_act_on_libero(libero_bundle: Path, watched: d
 
 # --------------------------------------------------------------------------- hf-libero, offline
 
-HF_LIBERO = os.environ.get("SAMBAR_HF_LIBERO_PATH", "")
-if os.environ.get("SAMBAR_LEROBOT_LANE") == "1" and not (HF_LIBERO and Path(HF_LIBERO, "libero", "libero").is_dir()):
-    raise RuntimeError("the LeRobot lane unpacks hf-libero into a folder of its own and names it in SAMBAR_HF_LIBERO_PATH: missing")
+# .ci/lerobot-lane.sh names the folder; by hand, the lane's default place is used
+HF_LIBERO = os.environ.get("SAMBAR_HF_LIBERO_PATH") or str(Path(os.environ.get("SAMBAR_CACHE", Path.home() / ".cache" / "sambar")) / "hf-libero-0.1.4")
+if not Path(HF_LIBERO, "libero", "libero").is_dir() and os.environ.get("SAMBAR_LEROBOT_LANE") != "1":
+    HF_LIBERO = ""
+if os.environ.get("SAMBAR_LEROBOT_LANE") == "1" and not Path(HF_LIBERO, "libero", "libero").is_dir():
+    raise RuntimeError(f"the LeRobot lane unpacks hf-libero into {HF_LIBERO} (SAMBAR_HF_LIBERO_PATH): missing; run .ci/lerobot-lane.sh")
 
 HF_SCRIPT = r'''
 import json, sys
