@@ -279,6 +279,17 @@ def test_smolvla_vlm_trainable_bf16_checkpoint(tmp_path: Path) -> None:
     obs = {"observation.state": torch.randn(2, 4).numpy(), "observation.images.top": (torch.rand(2, 32, 32, 3) * 255).byte().numpy()}
     assert actor.select_action(obs, ["push", "pick the red cube"]).shape == (2, 2)
 
+    # minibatches gathered in parts: LeRobot's processor steps keep their transition on self, so
+    # the parts take turns in the preprocessor (without that, ~7 % of these came out mixed up)
+    from sambar_artifacts.hardware import gather_parallel
+
+    data = family.batches(model, load_demos(demos))
+    idx = torch.arange(len(data))
+    whole = data[idx]
+    for _ in range(100):
+        parts = gather_parallel(data, idx, 2)
+        assert all(torch.equal(parts[k], whole[k]) for k in whole)
+
 
 # --------------------------------------------------------------------------- pi0 / pi0.5, shrunk by patching (test only)
 

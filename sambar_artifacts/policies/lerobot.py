@@ -26,6 +26,7 @@ import inspect
 import json
 import os
 import tempfile
+import threading
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -565,6 +566,13 @@ def _pad_language(batch: dict[str, torch.Tensor], max_length: int, pad_id: int, 
     return out
 
 
+# LeRobot's processor steps keep the transition they work on as an attribute of the step
+# (``ProcessorStep._current_transition``), so two threads in one pipeline would read each other's
+# samples: minibatches gathered in parts (``--num-workers``) build their windows in parallel and
+# take turns in the preprocessor.
+_PREPROCESSOR_LOCK = threading.Lock()
+
+
 class LeRobotFrames(FrameBatches):
     """Episode-aware windows (LeRobot's ``delta_timestamps`` semantics) passed through the preprocessor.
 
@@ -589,7 +597,8 @@ class LeRobotFrames(FrameBatches):
         raw["task"] = [self.instructions[i] for i in tasks]
         # Preprocess on the CPU (the processors' device step says "cpu"), then move to where the
         # model is now: a policy moved to a GPU after loading takes its batches there.
-        out = _tensors_only(self.model.sambar_preprocessor(raw))
+        with _PREPROCESSOR_LOCK:
+            out = _tensors_only(self.model.sambar_preprocessor(raw))
         if self.pad_language is not None:
             out = _pad_language(out, *self.pad_language)
         device = self.device or next(self.model.parameters()).device
