@@ -149,6 +149,12 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32)
 
 
+def _resident(tensors: TensorSet) -> bool:
+    """Whether ``tensors`` stay alive while a save runs (in memory, or mapped from files), so
+    the hashers may hold on to them instead of reading written bytes back."""
+    return isinstance(tensors, (MemoryTensors, LazyTensors))
+
+
 def _refuse_bad_importance(where: Path) -> Any:
     """A first-read check for importance tensors loaded from ``where``: NaN, Inf or negatives are refused."""
 
@@ -624,7 +630,9 @@ class Bundle:
             pending = PendingHashes()  # weights and importance hash on threads of their own
             if not data["weights"]["ref"]:
                 w = self.weights
-                entries, index = write_sharded(tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending)
+                entries, index = write_sharded(
+                    tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending, hold_source=_resident(w)
+                )
                 for e in entries:
                     e["role"] = "weights-index" if e["path"] == index else "weights"
                 files += entries
@@ -635,7 +643,7 @@ class Bundle:
                 meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
                 entries, index = write_sharded(
                     tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta,
-                    pending=pending,
+                    pending=pending, hold_source=_resident(imp),
                 )
                 for e in entries:
                     e["role"] = "importance-index" if e["path"] == index else "importance"

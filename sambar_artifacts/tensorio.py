@@ -8,9 +8,12 @@ source and hashed while they are written, without holding a shard in memory.
 
 from __future__ import annotations
 
+import collections
 import ctypes
+import errno
 import hashlib
 import json
+import mmap
 import os
 import queue
 import re
@@ -350,12 +353,20 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
 
 
 _CHUNK = 16 << 20  # bytes per write and per hash update
-_WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes
+_WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes (page-cache writes)
 _SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, do not wait
 # Source bytes that hashing threads may hold references to, all files together. Past it a
-# hasher reads the bytes back from the file (the page cache) instead: the writer never waits
-# for a hasher, and a slow hasher never pins more than this much of a lazy source's memory.
+# hasher reads the bytes back from the file instead: the writer never waits for a hasher,
+# and a slow hasher never pins more than this much of a computed source's memory. Sources
+# already in memory or mapped from files (``hold_source``) are held without this limit.
 _HASH_LAG_BYTES = 64 << 20
+# Direct I/O (``O_DIRECT``) for files of at least this size: the disk reads the bytes from a
+# staging buffer, so the kernel neither copies them into the page cache nor allocates and
+# tracks a page per 4 KiB, which cost more CPU than sha256 itself here (see docs/benchmarks.md).
+_DIRECT_MIN_BYTES = 8 << 20
+_DIRECT_ALIGN = 4096  # buffer address, length and file offset of every direct write
+_STAGE_BYTES = 16 << 20  # one direct write (a multiple of _DIRECT_ALIGN)
+_direct_io = hasattr(os, "O_DIRECT")  # switched off by benchmarks to compare
 
 
 def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
@@ -401,23 +412,45 @@ _lag = _LagBudget(_HASH_LAG_BYTES)
 class _HashingSink:
     """Writes a file while a thread of its own hashes the same bytes (hashlib releases the GIL).
 
-    The writer never waits for the hasher: it hands over a reference to each chunk while the
-    hashers together hold less than ``_HASH_LAG_BYTES``, and past that only the chunk's
-    position, which the hasher then reads back from the file (from the page cache, as the
-    bytes were just written). So writing runs at the disk's pace, hashing at sha256's, each
-    file's hash on its own thread, and a hasher may still be working on one file while the
-    next is written (see :class:`PendingHashes`).
+    The writer never waits for the hasher: it hands over a reference to each chunk of the
+    source (always when ``hold_source``, else while the hashers together hold less than
+    ``_HASH_LAG_BYTES``), and past that only the chunk's position, which the hasher then reads
+    back from the file. So writing runs at the disk's pace, hashing at sha256's, each file's
+    hash on its own thread, and a hasher may still be working on one file while the next is
+    written (see :class:`PendingHashes`).
 
-    After every chunk the writer asks the kernel to start writing the new pages to disk
-    (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only), so that the disk works while the
-    rest is written and hashed, instead of all at once in the final ``fsync``. That is only a
-    hint: durability comes from ``fsync``.
+    Files of at least ``_DIRECT_MIN_BYTES`` are written with ``O_DIRECT`` where the system has
+    it: bytes are copied into a page-aligned staging buffer and written ``_STAGE_BYTES`` at a
+    time straight from it, the last block padded and the file cut back to its size. A
+    filesystem that refuses direct I/O gets page-cache writes instead, as smaller files do;
+    after each ``_WRITEBACK_BYTES`` of those the writer asks the kernel to start writing the new
+    pages to disk (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only, a hint). Either way
+    durability comes from ``fsync``.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, size_hint: int | None = None, hold_source: bool = False):
         self.path = path
-        # Read and write: the hasher may read back what the writer wrote (pread, no seek).
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o666)
+        self._hold = hold_source
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
+        self._stage: mmap.mmap | None = None
+        fd = None
+        if _direct_io and size_hint is not None and size_hint >= _DIRECT_MIN_BYTES:
+            try:
+                fd = os.open(path, flags | os.O_DIRECT, 0o666)
+            except OSError as exc:  # tmpfs on older kernels, some FUSE filesystems
+                if exc.errno not in (errno.EINVAL, errno.EOPNOTSUPP):
+                    raise
+            else:
+                try:
+                    self._stage = mmap.mmap(-1, _STAGE_BYTES)  # page-aligned
+                except BaseException:
+                    os.close(fd)
+                    raise
+        self._fd = os.open(path, flags, 0o666) if fd is None else fd
+        self._stage_view = memoryview(self._stage) if self._stage is not None else None
+        self._staged = 0  # bytes in the staging buffer
+        self._flushed = 0  # bytes of the file on disk (direct) or in the page cache
+        self._outbox: collections.deque = collections.deque()  # items waiting for their bytes to be written
         self._sha = hashlib.sha256()
         self._q: queue.SimpleQueue = queue.SimpleQueue()  # unbounded: put never blocks
         self._error: BaseException | None = None
@@ -427,26 +460,39 @@ class _HashingSink:
         self.size = 0
         self._kicked = 0  # bytes up to which writeback was started
 
+    @property
+    def direct(self) -> bool:
+        """Whether this file is being written with direct I/O."""
+        return self._stage is not None
+
+    # ---------------------------------------------------------------- hashing thread
     def _run(self) -> None:
         buf = bytearray(_CHUNK)
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            if self._error is not None:
-                if isinstance(item, memoryview):
-                    _lag.give(len(item))
-                continue  # drain; the error is reported by finish()
-            try:
-                if isinstance(item, memoryview):
-                    try:
-                        self._sha.update(item)
-                    finally:
-                        _lag.give(len(item))
-                else:
-                    self._hash_range(*item, buf)
-            except BaseException as exc:  # noqa: BLE001 -- handed to the writer's thread
-                self._error = exc
+        rfd: list[int] = []  # a plain read handle, opened on the first read-back
+        try:
+            while True:
+                item = self._q.get()
+                if item is None:
+                    break
+                kind, a, b = item
+                if self._error is not None:
+                    if kind == "mem" and b:
+                        _lag.give(len(a))
+                    continue  # drain; the error is reported by finish()
+                try:
+                    if kind == "mem":
+                        try:
+                            self._sha.update(a)
+                        finally:
+                            if b:
+                                _lag.give(len(a))
+                    else:
+                        self._hash_range(a, b, buf, rfd)
+                except BaseException as exc:  # noqa: BLE001 -- handed to the writer's thread
+                    self._error = exc
+        finally:
+            for fd in rfd:
+                os.close(fd)
         if self._sync_in_thread:  # finish_later: this thread owns the file from here on
             try:
                 if self._error is None:
@@ -456,14 +502,17 @@ class _HashingSink:
             finally:
                 os.close(self._fd)
 
-    def _hash_range(self, pos: int, n: int, buf: bytearray) -> None:
+    def _hash_range(self, pos: int, n: int, buf: bytearray, rfd: list[int]) -> None:
+        if not rfd:  # not the writer's handle: a direct one would need aligned reads
+            rfd.append(os.open(self.path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0)))
+        fd = rfd[0]
         view = memoryview(buf)
         while n > 0:
             want = min(n, len(buf))
             if _preadv is not None:
-                got = _preadv(self._fd, [view[:want]], pos)
+                got = _preadv(fd, [view[:want]], pos)
             else:  # no preadv (not Linux): one more copy
-                data = os.pread(self._fd, want, pos)
+                data = os.pread(fd, want, pos)
                 got = len(data)
                 view[:got] = data
             if got <= 0:
@@ -472,26 +521,103 @@ class _HashingSink:
             pos += got
             n -= got
 
+    # ---------------------------------------------------------------- writer
+    def _post(self) -> None:
+        """Hand the hasher every waiting item whose bytes it can now have, in file order."""
+        box = self._outbox
+        while box and (box[0][0] == "mem" or box[0][1] + box[0][2] <= self._flushed):
+            self._q.put(box.popleft())
+
     def write(self, data: bytes | memoryview) -> None:
         data = memoryview(data).cast("B")
         n = len(data)
-        held = _lag.take(n)
-        if held:
-            self._q.put(data)
-        written = 0
-        while written < n:
-            written += os.write(self._fd, data[written:])
-        if not held:
-            self._q.put((self.size, n))
+        if self._hold:
+            self._outbox.append(("mem", data, False))
+        elif _lag.take(n):
+            self._outbox.append(("mem", data, True))
+        else:  # read back once written
+            self._outbox.append(("file", self.size, n))
+        self._post()
+        if self._stage is not None:
+            self._stage_in(data)
+        else:
+            written = 0
+            while written < n:
+                written += os.write(self._fd, data[written:])
+            self._flushed += n
+            if _sync_file_range is not None and self._flushed - self._kicked >= _WRITEBACK_BYTES:
+                _sync_file_range(self._fd, self._kicked, self._flushed - self._kicked, _SYNC_FILE_RANGE_WRITE)
+                self._kicked = self._flushed
         self.size += n
-        if _sync_file_range is not None and self.size - self._kicked >= _WRITEBACK_BYTES:
-            _sync_file_range(self._fd, self._kicked, self.size - self._kicked, _SYNC_FILE_RANGE_WRITE)
-            self._kicked = self.size
+        self._post()
+
+    def _stage_in(self, data: memoryview) -> None:
+        stage = self._stage_view
+        assert stage is not None
+        pos, n = 0, len(data)
+        while pos < n:
+            k = min(n - pos, _STAGE_BYTES - self._staged)
+            stage[self._staged : self._staged + k] = data[pos : pos + k]  # one memcpy
+            self._staged += k
+            pos += k
+            if self._staged == _STAGE_BYTES:
+                self._write_stage(_STAGE_BYTES)
+
+    def _write_stage(self, length: int) -> None:
+        """Write the first ``length`` bytes of the staging buffer (``length`` aligned)."""
+        stage = self._stage_view
+        assert stage is not None
+        done = 0
+        while done < length:
+            try:
+                done += os.write(self._fd, stage[done:length])
+            except OSError as exc:
+                # Some filesystems accept O_DIRECT at open and refuse it at the first write.
+                if exc.errno != errno.EINVAL or self._flushed or done or not self._undirect():
+                    raise
+        self._flushed += min(self._staged, length)
+        self._staged = 0
+
+    def _undirect(self) -> bool:
+        """Direct writes refused: go on through the page cache (still from the staging buffer)."""
+        import fcntl
+
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETFL, fcntl.fcntl(self._fd, fcntl.F_GETFL) & ~os.O_DIRECT)
+        except OSError:
+            return False
+        return True
+
+    def _close_stage(self) -> None:
+        """Write what is still staged (padded to a block) and cut the file back to its size."""
+        if self._stage is None:
+            return
+        if self._staged:
+            real = self._staged
+            padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
+            self._stage_view[real:padded] = bytes(padded - real)  # type: ignore[index]
+            self._write_stage(padded)
+            self._flushed = self.size
+            if padded != real:
+                os.ftruncate(self._fd, self.size)
+        self._release_stage()
+
+    def _release_stage(self) -> None:
+        if self._stage is not None:
+            self._stage_view.release()  # type: ignore[union-attr]
+            self._stage.close()
+            self._stage = self._stage_view = None
+
+    def _end_writes(self) -> None:
+        self._close_stage()
+        self._post()
+        assert not self._outbox
 
     def finish(self) -> str:
         """fsync (while the hasher finishes the last chunks), wait for the hash, close; the hex digest."""
         try:
             try:
+                self._end_writes()
                 os.fsync(self._fd)
             finally:
                 self._q.put(None)
@@ -504,6 +630,11 @@ class _HashingSink:
 
     def finish_later(self) -> None:
         """Return at once; the hashing thread finishes the hash, fsyncs and closes. Collect with :meth:`result`."""
+        try:
+            self._end_writes()
+        except BaseException:
+            self.abort()
+            raise
         self._sync_in_thread = True
         self._q.put(None)
 
@@ -517,6 +648,11 @@ class _HashingSink:
     def abort(self) -> None:
         """Stop after a failed write: let the hasher drain, close the file."""
         self._error = self._error or RuntimeError("write aborted")
+        self._release_stage()
+        while self._outbox:  # never handed over: give back their share of the budget
+            kind, a, b = self._outbox.popleft()
+            if kind == "mem" and b:
+                _lag.give(len(a))
         self._q.put(None)
         self._thread.join()
         os.close(self._fd)
@@ -562,6 +698,7 @@ def _write_tensors(
     infos: Mapping[str, TensorInfo],
     get: Callable[[str], torch.Tensor],
     metadata: Mapping[str, str] | None,
+    hold_source: bool = False,
 ) -> _HashingSink:
     """Stream the header and every tensor into ``path``; the sink still has to be finished."""
     names = sorted(infos)
@@ -573,7 +710,7 @@ def _write_tensors(
         offset += info.nbytes
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
-    sink = _HashingSink(path)
+    sink = _HashingSink(path, size_hint=8 + len(raw) + offset, hold_source=hold_source)
     try:
         sink.write(struct.pack("<Q", len(raw)) + raw)
         for name in names:
@@ -594,6 +731,8 @@ def write_safetensors(
     infos: Mapping[str, TensorInfo],
     get: Callable[[str], torch.Tensor],
     metadata: Mapping[str, str] | None = None,
+    *,
+    hold_source: bool = False,
 ) -> tuple[int, str]:
     """Write tensors to ``path`` one at a time, fsync it, and return its size and sha256.
 
@@ -602,8 +741,11 @@ def write_safetensors(
         infos: Name -> dtype/shape of every tensor to write, known before any data is read.
         get: Loads one tensor by name; called once per tensor, in sorted name order.
         metadata: The ``__metadata__`` strings; ``{"format": "pt"}`` is always set.
+        hold_source: The tensors ``get`` returns stay alive anyway (in memory or mapped from
+            a file): the hasher may keep references to all of them instead of reading bytes
+            back from the file when it falls behind.
     """
-    sink = _write_tensors(Path(path), infos, get, metadata)
+    sink = _write_tensors(Path(path), infos, get, metadata, hold_source)
     digest = sink.finish()
     return sink.size, digest
 
@@ -631,6 +773,7 @@ def write_sharded(
     metadata: Mapping[str, str] | None = None,
     *,
     pending: PendingHashes | None = None,
+    hold_source: bool = False,
 ) -> tuple[list[dict[str, Any]], str | None]:
     """Write ``stem.safetensors`` or Hugging Face shards ``stem-0000i-of-0000N.safetensors`` plus an index.
 
@@ -640,6 +783,7 @@ def write_sharded(
         pending: Collects the files still being hashed; their entries get ``"sha256"`` when
             the caller calls ``pending.wait()`` (so that several calls hash in parallel too).
             Without it every file is hashed and fsynced before this returns.
+        hold_source: As for :func:`write_safetensors`.
 
     Returns:
         File entries ``{"path", "size", "sha256"}`` for every file written (index last), and the
@@ -655,7 +799,7 @@ def write_sharded(
     try:
         for i, names in enumerate(shards, 1):
             name = f"{stem}.safetensors" if len(shards) == 1 else f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
-            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata)
+            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata, hold_source)
             entries.append({"path": name, "size": sink.size, "sha256": None})
             sink.finish_later()
             pending.add(entries[-1], sink)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 
@@ -78,5 +79,73 @@ def test_failed_get_raises_and_closes_everything(tmp_path):
         write_sharded(tmp_path, "m", infos, get, 400_000)
     with pytest.raises(BundleError, match="tensor 'w1': got"):
         write_safetensors(tmp_path / "x.safetensors", infos, get)
+    assert _open_fds() == before
+    assert tensorio._lag._held == 0
+
+
+@pytest.mark.parametrize("direct", [True, False])
+@pytest.mark.parametrize("lag,hold", [(64 << 20, False), (0, False), (100_000, False), (0, True)])
+def test_direct_and_page_cache_writes_give_the_same_file(tmp_path, monkeypatch, direct, lag, hold):
+    # Small staging buffer and no size threshold: many direct writes, a padded last block cut
+    # back by ftruncate, read-backs only of bytes already written, in file order.
+    monkeypatch.setattr(tensorio, "_direct_io", direct and hasattr(os, "O_DIRECT"))
+    monkeypatch.setattr(tensorio, "_DIRECT_MIN_BYTES", 0)
+    monkeypatch.setattr(tensorio, "_STAGE_BYTES", 16 * tensorio._DIRECT_ALIGN)
+    monkeypatch.setattr(tensorio, "_CHUNK", 40_000)  # chunks straddle staging buffers
+    monkeypatch.setattr(tensorio, "_lag", tensorio._LagBudget(lag))
+    ts = _tensors()
+    infos = {k: info_of(v) for k, v in ts.items()}
+    path = tmp_path / "d.safetensors"
+    size, sha = write_safetensors(path, infos, ts.__getitem__, {"k": "v"}, hold_source=hold)
+    raw = path.read_bytes()
+    assert size == len(raw) and size % tensorio._DIRECT_ALIGN != 0  # the padding was cut off
+    assert sha == hashlib.sha256(raw).hexdigest()
+    back = load_file(path)
+    assert set(back) == set(ts) and all(torch.equal(back[k], ts[k]) for k in ts)
+    assert tensorio._lag._held == 0
+    # the same bytes as a page-cache write of the same tensors
+    monkeypatch.setattr(tensorio, "_direct_io", False)
+    size2, sha2 = write_safetensors(tmp_path / "p.safetensors", infos, ts.__getitem__, {"k": "v"})
+    assert (size2, sha2) == (size, sha)
+
+
+def test_large_files_are_written_direct_where_supported(tmp_path, monkeypatch):
+    if not hasattr(os, "O_DIRECT"):
+        pytest.skip("no O_DIRECT on this system")
+    monkeypatch.setattr(tensorio, "_DIRECT_MIN_BYTES", 1 << 20)
+    big = tensorio._HashingSink(tmp_path / "big", size_hint=1 << 20)
+    small = tensorio._HashingSink(tmp_path / "small", size_hint=(1 << 20) - 1)
+    try:
+        fd = os.open(tmp_path / "probe", os.O_WRONLY | os.O_CREAT | os.O_DIRECT)
+    except OSError:
+        supported = False  # this filesystem refuses direct I/O: page-cache writes instead
+    else:
+        os.close(fd)
+        supported = True
+    try:
+        assert not small.direct
+        assert big.direct == supported
+        assert bool(fcntl.fcntl(big._fd, fcntl.F_GETFL) & os.O_DIRECT) == supported
+    finally:
+        big.abort()
+        small.abort()
+
+
+def test_failed_get_during_direct_write_closes_everything(tmp_path, monkeypatch):
+    monkeypatch.setattr(tensorio, "_DIRECT_MIN_BYTES", 0)
+    monkeypatch.setattr(tensorio, "_STAGE_BYTES", 4 * tensorio._DIRECT_ALIGN)
+    monkeypatch.setattr(tensorio, "_lag", tensorio._LagBudget(100_000))
+    ts = _tensors(n=4)
+    infos = {k: info_of(v) for k, v in ts.items()}
+    before = _open_fds()
+
+    def get(name: str) -> torch.Tensor:
+        if name == "w2":
+            raise RuntimeError("source failed")
+        return ts[name]
+
+    for hold in (False, True):
+        with pytest.raises(RuntimeError, match="source failed"):
+            write_sharded(tmp_path, f"m{hold}", infos, get, 1 << 30, hold_source=hold)
     assert _open_fds() == before
     assert tensorio._lag._held == 0
