@@ -6,6 +6,8 @@ importance is part of that total):
 1. save   -- ``Bundle.save`` (writes, sha256-hashes and fsyncs every file, fsyncs the directory,
              renames it into place) vs. one ``open/write/fsync`` of a file of the same total size
              from an in-memory buffer holding the same bytes. Ratio = raw / save (goal >= 0.8).
+             For comparison: the save through the page cache (direct I/O off), an O_DIRECT raw
+             write of the same bytes, CPU-time ratios, and the limit on an idle machine.
 2. load   -- page cache warm: ``Bundle.load`` then every weight and importance tensor with every
              byte read (a sum over each tensor) vs. ``open(f, 'rb').read()`` of every file of the
              bundle. Ratio = raw / load (goal >= 0.9). Rows without the read (header parsing and
@@ -112,6 +114,27 @@ def raw_write(path: Path, buf: memoryview) -> None:
         fh.write(buf)
         fh.flush()
         os.fsync(fh.fileno())
+    fsync_dir(path.parent)
+
+
+def raw_write_direct(path: Path, buf: memoryview) -> None:
+    """A second baseline: the same bytes written with O_DIRECT from page-aligned memory, 16 MB a write, fsync."""
+    import mmap
+
+    n = len(buf)
+    src = mmap.mmap(-1, -(-n // 4096) * 4096)  # page-aligned, as O_DIRECT needs
+    src[:n] = buf
+    view = memoryview(src)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_DIRECT, 0o644)
+    try:
+        for i in range(0, len(view), 16 << 20):
+            os.write(fd, view[i : i + (16 << 20)])
+        os.ftruncate(fd, n)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+        view.release()
+        src.close()
     fsync_dir(path.parent)
 
 
@@ -270,42 +293,53 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
 
         # sha256 of the same bytes in memory: the floor under anything that hashes them on one
         # core; with each file hashed on its own thread, the floor is the largest file's hash.
-        res["sha256_s"] = median([timed(lambda: hashlib.sha256(raw_mv).digest())[0] for _ in range(repeats)])
         largest = max(sz for _, sz in res["layout"]["files"])
-        res["sha256_largest_s"] = median([timed(lambda: hashlib.sha256(raw_mv[:largest]).digest())[0] for _ in range(repeats)])
+        sha_all, sha_big, copy_t = [], [], []
+        stage = torch.empty(total, dtype=torch.uint8)
+        for _ in range(repeats):
+            sha_all.append(timed_cpu(lambda: hashlib.sha256(raw_mv).digest()))
+            sha_big.append(timed_cpu(lambda: hashlib.sha256(raw_mv[:largest]).digest()))
+            copy_t.append(timed_cpu(lambda: memoryview(stage.numpy())[:].__setitem__(slice(None), raw_mv)))
+        del stage
+        res["sha256_s"] = median([w for w, _ in sha_all])
+        res["sha256_cpu_s"] = median([c for _, c in sha_all])
+        res["sha256_largest_s"] = median([w for w, _ in sha_big])
+        res["sha256_largest_cpu_s"] = median([c for _, c in sha_big])
+        res["memcpy_cpu_s"] = median([c for _, c in copy_t])
 
-        # ---- 1. save
-        raw_t, save_t, nohint_t = [], [], []
-        cpu: dict[str, list[float]] = {"raw": [], "ours": [], "nohint": []}
-        hint = getattr(tensorio, "_sync_file_range", None)
+        # ---- 1. save, interleaved with the raw write of the same bytes, the order rotating
+        acc: dict[str, list[float]] = {k: [] for k in ("raw", "ours", "buffered", "raw_direct")}
+        cpu: dict[str, list[float]] = {k: [] for k in acc}
+        direct = getattr(tensorio, "_direct_io", False)
 
-        def one(acc: list[float], key: str, fn, *a) -> None:
-            wall, c = timed_cpu(fn, *a)
-            acc.append(wall)
-            cpu[key].append(c)
+        def save_buffered(q: Path) -> None:  # the same save with direct I/O off (page-cache writes)
+            tensorio._direct_io = False
+            try:
+                bundle.save(q)
+            finally:
+                tensorio._direct_io = direct
 
+        steps = {"raw": lambda i: raw_write(tmp / f"raw-{i}.bin", raw_mv), "ours": lambda i: bundle.save(tmp / f"save-{i}"),
+                 "buffered": lambda i: save_buffered(tmp / f"buf-{i}")}
+        if direct:
+            steps["raw_direct"] = lambda i: raw_write_direct(tmp / f"dio-{i}.bin", raw_mv)
+        order = list(steps)
         for i in range(repeats):
-            p = tmp / f"raw-{i}.bin"
-            q = tmp / f"save-{i}"
-            if i % 2 == 0:
-                one(raw_t, "raw", raw_write, p, raw_mv)
-                one(save_t, "ours", bundle.save, q)
-            else:  # reversed order every other round
-                one(save_t, "ours", bundle.save, q)
-                one(raw_t, "raw", raw_write, p, raw_mv)
-            p.unlink()
-            shutil.rmtree(q)
-            if hint is not None:  # the same save with tensorio's writeback hint switched off
-                tensorio._sync_file_range = None
-                try:
-                    one(nohint_t, "nohint", bundle.save, q)
-                finally:
-                    tensorio._sync_file_range = hint
+            for key in order[i % len(order):] + order[: i % len(order)]:
+                wall, c = timed_cpu(steps[key], i)
+                acc[key].append(wall)
+                cpu[key].append(c)
+            for p in tmp.glob("raw-*.bin"):
+                p.unlink()
+            for p in tmp.glob("dio-*.bin"):
+                p.unlink()
+            for q in [*tmp.glob("save-*"), *tmp.glob("buf-*")]:
                 shutil.rmtree(q)
             gc.collect()
-        res["save"] = {"raw": raw_t, "ours": save_t}
-        if nohint_t:
-            res["save_nohint"] = {"raw": raw_t, "ours": nohint_t}
+        res["save"] = {"raw": acc["raw"], "ours": acc["ours"]}
+        res["save_buffered"] = {"raw": acc["raw"], "ours": acc["buffered"]}
+        if acc["raw_direct"]:
+            res["save_vs_direct"] = {"raw": acc["raw_direct"], "ours": acc["ours"]}
         res["save_cpu"] = {k: v for k, v in cpu.items() if v}
         del raw_buf, raw_mv
         gc.collect()
@@ -373,7 +407,8 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
 
 ROWS = (  # key, label, goal
     ("save", "save: `Bundle.save` vs one `write`+`fsync` of the same bytes", 0.8),
-    ("save_nohint", "save with tensorio's writeback hint off (for comparison)", None),
+    ("save_buffered", "save through the page cache (tensorio's direct I/O off: the path before; for comparison)", None),
+    ("save_vs_direct", "`Bundle.save` vs an `O_DIRECT` write+`fsync` of the same bytes (a second baseline)", None),
     ("load", "load, warm: `Bundle.load` + every tensor, every byte read (a sum), vs `read()` of every file", 0.9),
     ("load_lazy", "`Bundle.load` + every tensor, no data read (header parsing and mmap only)", None),
     ("load_touch", "`Bundle.load` + every tensor + one float read from every 4 KiB page", None),
@@ -395,7 +430,25 @@ def summarize(res: dict) -> dict:
     s["sha256_mbs"] = total / MB / res["sha256_s"]
     s["sha256_largest_s"] = res["sha256_largest_s"]
     gb = total / (1 << 30)
-    s["cpu_per_gb"] = {k: median(v) / gb for k, v in res["save_cpu"].items()}
+    c = res["save_cpu"]
+    s["cpu_per_gb"] = {k: median(v) / gb for k, v in c.items()}
+    # CPU-time ratios per round (raw write's CPU / the save's): less sensitive to load than wall time
+    s["cpu_ratio"] = {k: (min(r), median(r)) for k in ("ours", "buffered") if k in c
+                      for r in [[a / b for a, b in zip(c["raw"], c[k])]]}
+    # Limits, from CPU times measured here (what each would take on an idle core) and the disk's
+    # time (the O_DIRECT raw write, which takes almost no CPU). The raw write is one thread:
+    # max(its CPU, the disk). A save needs every sha256 plus the staging copy; each file's
+    # hash is one sequential stream, so with a free core per file the largest file's bound it.
+    disk = median(res["save_vs_direct"]["raw"]) if "save_vs_direct" in res else None
+    raw_idle = max(median(c["raw"]), disk or 0.0)
+    work = res["sha256_cpu_s"] + res["memcpy_cpu_s"]
+    one = max(disk or 0.0, work)
+    two = max(disk or 0.0, res["sha256_largest_cpu_s"], work / 2)
+    s["limit"] = {"disk_s": disk, "raw_idle_s": raw_idle, "one_core_s": one, "two_cores_s": two,
+                  "one_core_ratio": raw_idle / one, "two_cores_ratio": raw_idle / two}
+    s["sha256_cpu_mbs"] = total / MB / res["sha256_cpu_s"]
+    s["memcpy_cpu_s"] = res["memcpy_cpu_s"]
+    s["sha256_largest_cpu_s"] = res["sha256_largest_cpu_s"]
     return s
 
 
@@ -415,7 +468,8 @@ def table(res: dict) -> str:
         f"{i['repeats']} interleaved rounds, ratio = min / median of per-round ratios; load avg {i['loadavg_start']} -> {i['loadavg_end']}",
         f"{'measurement':<44}{'raw':>10}{'sambar':>10}{'raw MB/s':>10}{'ours MB/s':>10}{'ratio min/med':>14}  goal",
     ]
-    short = {"save": "save (write+sha256+fsync+rename)", "save_nohint": "save, writeback hint off",
+    short = {"save": "save (write+sha256+fsync+rename)", "save_buffered": "save through the page cache",
+             "save_vs_direct": "save vs O_DIRECT raw write",
              "load": "load: Bundle.load + every byte read", "load_lazy": "  header + mmap only",
              "load_touch": "  + touch every page",
              "load_copy": "  + clone every tensor"}
@@ -426,9 +480,13 @@ def table(res: dict) -> str:
         lines.append(f"{short[k]:<44}{r['raw_s']:>8.3f} s{r['ours_s']:>8.3f} s{r['raw_mbs']:>10.0f}{r['ours_mbs']:>10.0f}"
                      f"{r['ratio_min']:>8.2f}/{r['ratio']:.2f}  {_goal(r['ratio_min'], goal)}")
     lines += [
-        f"{'sha256 in memory, one core':<44}{s['sha256_mbs']:>7.0f} MB/s; largest file {s['sha256_largest_s']:.3f} s",
+        f"{'sha256 in memory, one core':<44}{s['sha256_mbs']:>7.0f} MB/s wall, {s['sha256_cpu_mbs']:.0f} MB/s CPU; "
+        f"largest file {s['sha256_largest_s']:.3f} s ({s['sha256_largest_cpu_s']:.3f} s CPU)",
         f"{'CPU seconds per GB (user+sys, all threads)':<44}raw write {s['cpu_per_gb']['raw']:.2f}, save "
-        f"{s['cpu_per_gb']['ours']:.2f}" + (f", save without hint {s['cpu_per_gb']['nohint']:.2f}" if "nohint" in s["cpu_per_gb"] else ""),
+        f"{s['cpu_per_gb']['ours']:.2f}, through the page cache {s['cpu_per_gb'].get('buffered', float('nan')):.2f}",
+        f"{'CPU-time ratio raw/save, min/median':<44}save {s['cpu_ratio']['ours'][0]:.2f}/{s['cpu_ratio']['ours'][1]:.2f}, "
+        f"through the page cache {s['cpu_ratio']['buffered'][0]:.2f}/{s['cpu_ratio']['buffered'][1]:.2f}",
+        f"{'limit (idle machine), ratio':<44}one free core {s['limit']['one_core_ratio']:.2f}, two {s['limit']['two_cores_ratio']:.2f}",
         f"{'verify()':<44}{s['verify']['mbs']:>7.0f} MB/s  ({s['verify']['s']:.3f} s)",
         f"{'time to first tensor (fresh process)':<44}{lz['first']['seconds'] * 1e3:>7.1f} ms  (4 KB tensor; "
         f"{lz['first_large']['seconds'] * 1e3:.1f} ms for a {lay['large_tensor_bytes'] / MB:.1f} MB one; "
@@ -476,9 +534,12 @@ for {lay['n_importance']} of the large weights; importance is part of the total.
 
 | other | value |
 |---|---:|
-| sha256 of the same bytes in memory, one core | {s['sha256_mbs']:.0f} MB/s |
-| sha256 of the largest file's bytes, one core (the floor under a save that hashes each file on its own thread) | {s['sha256_largest_s']:.3f} s |
-| CPU time per GB written (this process, user + system, all threads): raw write / `Bundle.save` | {s['cpu_per_gb']['raw']:.2f} s / {s['cpu_per_gb']['ours']:.2f} s |
+| sha256 of the same bytes in memory, one core (SHA-NI through OpenSSL): wall / CPU | {s['sha256_mbs']:.0f} MB/s / {s['sha256_cpu_mbs']:.0f} MB/s |
+| sha256 of the largest file's bytes, one core (the floor under a save that hashes each file on its own thread): wall / CPU | {s['sha256_largest_s']:.3f} s / {s['sha256_largest_cpu_s']:.3f} s |
+| one memcpy of all the bytes (the staging copy), CPU | {s['memcpy_cpu_s']:.3f} s |
+| CPU time per GB written (this process, user + system, all threads): raw write / `Bundle.save` / through the page cache | {s['cpu_per_gb']['raw']:.2f} s / {s['cpu_per_gb']['ours']:.2f} s / {s['cpu_per_gb'].get('buffered', float('nan')):.2f} s |
+| CPU-time ratio raw write / save, per round, min / median: `Bundle.save` / through the page cache | {s['cpu_ratio']['ours'][0]:.2f} / {s['cpu_ratio']['ours'][1]:.2f}; {s['cpu_ratio']['buffered'][0]:.2f} / {s['cpu_ratio']['buffered'][1]:.2f} |
+| limit of the save ratio on an otherwise idle machine (see below): one free core / two | {s['limit']['one_core_ratio']:.2f} / {s['limit']['two_cores_ratio']:.2f} |
 | `Bundle.verify()`, warm cache (sha256 of every file + importance value checks) | {s['verify']['mbs']:.0f} MB/s ({s['verify']['s']:.2f} s) |
 | time to first tensor, fresh process, imports excluded: `Bundle.load` + `head.bias` | {lz['first']['seconds'] * 1e3:.1f} ms |
 | the same with a {lay['large_tensor_bytes'] / MB:.1f} MB weight as the first tensor (every page touched) | {lz['first_large']['seconds'] * 1e3:.1f} ms |
@@ -489,21 +550,26 @@ for {lay['n_importance']} of the large weights; importance is part of the total.
 
 How to read it:
 
-- **save.** `Bundle.save` writes each file while a thread of that file's own hashes it
-  (hashlib releases the GIL), and the writer never waits for a hasher: while the hashers hold
-  less than 64 MB of the source it hands them the chunk itself, past that only the chunk's
-  position, and the hasher reads those bytes back from the page cache. The weights' hasher is
-  still working when the importance file is written, so the two files hash on two cores; each
-  hashing thread then fsyncs its file. After every 16 MB the writer also asks the kernel to
-  start writing those pages to disk (`sync_file_range(SYNC_FILE_RANGE_WRITE)`, a hint:
-  durability comes from `fsync`), so disk writeback, copying and hashing overlap, where the raw
-  baseline copies everything into the page cache first and waits for the whole disk write in
-  its `fsync`. With the hint off (second row) the last `fsync` waits for the whole file.
-  The limit: a save can't take less than the largest file's sha256 (row above) or the raw
-  write, whichever is longer; with a free core per file the hash of the weights file (2/3 of
-  the bytes) fits under the raw write when sha256 runs at ≥ 2/3 of the raw write's rate, as it
-  does on an idle core here. A save costs {s['cpu_per_gb']['ours'] / s['cpu_per_gb']['raw']:.1f}x the CPU time of the raw write
-  (CPU row), so on a machine busy with other work the save ratio drops.
+- **save.** `Bundle.save` writes each file of 8 MB or more with `O_DIRECT`: the bytes are
+  copied into a page-aligned 16 MB staging buffer and the disk reads them from there, so the
+  kernel neither copies them into the page cache nor allocates and tracks a page per 4 KiB,
+  which is where the raw write's CPU time goes (CPU rows; the raw write is the plain buffered
+  `write`+`fsync` the goal names). A thread of each file's own hashes the source bytes it is
+  handed by reference (hashlib releases the GIL), and the writer never waits for it; tensors
+  already in memory or mapped from files are held until hashed, computed ones (merges) under a
+  64 MB budget past which the hasher reads the written bytes back. The weights' hasher is still
+  working while the importance file is written, so the two files hash on two cores; each
+  hashing thread then fsyncs its file. The page-cache row is the save as it was before (writes
+  through the page cache, a `sync_file_range` writeback hint every 16 MB).
+  The limit: a save needs every byte hashed once (sha256, one sequential stream per file) and
+  copied once (staging), the disk's time (the `O_DIRECT` raw row, which costs almost no CPU)
+  overlapping both; the raw write needs its CPU time or the disk's, whichever is longer. On an
+  otherwise idle machine with one free core that gives raw / save ≈ max(raw CPU, disk) /
+  max(disk, all sha256 + memcpy) = {s['limit']['raw_idle_s']:.2f} s / {s['limit']['one_core_s']:.2f} s = {s['limit']['one_core_ratio']:.2f}; with two free
+  cores the save's floor is max(disk, the largest file's sha256, half the work) = {s['limit']['two_cores_s']:.2f} s, ratio {s['limit']['two_cores_ratio']:.2f}
+  (CPU times above, measured here, stand for an idle core's). On this loaded machine the
+  measured ratio is what the table says: every CPU-bound step slows down with the load, the
+  raw write (CPU-bound in the kernel here) as much as the save.
 - **load.** Tensors come from `safe_open`, which maps the file (copy-on-write) instead of reading
   it, so `Bundle.load` + every tensor alone costs only the header parsing and the mappings
   ("no data read" row, not a load speed); the headline row reads every byte (a sum over each
