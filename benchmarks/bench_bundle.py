@@ -117,24 +117,25 @@ def raw_write(path: Path, buf: memoryview) -> None:
     fsync_dir(path.parent)
 
 
-def raw_write_direct(path: Path, buf: memoryview) -> None:
-    """A second baseline: the same bytes written with O_DIRECT from page-aligned memory, 16 MB a write, fsync."""
+def aligned_copy(buf: memoryview) -> memoryview:
+    """The bytes in page-aligned memory (rounded up to 4 KiB with zeros), as ``O_DIRECT`` needs; made once, untimed."""
     import mmap
 
-    n = len(buf)
-    src = mmap.mmap(-1, -(-n // 4096) * 4096)  # page-aligned, as O_DIRECT needs
-    src[:n] = buf
-    view = memoryview(src)
+    m = mmap.mmap(-1, -(-len(buf) // 4096) * 4096)
+    m[: len(buf)] = buf
+    return memoryview(m)
+
+
+def raw_write_direct(path: Path, aligned: memoryview, n: int) -> None:
+    """A second baseline: ``n`` bytes written with O_DIRECT from page-aligned memory, 16 MB a write, fsync."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_DIRECT, 0o644)
     try:
-        for i in range(0, len(view), 16 << 20):
-            os.write(fd, view[i : i + (16 << 20)])
+        for i in range(0, len(aligned), 16 << 20):
+            os.write(fd, aligned[i : i + (16 << 20)])
         os.ftruncate(fd, n)
         os.fsync(fd)
     finally:
         os.close(fd)
-        view.release()
-        src.close()
     fsync_dir(path.parent)
 
 
@@ -322,7 +323,8 @@ def run(size_mb: float, repeats: int, tmp_root: str | None) -> dict:
         steps = {"raw": lambda i: raw_write(tmp / f"raw-{i}.bin", raw_mv), "ours": lambda i: bundle.save(tmp / f"save-{i}"),
                  "buffered": lambda i: save_buffered(tmp / f"buf-{i}")}
         if direct:
-            steps["raw_direct"] = lambda i: raw_write_direct(tmp / f"dio-{i}.bin", raw_mv)
+            aligned = aligned_copy(raw_mv)
+            steps["raw_direct"] = lambda i: raw_write_direct(tmp / f"dio-{i}.bin", aligned, total)
         order = list(steps)
         for i in range(repeats):
             for key in order[i % len(order):] + order[: i % len(order)]:

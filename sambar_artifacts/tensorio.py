@@ -409,32 +409,154 @@ class _LagBudget:
 _lag = _LagBudget(_HASH_LAG_BYTES)
 
 
+class _Staging:
+    """Page-aligned staging buffers for direct writes, and the thread that writes them.
+
+    The writer copies the source into one buffer (``ctypes.memmove``, without the GIL, so the
+    hashers run meanwhile) while this thread writes the previous one with ``pwrite``: copying
+    and the disk overlap, and the disk always has the next write waiting.
+    """
+
+    def __init__(self, fd: int, path: Path, count: int = 2):
+        self._fd = fd
+        self._path = path
+        self._maps = [mmap.mmap(-1, _STAGE_BYTES) for _ in range(count)]  # page-aligned
+        self._addrs = []
+        for m in self._maps:
+            ref = ctypes.c_char.from_buffer(m)
+            self._addrs.append(ctypes.addressof(ref))
+            del ref  # releases the export, so that the map can be closed
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for i in range(count):
+            self._free.put(i)
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self.written = 0  # bytes of the file on disk, a prefix (one thread writes, in order)
+        self.cur = self._free.get()
+        self.fill = 0  # bytes in the current buffer
+        self.offset = 0  # file offset of the current buffer
+        self.direct = True
+        self._thread = threading.Thread(target=self._run, name=f"write {path.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._todo.get()
+            if item is None:
+                return
+            i, off, length, real = item
+            if self.error is None:
+                try:
+                    self._pwrite(i, off, length)
+                    self.written = off + real
+                except BaseException as exc:  # noqa: BLE001 -- reported to the writer
+                    self.error = exc
+            self._free.put(i)
+
+    def _pwrite(self, i: int, off: int, length: int) -> None:
+        view = memoryview(self._maps[i])
+        try:
+            done = 0
+            while done < length:
+                try:
+                    done += os.pwrite(self._fd, view[done:length], off + done)
+                except OSError as exc:
+                    # Some filesystems accept O_DIRECT at open and refuse it at the first write.
+                    if exc.errno != errno.EINVAL or off or done or not self._undirect():
+                        raise
+        finally:
+            view.release()
+
+    def _undirect(self) -> bool:
+        """Direct writes refused: go on through the page cache (still from the staging buffers)."""
+        import fcntl
+
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETFL, fcntl.fcntl(self._fd, fcntl.F_GETFL) & ~os.O_DIRECT)
+        except OSError:
+            return False
+        self.direct = False
+        return True
+
+    def copy_in(self, data: memoryview) -> None:
+        """Append ``data`` to the staged bytes, handing each full buffer to the writing thread."""
+        if not len(data):
+            return
+        import numpy as np
+
+        src = np.frombuffer(data, dtype=np.uint8).ctypes.data  # read-only buffers too
+        pos, n = 0, len(data)
+        while pos < n:
+            k = min(n - pos, _STAGE_BYTES - self.fill)
+            ctypes.memmove(self._addrs[self.cur] + self.fill, src + pos, k)  # releases the GIL
+            self.fill += k
+            pos += k
+            if self.fill == _STAGE_BYTES:
+                self._submit(_STAGE_BYTES, _STAGE_BYTES)
+                self.cur = self._free.get()  # waits only while both buffers are on their way to disk
+                self._raise()
+
+    def _submit(self, length: int, real: int) -> None:
+        self._todo.put((self.cur, self.offset, length, real))
+        self.offset += real
+        self.fill = 0
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> int:
+        """Write the rest (padded to a block), wait for every write; the padding's size in bytes."""
+        pad = 0
+        if self.fill:
+            real = self.fill
+            padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
+            ctypes.memset(self._addrs[self.cur] + real, 0, padded - real)
+            pad = padded - real
+            self._submit(padded, real)
+        self.stop()
+        self._raise()
+        return pad
+
+    def stop(self) -> None:
+        """Wait for the writing thread and free the buffers (also after an error)."""
+        if self._thread.is_alive():
+            self._todo.put(None)
+            self._thread.join()
+        for m in self._maps:
+            m.close()
+        self._maps = []
+
+
 class _HashingSink:
     """Writes a file while a thread of its own hashes the same bytes (hashlib releases the GIL).
 
     The writer never waits for the hasher: it hands over a reference to each chunk of the
     source (always when ``hold_source``, else while the hashers together hold less than
     ``_HASH_LAG_BYTES``), and past that only the chunk's position, which the hasher then reads
-    back from the file. So writing runs at the disk's pace, hashing at sha256's, each file's
-    hash on its own thread, and a hasher may still be working on one file while the next is
-    written (see :class:`PendingHashes`).
+    back from the file once it is written. So writing runs at the disk's pace, hashing at
+    sha256's, each file's hash on its own thread, and a hasher may still be working on one file
+    while the next is written (see :class:`PendingHashes`).
 
-    Files of at least ``_DIRECT_MIN_BYTES`` are written with ``O_DIRECT`` where the system has
-    it: bytes are copied into a page-aligned staging buffer and written ``_STAGE_BYTES`` at a
-    time straight from it, the last block padded and the file cut back to its size. A
-    filesystem that refuses direct I/O gets page-cache writes instead, as smaller files do;
-    after each ``_WRITEBACK_BYTES`` of those the writer asks the kernel to start writing the new
-    pages to disk (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only, a hint). Either way
-    durability comes from ``fsync``.
+    With ``direct`` (files of at least ``_DIRECT_MIN_BYTES`` by default) the file is written
+    with ``O_DIRECT`` where the system has it: bytes are copied into page-aligned staging
+    buffers and written ``_STAGE_BYTES`` at a time straight from them (:class:`_Staging`), the
+    last block padded and the file cut back to its size. A filesystem that refuses direct I/O
+    gets page-cache writes instead, as smaller files do; after each ``_WRITEBACK_BYTES`` of
+    those the writer asks the kernel to start writing the new pages to disk
+    (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only, a hint). Either way durability
+    comes from ``fsync``.
     """
 
-    def __init__(self, path: Path, size_hint: int | None = None, hold_source: bool = False):
+    def __init__(self, path: Path, size_hint: int | None = None, hold_source: bool = False, direct: bool | None = None):
         self.path = path
         self._hold = hold_source
+        if direct is None:
+            direct = size_hint is not None and size_hint >= _DIRECT_MIN_BYTES
         flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
-        self._stage: mmap.mmap | None = None
+        self._stage: _Staging | None = None
         fd = None
-        if _direct_io and size_hint is not None and size_hint >= _DIRECT_MIN_BYTES:
+        if direct and _direct_io:
             try:
                 fd = os.open(path, flags | os.O_DIRECT, 0o666)
             except OSError as exc:  # tmpfs on older kernels, some FUSE filesystems
@@ -442,14 +564,12 @@ class _HashingSink:
                     raise
             else:
                 try:
-                    self._stage = mmap.mmap(-1, _STAGE_BYTES)  # page-aligned
+                    self._stage = _Staging(fd, path)
                 except BaseException:
                     os.close(fd)
                     raise
         self._fd = os.open(path, flags, 0o666) if fd is None else fd
-        self._stage_view = memoryview(self._stage) if self._stage is not None else None
-        self._staged = 0  # bytes in the staging buffer
-        self._flushed = 0  # bytes of the file on disk (direct) or in the page cache
+        self._flushed = 0  # bytes written through the page cache
         self._outbox: collections.deque = collections.deque()  # items waiting for their bytes to be written
         self._sha = hashlib.sha256()
         self._q: queue.SimpleQueue = queue.SimpleQueue()  # unbounded: put never blocks
@@ -463,7 +583,7 @@ class _HashingSink:
     @property
     def direct(self) -> bool:
         """Whether this file is being written with direct I/O."""
-        return self._stage is not None
+        return self._stage is not None and self._stage.direct
 
     # ---------------------------------------------------------------- hashing thread
     def _run(self) -> None:
@@ -525,7 +645,8 @@ class _HashingSink:
     def _post(self) -> None:
         """Hand the hasher every waiting item whose bytes it can now have, in file order."""
         box = self._outbox
-        while box and (box[0][0] == "mem" or box[0][1] + box[0][2] <= self._flushed):
+        done = self._stage.written if self._stage is not None else self._flushed
+        while box and (box[0][0] == "mem" or box[0][1] + box[0][2] <= done):
             self._q.put(box.popleft())
 
     def write(self, data: bytes | memoryview) -> None:
@@ -539,7 +660,7 @@ class _HashingSink:
             self._outbox.append(("file", self.size, n))
         self._post()
         if self._stage is not None:
-            self._stage_in(data)
+            self._stage.copy_in(data)
         else:
             written = 0
             while written < n:
@@ -551,65 +672,14 @@ class _HashingSink:
         self.size += n
         self._post()
 
-    def _stage_in(self, data: memoryview) -> None:
-        stage = self._stage_view
-        assert stage is not None
-        pos, n = 0, len(data)
-        while pos < n:
-            k = min(n - pos, _STAGE_BYTES - self._staged)
-            stage[self._staged : self._staged + k] = data[pos : pos + k]  # one memcpy
-            self._staged += k
-            pos += k
-            if self._staged == _STAGE_BYTES:
-                self._write_stage(_STAGE_BYTES)
-
-    def _write_stage(self, length: int) -> None:
-        """Write the first ``length`` bytes of the staging buffer (``length`` aligned)."""
-        stage = self._stage_view
-        assert stage is not None
-        done = 0
-        while done < length:
-            try:
-                done += os.write(self._fd, stage[done:length])
-            except OSError as exc:
-                # Some filesystems accept O_DIRECT at open and refuse it at the first write.
-                if exc.errno != errno.EINVAL or self._flushed or done or not self._undirect():
-                    raise
-        self._flushed += min(self._staged, length)
-        self._staged = 0
-
-    def _undirect(self) -> bool:
-        """Direct writes refused: go on through the page cache (still from the staging buffer)."""
-        import fcntl
-
-        try:
-            fcntl.fcntl(self._fd, fcntl.F_SETFL, fcntl.fcntl(self._fd, fcntl.F_GETFL) & ~os.O_DIRECT)
-        except OSError:
-            return False
-        return True
-
-    def _close_stage(self) -> None:
-        """Write what is still staged (padded to a block) and cut the file back to its size."""
-        if self._stage is None:
-            return
-        if self._staged:
-            real = self._staged
-            padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
-            self._stage_view[real:padded] = bytes(padded - real)  # type: ignore[index]
-            self._write_stage(padded)
-            self._flushed = self.size
-            if padded != real:
-                os.ftruncate(self._fd, self.size)
-        self._release_stage()
-
-    def _release_stage(self) -> None:
-        if self._stage is not None:
-            self._stage_view.release()  # type: ignore[union-attr]
-            self._stage.close()
-            self._stage = self._stage_view = None
-
     def _end_writes(self) -> None:
-        self._close_stage()
+        """Every byte written (direct: padding cut off again); every item handed to the hasher."""
+        if self._stage is not None:
+            pad = self._stage.close()
+            self._stage = None
+            if pad:
+                os.ftruncate(self._fd, self.size)
+        self._flushed = self.size
         self._post()
         assert not self._outbox
 
@@ -623,6 +693,7 @@ class _HashingSink:
                 self._q.put(None)
                 self._thread.join()
         finally:
+            self._stop_stage()
             os.close(self._fd)
         if self._error is not None:
             raise self._error
@@ -645,10 +716,15 @@ class _HashingSink:
             raise self._error
         return self._sha.hexdigest()
 
+    def _stop_stage(self) -> None:
+        if self._stage is not None:
+            self._stage.stop()
+            self._stage = None
+
     def abort(self) -> None:
         """Stop after a failed write: let the hasher drain, close the file."""
         self._error = self._error or RuntimeError("write aborted")
-        self._release_stage()
+        self._stop_stage()
         while self._outbox:  # never handed over: give back their share of the budget
             kind, a, b = self._outbox.popleft()
             if kind == "mem" and b:
@@ -699,6 +775,7 @@ def _write_tensors(
     get: Callable[[str], torch.Tensor],
     metadata: Mapping[str, str] | None,
     hold_source: bool = False,
+    direct: bool | None = None,
 ) -> _HashingSink:
     """Stream the header and every tensor into ``path``; the sink still has to be finished."""
     names = sorted(infos)
@@ -710,7 +787,7 @@ def _write_tensors(
         offset += info.nbytes
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
-    sink = _HashingSink(path, size_hint=8 + len(raw) + offset, hold_source=hold_source)
+    sink = _HashingSink(path, size_hint=8 + len(raw) + offset, hold_source=hold_source, direct=direct)
     try:
         sink.write(struct.pack("<Q", len(raw)) + raw)
         for name in names:
@@ -733,6 +810,7 @@ def write_safetensors(
     metadata: Mapping[str, str] | None = None,
     *,
     hold_source: bool = False,
+    direct: bool | None = None,
 ) -> tuple[int, str]:
     """Write tensors to ``path`` one at a time, fsync it, and return its size and sha256.
 
@@ -744,8 +822,11 @@ def write_safetensors(
         hold_source: The tensors ``get`` returns stay alive anyway (in memory or mapped from
             a file): the hasher may keep references to all of them instead of reading bytes
             back from the file when it falls behind.
+        direct: Write with ``O_DIRECT`` (where the filesystem allows it) from staging buffers
+            that add ``2 * _STAGE_BYTES`` to the process's memory while the file is written;
+            ``None``: for files of at least ``_DIRECT_MIN_BYTES``.
     """
-    sink = _write_tensors(Path(path), infos, get, metadata, hold_source)
+    sink = _write_tensors(Path(path), infos, get, metadata, hold_source, direct)
     digest = sink.finish()
     return sink.size, digest
 
@@ -774,6 +855,7 @@ def write_sharded(
     *,
     pending: PendingHashes | None = None,
     hold_source: bool = False,
+    direct: bool | None = None,
 ) -> tuple[list[dict[str, Any]], str | None]:
     """Write ``stem.safetensors`` or Hugging Face shards ``stem-0000i-of-0000N.safetensors`` plus an index.
 
@@ -783,7 +865,7 @@ def write_sharded(
         pending: Collects the files still being hashed; their entries get ``"sha256"`` when
             the caller calls ``pending.wait()`` (so that several calls hash in parallel too).
             Without it every file is hashed and fsynced before this returns.
-        hold_source: As for :func:`write_safetensors`.
+        hold_source, direct: As for :func:`write_safetensors`.
 
     Returns:
         File entries ``{"path", "size", "sha256"}`` for every file written (index last), and the
@@ -799,7 +881,7 @@ def write_sharded(
     try:
         for i, names in enumerate(shards, 1):
             name = f"{stem}.safetensors" if len(shards) == 1 else f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
-            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata, hold_source)
+            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata, hold_source, direct)
             entries.append({"path": name, "size": sink.size, "sha256": None})
             sink.finish_later()
             pending.add(entries[-1], sink)
