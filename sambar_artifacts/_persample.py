@@ -36,11 +36,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-# (input, output, input version) of each call of a module during the recorded forward; None
-# for a call that cannot be used (no positional tensor input).
-_Call = tuple[torch.Tensor, torch.Tensor, int] | None
+# (input, output, input version, whether the input was computed in this forward) of each call
+# of a module during the recorded forward; None for a call that cannot be used (no positional
+# tensor input).
+_Call = tuple[torch.Tensor, torch.Tensor, int, bool] | None
 # Rows of a Linear layer's batch gradient computed at once (batch Fisher): about 1 MiB, in cache.
 _BLOCK_BYTES = 1 << 20
+# Batch Fisher: the inputs and output gradients of large Linear layers are kept for up to this
+# many bytes, so that one pass over the accumulator adds the squares of several batches.
+_DEFER_BYTES = 32 << 20
 _Sampler = Callable[[nn.Module, list[tuple[torch.Tensor, torch.Tensor]], int, dict[str, torch.Tensor], float, int], None]
 
 
@@ -171,6 +175,43 @@ _SAMPLERS: dict[type, _Sampler] = {
 }
 
 
+def add_squares(acc: dict[str, torch.Tensor], grads: list[tuple[str, torch.Tensor]], fresh: set[str]) -> None:
+    """acc[k] += g ⊙ g for each (k, g) in one foreach call; names in ``fresh`` are written (g ⊙ g) and leave the set."""
+    a_l, g_l = [], []
+    for k, g in grads:
+        if k in fresh:
+            torch.mul(g, g, out=acc[k])  # bitwise what 0 + g * g gives
+            fresh.discard(k)
+        else:
+            a_l.append(acc[k])
+            g_l.append(g)
+    if a_l:
+        torch._foreach_addcmul_(a_l, g_l, g_l)
+
+
+def _add_squared_blocks(w_acc: torch.Tensor, batches: list[list[tuple[torch.Tensor, torch.Tensor]]], fresh: bool = False) -> None:
+    """w_acc += G_b ⊙ G_b for each batch b in turn, G_b = Σ δᵀa over its (a, δ) pairs, a block of rows at a time.
+
+    Each block of G_b is made and squared in cache, and the block of ``w_acc`` stays in cache
+    while every batch's square is added to it, so the accumulator is read and written once
+    per call whatever the number of batches. Each element gets the same additions in the same
+    order as one call per batch would give it (bitwise the same result). ``fresh``: ``w_acc``
+    holds no values yet (``torch.empty``); the first square is written, not added.
+    """
+    rows = max(1, _BLOCK_BYTES // (4 * w_acc.shape[1]))
+    for r in range(0, w_acc.shape[0], rows):
+        out = w_acc[r : r + rows]
+        for k, pairs in enumerate(batches):
+            blk = None
+            for x, g in pairs:
+                t = g[:, r : r + rows].t() @ x
+                blk = t if blk is None else blk.add_(t)
+            if fresh and k == 0:
+                torch.mul(blk, blk, out=out)
+            else:
+                out.addcmul_(blk, blk)
+
+
 def _supported(m: nn.Module) -> bool:
     """An exact supported type (a subclass may change forward) in a configuration the sampler covers."""
     t = type(m)
@@ -216,6 +257,9 @@ class LayerwiseSquares:
             if mine and all(owners[id(m._parameters[loc])] == 1 for loc in mine):
                 self._layers[m] = mine
         self._calls: dict[nn.Module, list[_Call]] = defaultdict(list)
+        # accumulate_batch: per Linear layer, the (input, output gradient) pairs of batches not yet added
+        self._pending: dict[nn.Module, list[list[tuple[torch.Tensor, torch.Tensor]]]] = defaultdict(list)
+        self._pending_bytes = 0
         self._on = False
         self._handles = [m.register_forward_hook(self._hook) for m in self._layers]
 
@@ -234,7 +278,7 @@ class LayerwiseSquares:
             if not isinstance(x, torch.Tensor):
                 self._calls[m].append(None)
                 return None
-            self._calls[m].append((x.detach(), out, x._version))
+            self._calls[m].append((x.detach(), out, x._version, x.grad_fn is not None))
             # The rest of the model gets a copy, so that an in-place op after the layer
             # (ReLU(inplace=True)) cannot turn ``out`` into another node of the graph. The copy
             # is one pass over the output, small next to the layer's own work.
@@ -270,23 +314,28 @@ class LayerwiseSquares:
                 layers.append((m, local, cs))
                 done.update(local.values())
         if layers:
-            outs = [out for _, _, cs in layers for _, out, _ in cs]
+            outs = [out for _, _, cs in layers for _, out, *_ in cs]
             grads = torch.autograd.grad(loss, outs, allow_unused=True)
             it = iter(grads)
             scale = float(n) * float(n)
             for m, local, cs in layers:
-                pairs = [(x, g) for (x, _, _), g in zip(cs, (next(it) for _ in cs)) if g is not None]
+                pairs = [(x, g) for (x, *_), g in zip(cs, (next(it) for _ in cs)) if g is not None]
                 if pairs:
                     _SAMPLERS[type(m)](m, pairs, n, {loc: acc[full] for loc, full in local.items()}, scale, self._chunk)
         return [k for k, p in self._params.items() if k not in done and uses.get(id(p), 0) > 0]
 
-    def accumulate_batch(self, loss: torch.Tensor, acc: dict[str, torch.Tensor]) -> None:
+    def accumulate_batch(self, loss: torch.Tensor, acc: dict[str, torch.Tensor], fresh: set[str]) -> None:
         """Backpropagate ``loss`` and add the square of the batch gradient, g ⊙ g, into ``acc``.
 
         A Linear layer's gradient G = Σ δᵀa is computed here, ``_BLOCK_BYTES`` of rows at a
-        time, and each block squared into ``acc`` while it is in cache, so G never reaches
-        memory (backward computes only the input gradients for these layers); every other
-        parameter the loss reaches gets its gradient from autograd in the same backward pass.
+        time, and each block squared while it is in cache, so G never reaches memory (backward
+        computes only the input gradients for these layers); every other parameter the loss
+        reaches gets its gradient from autograd in the same backward pass. The layers' inputs
+        and output gradients are kept for up to ``_DEFER_BYTES`` (inputs computed in the
+        forward only, never the caller's batch tensors, which it may reuse), so that one pass
+        over a weight's accumulator adds the squares of several batches: call :meth:`flush`
+        after the last batch. ``fresh``: the names whose accumulators hold no values yet
+        (``torch.empty``), which are written instead of added to, and taken out of the set.
         """
         calls, self._calls = self._calls, defaultdict(list)
         uses = _graph_uses(loss)
@@ -299,31 +348,37 @@ class LayerwiseSquares:
                 layers.append((m, local, cs))
                 done.update(local.values())
         others = [k for k, p in self._params.items() if k not in done and uses.get(id(p), 0) > 0]
-        outs = [out for _, _, cs in layers for _, out, _ in cs]
+        outs = [c[1] for _, _, cs in layers for c in cs]
         grads = torch.autograd.grad(loss, outs + [self._params[k] for k in others], allow_unused=True)
         it = iter(grads[: len(outs)])
         for m, local, cs in layers:
-            pairs = [(x.float().reshape(-1, x.shape[-1]), g.float().reshape(-1, g.shape[-1]))
-                     for (x, _, _), g in zip(cs, (next(it) for _ in cs)) if g is not None]
+            used = [(c, g) for c, g in zip(cs, (next(it) for _ in cs)) if g is not None]
+            pairs = [(x.float().reshape(-1, x.shape[-1]), g.float().reshape(-1, g.shape[-1])) for (x, *_), g in used]
             if not pairs:
                 continue
             if "bias" in local:
                 b = sum(g.sum(0) for _, g in pairs)
-                acc[local["bias"]].addcmul_(b, b)
+                add_squares(acc, [(local["bias"], b)], fresh)
             if "weight" in local:
-                w_acc = acc[local["weight"]]
-                rows = max(1, _BLOCK_BYTES // (4 * w_acc.shape[1]))
-                for r in range(0, w_acc.shape[0], rows):
-                    blk = None
-                    for x, g in pairs:
-                        t = g[:, r : r + rows].t() @ x
-                        blk = t if blk is None else blk.add_(t)
-                    w_acc[r : r + rows].addcmul_(blk, blk)
-        rest = [(acc[k], g) for k, g in zip(others, grads[len(outs):]) if g is not None]
-        if rest:
-            a_l = [a for a, _ in rest]
-            g_l = [g if g.dtype == torch.float32 else g.float() for _, g in rest]
-            torch._foreach_addcmul_(a_l, g_l, g_l)
+                if all(c[3] for c, _ in used):  # inputs made in this forward: nobody else changes them
+                    self._pending[m].append(pairs)
+                    self._pending_bytes += sum(4 * (x.numel() + g.numel()) for x, g in pairs)
+                else:
+                    name = local["weight"]
+                    _add_squared_blocks(acc[name], [pairs], fresh=name in fresh)
+                    fresh.discard(name)
+        rest = [(k, g if g.dtype == torch.float32 else g.float()) for k, g in zip(others, grads[len(outs):]) if g is not None]
+        add_squares(acc, rest, fresh)
+        if self._pending_bytes > _DEFER_BYTES:
+            self.flush(acc, fresh)
+
+    def flush(self, acc: dict[str, torch.Tensor], fresh: set[str]) -> None:
+        """Add the squares of the batches :meth:`accumulate_batch` kept back into ``acc``."""
+        pending, self._pending, self._pending_bytes = self._pending, defaultdict(list), 0
+        for m, batches in pending.items():
+            name = self._layers[m]["weight"]
+            _add_squared_blocks(acc[name], batches, fresh=name in fresh)
+            fresh.discard(name)
 
     def remove(self) -> None:
         for h in self._handles:

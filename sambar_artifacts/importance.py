@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.utils import _pytree as pytree
 
-from ._persample import LayerwiseSquares
+from ._persample import LayerwiseSquares, add_squares
 from .errors import TrainingError
 
 Batch = Any  # a tensor, or a dict / tuple / list of tensors with the batch on dim 0 (other entries pass through)
@@ -112,10 +112,12 @@ def estimate_importance(
     params = trainable_parameters(model)
     if not params:
         raise ValueError("the model has no trainable parameters")
-    acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
     if granularity == "batch":
+        # Not zeroed: each accumulator's first square is written, which saves a pass over them.
+        acc = {k: torch.empty_like(p, dtype=torch.float32) for k, p in params.items()}
         count = _batch_fisher(model, loss_fn, batches, params, acc, progress)
     else:
+        acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
         count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method, per_sample_loss_fn)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
@@ -147,27 +149,30 @@ def _batch_fisher(
     """
     count = 0
     layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES, only_linear_over=_BLOCKED_LINEAR_NUMEL)
-    inputs, accs = list(params.values()), list(acc.values())
+    names, inputs = list(params), list(params.values())
+    fresh = set(names)  # accumulators not written yet (``acc`` comes uninitialised)
+    losses = _LossCheck()
     try:
         for i, batch in enumerate(batches):
             if layerwise.hooked:
                 with layerwise.recording():
                     loss = loss_fn(model, batch)
-                _check_finite(loss, i)
-                layerwise.accumulate_batch(loss, acc)
+                losses.add(loss)
+                layerwise.accumulate_batch(loss, acc, fresh)
             else:  # small layers only: one backward and one foreach call (the hooks' bookkeeping would cost more)
                 loss = loss_fn(model, batch)
-                _check_finite(loss, i)
+                losses.add(loss)
                 grads = torch.autograd.grad(loss, inputs, allow_unused=True)
-                a_l = [a for a, g in zip(accs, grads) if g is not None]
-                g_l = [g if g.dtype == torch.float32 else g.float() for g in grads if g is not None]
-                if g_l:
-                    torch._foreach_addcmul_(a_l, g_l, g_l)
+                add_squares(acc, [(k, g if g.dtype == torch.float32 else g.float()) for k, g in zip(names, grads) if g is not None], fresh)
             count += 1
             if progress is not None:
                 progress(i + 1)
+        layerwise.flush(acc, fresh)
+        losses.check()
     finally:
         layerwise.remove()
+    for k in fresh:  # parameters no batch reached
+        acc[k].zero_()
     return count
 
 
@@ -183,6 +188,7 @@ def _sample_fisher(
 ) -> int:
     count = 0
     layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES) if method == "hooks" else None
+    checked = _LossCheck()
     try:
         for i, batch in enumerate(batches):
             # A policy that gives its per-sample losses from one forward (LeRobot's reduction="none").
@@ -197,17 +203,51 @@ def _sample_fisher(
             if layerwise is not None:
                 with layerwise.recording():
                     loss = loss_fn(model, batch)
-                _check_finite(loss, i)
+                checked.add(loss)
                 rest = layerwise.accumulate(loss, n, acc)
             if rest:
                 _accumulate_vmap(model, loss_fn, batch, n, {k: params[k] for k in rest}, acc)
             count += n
             if progress is not None:
                 progress(i + 1)
+        checked.check()
     finally:
         if layerwise is not None:
             layerwise.remove()
     return count
+
+
+class _LossCheck:
+    """The batch losses' finiteness, checked every ``EVERY`` batches in one go instead of per batch.
+
+    Reading a loss's value waits for the device to finish the batch (a sync per batch on a
+    GPU); stacking the detached losses and testing them together costs one wait per
+    ``EVERY`` batches. A bad loss is still reported by its batch number.
+    """
+
+    EVERY = 32
+
+    def __init__(self) -> None:
+        self._losses: list[torch.Tensor] = []
+        self._first = 0  # batch number of self._losses[0]
+
+    def add(self, loss: torch.Tensor) -> None:
+        # (a non-finite element leaves the sum non-finite)
+        self._losses.append(loss.detach().float().sum().reshape(1))
+        if len(self._losses) >= self.EVERY:
+            self.check()
+
+    def check(self) -> None:
+        """Raise :class:`TrainingError` naming the first batch whose loss was not finite."""
+        losses, self._losses = self._losses, []
+        first, self._first = self._first, self._first + len(losses)
+        if not losses:
+            return
+        values = torch.cat(losses)
+        if bool(torch.isfinite(values).all()):
+            return
+        i = int((~torch.isfinite(values)).nonzero()[0, 0])
+        raise TrainingError(f"importance: loss is {float(values[i])} on batch {first + i}; cannot estimate importance")
 
 
 def _check_finite(loss: torch.Tensor, i: int) -> None:
@@ -229,9 +269,7 @@ def _accumulate_from_losses(losses: torch.Tensor, params: dict[str, nn.Parameter
         grads = torch.autograd.grad(losses[j], inputs, retain_graph=j < n - 1, allow_unused=True)
         a_l = [a for a, g in zip(accs, grads) if g is not None]
         g_l = [g.float() for g in grads if g is not None]
-        if any(not bool(torch.isfinite(g).all()) for g in g_l):
-            raise TrainingError(f"importance: non-finite per-sample gradient on batch {batch_no}")
-        if g_l:
+        if g_l:  # (a non-finite gradient shows in the sums, checked once at the end)
             torch._foreach_addcmul_(a_l, g_l, g_l)
     return n
 

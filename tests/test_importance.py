@@ -275,3 +275,65 @@ def test_batch_fisher_matches_squared_autograd_gradients_on_every_layer_type(mon
             ref[k] += g * g / len(batches)
     for k in ref:
         torch.testing.assert_close(omega[k], ref[k], rtol=1e-5, atol=1e-12)
+
+
+class _Deep(nn.Module):
+    """Linear layers fed by the batch (never deferred) and by activations (deferred), one unused."""
+
+    def __init__(self):
+        super().__init__()
+        self.inp = nn.Linear(6, 16)
+        self.mid = nn.Linear(16, 16)
+        self.out = nn.Linear(16, 3)
+        self.unused = nn.Linear(16, 16)  # no batch reaches it: its importance must be exactly 0
+
+    def forward(self, x):
+        return self.out(torch.relu(self.mid(torch.tanh(self.inp(x)))))
+
+
+def _deep_problem(n_batches=5, n=7, seed=4):
+    torch.manual_seed(seed)
+    model = _Deep()
+    g = torch.Generator().manual_seed(seed)
+    batches = [(torch.randn(n, 6, generator=g), torch.randn(n, 3, generator=g)) for _ in range(n_batches)]
+    return model, batches
+
+
+@pytest.mark.parametrize("blocked_over", [0, 1 << 30])
+def test_batch_fisher_is_bitwise_the_same_however_batches_are_deferred(monkeypatch, blocked_over):
+    # The squares of several batches are added to a weight's accumulator block by block in one
+    # pass (deferred), once per batch (nothing deferred), or a mix; every element gets the same
+    # additions in the same order, so the results are identical, not merely close.
+    import sambar_artifacts._persample as ps
+    import sambar_artifacts.importance as imp
+
+    monkeypatch.setattr(ps, "_BLOCK_BYTES", 128)  # several row blocks per weight
+    monkeypatch.setattr(imp, "_BLOCKED_LINEAR_NUMEL", blocked_over)
+    model, batches = _deep_problem()
+    runs = []
+    for defer in (0, 3000, 1 << 30):  # flush after every batch / every 3 (1.4 kB a batch) / only at the end
+        monkeypatch.setattr(ps, "_DEFER_BYTES", defer)
+        runs.append(estimate_importance(model, _mse, batches))
+    for other in runs[1:]:
+        assert all(torch.equal(runs[0][k], other[k]) for k in runs[0])
+    params = dict(model.named_parameters())
+    ref = {k: torch.zeros_like(p) for k, p in params.items()}
+    for b in batches:
+        for k, g in zip(params, torch.autograd.grad(_mse(model, b), list(params.values()), allow_unused=True)):
+            if g is not None:
+                ref[k] += g * g
+    for k in ref:
+        torch.testing.assert_close(runs[0][k], ref[k] / len(batches), rtol=1e-6, atol=1e-12)
+    assert torch.equal(runs[0]["unused.weight"], torch.zeros(16, 16)) and torch.equal(runs[0]["unused.bias"], torch.zeros(16))
+
+
+def test_a_non_finite_loss_is_reported_with_its_batch_number(monkeypatch):
+    import sambar_artifacts.importance as imp
+
+    model, batches = _deep_problem(n_batches=6)
+    batches[4] = (batches[4][0] * float("inf"), batches[4][1])
+    for every in (32, 2):  # checked at the end / every two batches
+        monkeypatch.setattr(imp._LossCheck, "EVERY", every)
+        for granularity in ("batch", "sample"):
+            with pytest.raises(TrainingError, match="loss is nan on batch 4"):
+                estimate_importance(model, _mse, batches, granularity=granularity)
