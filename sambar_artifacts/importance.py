@@ -121,16 +121,35 @@ def estimate_importance(
         count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method, per_sample_loss_fn)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
-    # One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite):
-    # the max of each, one read pass (sums of squares are ≥ 0, so NaN or Inf shows in the max).
-    maxes = torch.stack([t.amax() for t in acc.values() if t.numel()]) if any(t.numel() for t in acc.values()) else torch.zeros(1)
-    bad = [] if bool(torch.isfinite(maxes).all()) else [k for k, t in acc.items() if not bool(torch.isfinite(t).all())]
+    bad = _divide_and_check(acc, count)
     if bad:
         what = "per-sample gradients" if granularity == "sample" else "gradients"
         raise TrainingError(f"importance: non-finite squared {what} for {bad[:3]}; cannot estimate importance")
-    for t in acc.values():
-        t.div_(count)
     return acc
+
+
+_FINISH_CHUNK = 1 << 18  # float32 elements (1 MiB) divided and checked while in cache
+
+
+def _divide_and_check(acc: dict[str, torch.Tensor], count: int) -> list[str]:
+    """acc /= count in place and the names of the sums that are not finite, in one pass over memory.
+
+    One finiteness check on the sums (a non-finite gradient anywhere leaves them non-finite):
+    the max of each cache-sized chunk right after dividing it (sums of squares are ≥ 0, so NaN
+    or Inf shows in the max, and dividing by a positive count keeps it there).
+    """
+    maxes, owners = [], []
+    for k, t in acc.items():
+        flat = t.view(-1) if t.is_contiguous() else t  # (like a parameter with other strides: whole)
+        for i in range(0, flat.numel(), _FINISH_CHUNK if flat.dim() == 1 else max(1, flat.numel())):
+            c = flat[i : i + _FINISH_CHUNK]
+            c.div_(count)
+            maxes.append(c.amax())
+            owners.append(k)
+    if not maxes or bool(torch.isfinite(torch.stack(maxes)).all()):
+        return []
+    ok = torch.isfinite(torch.stack(maxes)).tolist()
+    return list(dict.fromkeys(k for k, good in zip(owners, ok) if not good))
 
 
 def _batch_fisher(
