@@ -161,18 +161,22 @@ def _fmt(xs: list[float]) -> str:
 NOTES = [
     "**Batch Fisher.** One backward per batch (`torch.autograd.grad`, so the caller's `.grad` is left alone). Linear layers "
     "with more than 256K weights are hooked (`LayerwiseSquares.accumulate_batch`): backward computes only their input "
-    "gradients, and their weight gradient G = δᵀa is built here 1 MiB of rows at a time and squared into the float32 "
-    "accumulator while the block is in cache, so G never goes through memory; what remains beyond plain fwd+bwd is the "
-    "accumulator's read and write (8 bytes per parameter, where a separate `g ⊙ g` pass over stored gradients moved 12 "
-    "more). Other parameters' gradients come from the same backward, squared in one `torch._foreach_addcmul_`; a model "
-    "with only small layers (the built-in policy) skips the hooks, whose per-call bookkeeping would cost more than it "
-    "saves. The accumulators are allocated and zeroed once per call (a fixed cost that more batches amortise), and the "
-    "finiteness check is one `amax` per accumulator at the end. Squaring each gradient in a post-accumulate-grad hook "
-    "was tried first and measured 0.69 of plain fwd+bwd in CPU time on the 21M MLP (median of 9 rounds), below the "
-    "autograd.grad + foreach path it was meant to replace.",
-    "**Reading the minimum.** At the load averages above (11-12 on 2 cores) the plain loop's own rounds range over a "
-    "factor of 2 (per-round seconds below), so the minimum of the per-round wall-time ratios measures the scheduler as "
-    "much as the code; the CPU-time table is the steadier comparison.",
+    "gradients, and their weight gradient G = δᵀa is built 1 MiB of rows at a time and squared while the block is in "
+    "cache, so G never goes through memory. The inputs and output gradients of those layers (when the input was computed "
+    "in the forward, never the caller's batch tensors) are kept for up to 32 MB of batches; then each 1 MiB block of a "
+    "weight's float32 accumulator stays in cache while every kept batch's square is added to it, so the accumulator is "
+    "read and written once per several batches instead of once per batch, with bitwise the same sums (each element gets "
+    "the same additions in the same order; a test checks equality). Other parameters' gradients come from the same "
+    "backward, squared in one `torch._foreach_addcmul_`; a model with only small layers (the built-in policy) skips the "
+    "hooks. The accumulators start uninitialised and the first square is written, not added (no zeroing pass); at the "
+    "end each 1 MiB chunk is divided by N_B and its max taken while in cache (the finiteness check, one pass, where a "
+    "max pass and a division pass were two). The loss is checked every 32 batches in one go, not per batch (on a GPU a "
+    "per-batch check is a sync per batch). What remains beyond plain fwd+bwd are fixed costs per call (the "
+    "accumulators' first-touch page faults and the final pass), which N_B batches share: measured at N_B = 50, the "
+    "CLI's default.",
+    "**Reading the minimum.** On this shared 2-core machine (load averages above) a side's own rounds range widely "
+    "(per-round seconds below), so the minimum of the per-round wall-time ratios measures the scheduler as much as the "
+    "code; the CPU-time table is the steadier comparison.",
     "**Per-sample Fisher.** One forward and one backward of the whole batch (`sambar_artifacts/_persample.py`): forward hooks "
     "keep each Linear / Conv1d / Conv2d / Embedding / LayerNorm / GroupNorm call's input and output, and `torch.autograd.grad` "
     "of the loss with respect to those outputs gives each sample's output gradient δᵢ (weight gradients are not computed). "
@@ -191,6 +195,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="skip the 100M model")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batches", type=int, default=50,
+                    help="N_B, batches per importance estimate (default 50, the CLI's --fisher-batches default; the 100M model gets a tenth)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--write-docs", action="store_true")
     args = ap.parse_args()
@@ -200,8 +206,9 @@ def main() -> None:
            "nproc": os.cpu_count(), "linux": platform.release(), "python": platform.python_version(), "torch": torch.__version__,
            "threads": args.threads, "rounds": args.rounds,
            "cmd": "python benchmarks/bench_importance.py" + (" --quick" if args.quick else "") + (f" --rounds {args.rounds}" if args.rounds != 7 else "")
-           + (f" --threads {args.threads}" if args.threads != 1 else ""), "models": []}
-    plan = [("mlp-gaussian", 20, 16), ("mlp-21m", 8, 4)] + ([] if args.quick else [("stack-100m", 2, 2)])
+           + (f" --threads {args.threads}" if args.threads != 1 else "") + (f" --batches {args.batches}" if args.batches != 50 else ""), "models": []}
+    nb = args.batches
+    plan = [("mlp-gaussian", nb, 16), ("mlp-21m", nb, 4)] + ([] if args.quick else [("stack-100m", max(2, nb // 10), 2)])
     for name, nb, vs in plan:
         print(f"[{time.strftime('%H:%M:%S')}] {name}", file=sys.stderr, flush=True)
         r = bench(name, nb, args.rounds, vs)

@@ -493,6 +493,30 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
+@contextlib.contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary sibling of ``path`` to write (and fsync); it replaces ``path`` when the block succeeds.
+
+    For files written by a streaming writer (``tensorio.write_safetensors``) rather than from
+    bytes in memory. On any error the temporary is removed and ``path`` is left as it was.
+
+    Raises:
+        SambarError: The file cannot be written (permissions, full disk, a parent that is a file).
+    """
+    path = Path(path)
+    tmp = _tmp_sibling(path, "tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+        fsync_dir(path.parent)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, OSError):
+            raise _os_error(exc, path, "write the file") from None
+        raise
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Replace one text file atomically (UTF-8)."""
     atomic_write_bytes(path, text.encode("utf-8"))

@@ -11,22 +11,27 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .atomic import atomic_write_bytes
+from .atomic import atomic_file
 from .constants import PROVENANCE_METADATA_KEY
 from .errors import BundleError
-from .tensorio import LazyTensors, json_loads_bounded, open_checkpoint
+from .tensorio import LazyTensors, info_of, json_loads_bounded, open_checkpoint, write_safetensors
 
 if TYPE_CHECKING:
     import torch
 
 
 def save_importance(path: str | Path, importance: Mapping[str, "torch.Tensor"], provenance: Mapping[str, Any]) -> Path:
-    """Write Ω (float32) and its provenance to ``path`` atomically."""
-    import torch
-    from safetensors.torch import save
+    """Write Ω (float32) and its provenance to ``path`` atomically.
 
-    tensors = {k: v.detach().to(torch.float32).contiguous() for k, v in importance.items()}
-    atomic_write_bytes(path, save(tensors, metadata={"format": "pt", PROVENANCE_METADATA_KEY: json.dumps(dict(provenance))}))
+    Streamed tensor by tensor from the tensors' own memory (``tensorio.write_safetensors``),
+    not serialised into one bytes object first; the bytes are those ``safetensors`` writes.
+    """
+    import torch
+
+    tensors = {k: v.detach().to(torch.float32) for k, v in importance.items()}
+    with atomic_file(path) as tmp:
+        write_safetensors(tmp, {k: info_of(v) for k, v in tensors.items()}, tensors.__getitem__,
+                          {PROVENANCE_METADATA_KEY: json.dumps(dict(provenance))}, hold_source=True)
     return Path(path)
 
 

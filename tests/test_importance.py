@@ -337,3 +337,29 @@ def test_a_non_finite_loss_is_reported_with_its_batch_number(monkeypatch):
         for granularity in ("batch", "sample"):
             with pytest.raises(TrainingError, match="loss is nan on batch 4"):
                 estimate_importance(model, _mse, batches, granularity=granularity)
+
+
+def test_importance_file_is_streamed_in_the_safetensors_format(tmp_path):
+    # save_importance streams the tensors (tensorio) instead of serialising the file in memory;
+    # the file is what safetensors writes: the same header and the same data bytes.
+    import json as _json
+    import struct
+
+    from safetensors.torch import save
+
+    from sambar_artifacts.constants import PROVENANCE_METADATA_KEY
+    from sambar_artifacts.importance_file import save_importance
+
+    g = torch.Generator().manual_seed(0)
+    omega = {"b.weight": torch.rand(5, 3, generator=g), "a": torch.rand(7, generator=g, dtype=torch.float64), "c": torch.rand(0)}
+    prov = {"granularity": "batch", "n_batches": 3}
+    ours = save_importance(tmp_path / "omega.safetensors", omega, prov).read_bytes()
+    ref = save({k: v.float().contiguous() for k, v in omega.items()}, metadata={"format": "pt", PROVENANCE_METADATA_KEY: _json.dumps(prov)})
+
+    def split(raw: bytes):
+        (n,) = struct.unpack("<Q", raw[:8])
+        return _json.loads(raw[8 : 8 + n]), n, raw[8 + n :]
+
+    (h1, n1, d1), (h2, n2, d2) = split(ours), split(ref)
+    assert h1 == h2 and n1 == n2 and d1 == d2
+    assert not list(tmp_path.glob(".omega*"))  # no temporary left behind
