@@ -442,7 +442,8 @@ def summarize(res: dict) -> dict:
     # max(its CPU, the disk). A save needs every sha256 plus the staging copy; each file's
     # hash is one sequential stream, so with a free core per file the largest file's bound it.
     disk = median(res["save_vs_direct"]["raw"]) if "save_vs_direct" in res else None
-    raw_idle = max(median(c["raw"]), disk or 0.0)
+    # the raw write's least disturbed round stands for its CPU time on an idle machine
+    raw_idle = max(min(c["raw"]), disk or 0.0)
     work = res["sha256_cpu_s"] + res["memcpy_cpu_s"]
     one = max(disk or 0.0, work)
     two = max(disk or 0.0, res["sha256_largest_cpu_s"], work / 2)
@@ -522,9 +523,10 @@ def markdown(res: dict, cmd: str) -> str:
 temporary directory on {i['fs']}; Python {i['python']}, torch {i['torch']}, safetensors
 {i['safetensors']}. Load average {i['loadavg_start']} at the start and {i['loadavg_end']} at the
 end: the machine is shared, so read the ratios rather than the absolute times. The two sides of a
-ratio were timed back to back in the same process, interleaved (raw first in even rounds, ours first
-in odd ones), {i['repeats']} rounds; a ratio is given as the minimum / the median of the per-round ratios
-and the goal is judged on the minimum. Times are medians.
+ratio were timed back to back in the same process, interleaved ({i['repeats']} rounds; the four save steps,
+raw write, `Bundle.save`, save through the page cache and `O_DIRECT` raw write, start one later in
+each round; the loads alternate raw first / ours first); a ratio is given as the minimum / the median
+of the per-round ratios and the goal is judged on the minimum. Times are medians.
 
 Bundle: {total_mb:.0f} MB of float32 in {len(lay['files'])} files ({files}, plus the manifest and the
 card): {lay['n_weights'] - 1} weights of {lay['large_tensor_bytes'] / MB:.1f} MB, a 4 KB `head.bias`, and importance
@@ -569,9 +571,13 @@ How to read it:
   otherwise idle machine with one free core that gives raw / save ≈ max(raw CPU, disk) /
   max(disk, all sha256 + memcpy) = {s['limit']['raw_idle_s']:.2f} s / {s['limit']['one_core_s']:.2f} s = {s['limit']['one_core_ratio']:.2f}; with two free
   cores the save's floor is max(disk, the largest file's sha256, half the work) = {s['limit']['two_cores_s']:.2f} s, ratio {s['limit']['two_cores_ratio']:.2f}
-  (CPU times above, measured here, stand for an idle core's). On this loaded machine the
-  measured ratio is what the table says: every CPU-bound step slows down with the load, the
-  raw write (CPU-bound in the kernel here) as much as the save.
+  (CPU times above, measured here, stand for an idle core's; the raw write's CPU time is its
+  least disturbed round's; the disk's time is the `O_DIRECT` row's median). A ratio near 1
+  means both are bound by the same disk. On a loaded machine the save is bound instead by
+  the largest file's sha256, one sequential stream on whatever share of a core it gets (the
+  wall time of that hash in the row above, against its CPU time), and the raw write by the
+  kernel's page-cache work, which here swings with memory reclaim (per-round times below): the
+  minimum of the per-round ratios pairs the raw write's best round with an ordinary save.
 - **load.** Tensors come from `safe_open`, which maps the file (copy-on-write) instead of reading
   it, so `Bundle.load` + every tensor alone costs only the header parsing and the mappings
   ("no data read" row, not a load speed); the headline row reads every byte (a sum over each
@@ -613,16 +619,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tmp", default="/tmp", help="where the temporary bundle directory is made (default /tmp)")
     ap.add_argument("--json", metavar="PATH", help="also write the raw results as JSON")
     ap.add_argument("--write-docs", action="store_true", help=f"replace the '{SECTION_HEADING}' section of docs/benchmarks.md")
+    ap.add_argument("--from-json", metavar="PATH", help="render the tables of an earlier run's --json instead of measuring")
     args = ap.parse_args(argv)
     size = 64 if args.quick else args.size_mb
-    res = run(size, args.repeats, args.tmp)
+    res = json.loads(Path(args.from_json).read_text()) if args.from_json else run(size, args.repeats, args.tmp)
     print(table(res))
     opts = (["--quick"] if args.quick else ([f"--size-mb {args.size_mb:g}"] if args.size_mb != 1024 else []))
-    opts += [f"--repeats {args.repeats}"] if args.repeats != 5 else []
+    repeats = res["info"]["repeats"]
+    opts += [f"--repeats {repeats}"] if repeats != 5 else []
     md = markdown(res, " ".join(["python benchmarks/bench_bundle.py", *opts]))
     print()
     print(md)
-    if args.json:
+    if args.json and not args.from_json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     if args.write_docs:
         write_section(md)
