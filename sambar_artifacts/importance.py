@@ -251,8 +251,8 @@ class _LossCheck:
         self._first = 0  # batch number of self._losses[0]
 
     def add(self, loss: torch.Tensor) -> None:
-        # (a non-finite element leaves the sum non-finite)
-        self._losses.append(loss.detach().float().sum().reshape(1))
+        # one op for the usual scalar loss (a non-finite element leaves a sum non-finite)
+        self._losses.append(loss.detach() if loss.dim() == 0 else loss.detach().sum())
         if len(self._losses) >= self.EVERY:
             self.check()
 
@@ -262,7 +262,7 @@ class _LossCheck:
         first, self._first = self._first, self._first + len(losses)
         if not losses:
             return
-        values = torch.cat(losses)
+        values = torch.stack([x.float() for x in losses])
         if bool(torch.isfinite(values).all()):
             return
         i = int((~torch.isfinite(values)).nonzero()[0, 0])
