@@ -140,9 +140,11 @@ def _divide_and_check(acc: dict[str, torch.Tensor], count: int) -> list[str]:
     """
     maxes, owners = [], []
     for k, t in acc.items():
-        flat = t.view(-1) if t.is_contiguous() else t  # (like a parameter with other strides: whole)
-        for i in range(0, flat.numel(), _FINISH_CHUNK if flat.dim() == 1 else max(1, flat.numel())):
-            c = flat[i : i + _FINISH_CHUNK]
+        if not t.numel():
+            continue
+        # a tensor with a parameter's unusual strides is done whole
+        chunks = [t.view(-1)[i : i + _FINISH_CHUNK] for i in range(0, t.numel(), _FINISH_CHUNK)] if t.is_contiguous() else [t]
+        for c in chunks:
             c.div_(count)
             maxes.append(c.amax())
             owners.append(k)
@@ -160,7 +162,10 @@ def _batch_fisher(
     acc: dict[str, torch.Tensor],
     progress: Callable[[int], None] | None,
 ) -> int:
-    """acc += g ⊙ g per batch, from one backward pass (``torch.autograd.grad``: ``.grad`` is left alone).
+    """acc = Σ g ⊙ g over the batches, from one backward pass each (``torch.autograd.grad``: ``.grad`` is left alone).
+
+    ``acc``'s contents are overwritten (it may come from ``torch.empty``): the first square of
+    each tensor is written, and tensors no batch reaches are zeroed at the end.
 
     Linear layers' gradients are built and squared block by block from their inputs and output
     gradients (:meth:`LayerwiseSquares.accumulate_batch`), so they never go through memory; the

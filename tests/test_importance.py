@@ -363,3 +363,12 @@ def test_importance_file_is_streamed_in_the_safetensors_format(tmp_path):
     (h1, n1, d1), (h2, n2, d2) = split(ours), split(ref)
     assert h1 == h2 and n1 == n2 and d1 == d2
     assert not list(tmp_path.glob(".omega*"))  # no temporary left behind
+
+
+def test_sums_are_divided_and_checked_chunk_by_chunk(monkeypatch):
+    import sambar_artifacts.importance as imp
+
+    monkeypatch.setattr(imp, "_FINISH_CHUNK", 3)  # several chunks per tensor, a short last one
+    acc = {"t": torch.full((3, 5), 2.0).t(), "v": torch.arange(7.0), "e": torch.empty(0), "bad": torch.tensor([[1.0, 2.0, 3.0, float("inf")]])}
+    assert imp._divide_and_check(acc, 2) == ["bad"]
+    assert torch.equal(acc["t"], torch.ones(5, 3)) and torch.equal(acc["v"], torch.arange(7.0) / 2)
