@@ -171,9 +171,11 @@ NOTES = [
     "hooks. The accumulators start uninitialised and the first square is written, not added (no zeroing pass); at the "
     "end each 1 MiB chunk is divided by N_B and its max taken while in cache (the finiteness check, one pass, where a "
     "max pass and a division pass were two). The loss is checked every 32 batches in one go, not per batch (on a GPU a "
-    "per-batch check is a sync per batch). What remains beyond plain fwd+bwd are fixed costs per call (the "
-    "accumulators' first-touch page faults and the final pass), which N_B batches share: measured at N_B = 50, the "
-    "CLI's default.",
+    "per-batch check is a sync per batch). What remains beyond plain fwd+bwd: fixed costs per call (the accumulators' "
+    "first-touch page faults and the final pass), which N_B batches share (measured at N_B = 50, the CLI's default), "
+    "and on the built-in policy the per-batch `_foreach_addcmul_` itself: 8 small tensors, 8 kernel launches, about "
+    "80 µs of a 3 ms batch (at the load of this run). Fewer, larger kernels did not help there: concatenating the gradients into one flat "
+    "buffer for a single `addcmul_` measured 190-230 µs a batch against 76-104 µs for the foreach call.",
     "**Reading the minimum.** On this shared 2-core machine (load averages above) a side's own rounds range widely "
     "(per-round seconds below), so the minimum of the per-round wall-time ratios measures the scheduler as much as the "
     "code; the CPU-time table is the steadier comparison.",
