@@ -8,9 +8,12 @@ source and hashed while they are written, without holding a shard in memory.
 
 from __future__ import annotations
 
+import collections
 import ctypes
+import errno
 import hashlib
 import json
+import mmap
 import os
 import queue
 import re
@@ -350,12 +353,20 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
 
 
 _CHUNK = 16 << 20  # bytes per write and per hash update
-_WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes
+_WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes (page-cache writes)
 _SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, do not wait
 # Source bytes that hashing threads may hold references to, all files together. Past it a
-# hasher reads the bytes back from the file (the page cache) instead: the writer never waits
-# for a hasher, and a slow hasher never pins more than this much of a lazy source's memory.
+# hasher reads the bytes back from the file instead: the writer never waits for a hasher,
+# and a slow hasher never pins more than this much of a computed source's memory. Sources
+# already in memory or mapped from files (``hold_source``) are held without this limit.
 _HASH_LAG_BYTES = 64 << 20
+# Direct I/O (``O_DIRECT``) for files of at least this size: the disk reads the bytes from a
+# staging buffer, so the kernel neither copies them into the page cache nor allocates and
+# tracks a page per 4 KiB, which cost more CPU than sha256 itself here (see docs/benchmarks.md).
+_DIRECT_MIN_BYTES = 8 << 20
+_DIRECT_ALIGN = 4096  # buffer address, length and file offset of every direct write
+_STAGE_BYTES = 16 << 20  # one direct write (a multiple of _DIRECT_ALIGN)
+_direct_io = hasattr(os, "O_DIRECT")  # switched off by benchmarks to compare
 
 
 def _load_sync_file_range() -> Callable[[int, int, int, int], int] | None:
@@ -398,26 +409,168 @@ class _LagBudget:
 _lag = _LagBudget(_HASH_LAG_BYTES)
 
 
+class _Staging:
+    """Page-aligned staging buffers for direct writes, and the thread that writes them.
+
+    The writer copies the source into one buffer (``ctypes.memmove``, without the GIL, so the
+    hashers run meanwhile) while this thread writes the previous one with ``pwrite``: copying
+    and the disk overlap, and the disk always has the next write waiting.
+    """
+
+    def __init__(self, fd: int, path: Path, count: int = 2):
+        self._fd = fd
+        self._path = path
+        self._maps = [mmap.mmap(-1, _STAGE_BYTES) for _ in range(count)]  # page-aligned
+        self._addrs = []
+        for m in self._maps:
+            ref = ctypes.c_char.from_buffer(m)
+            self._addrs.append(ctypes.addressof(ref))
+            del ref  # releases the export, so that the map can be closed
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for i in range(count):
+            self._free.put(i)
+        self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        self.written = 0  # bytes of the file on disk, a prefix (one thread writes, in order)
+        self.cur = self._free.get()
+        self.fill = 0  # bytes in the current buffer
+        self.offset = 0  # file offset of the current buffer
+        self.direct = True
+        self._thread = threading.Thread(target=self._run, name=f"write {path.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self._todo.get()
+            if item is None:
+                return
+            i, off, length, real = item
+            if self.error is None:
+                try:
+                    self._pwrite(i, off, length)
+                    self.written = off + real
+                except BaseException as exc:  # noqa: BLE001 -- reported to the writer
+                    self.error = exc
+            self._free.put(i)
+
+    def _pwrite(self, i: int, off: int, length: int) -> None:
+        view = memoryview(self._maps[i])
+        try:
+            done = 0
+            while done < length:
+                try:
+                    done += os.pwrite(self._fd, view[done:length], off + done)
+                except OSError as exc:
+                    # Some filesystems accept O_DIRECT at open and refuse it at the first write.
+                    if exc.errno != errno.EINVAL or off or done or not self._undirect():
+                        raise
+        finally:
+            view.release()
+
+    def _undirect(self) -> bool:
+        """Direct writes refused: go on through the page cache (still from the staging buffers)."""
+        import fcntl
+
+        try:
+            fcntl.fcntl(self._fd, fcntl.F_SETFL, fcntl.fcntl(self._fd, fcntl.F_GETFL) & ~os.O_DIRECT)
+        except OSError:
+            return False
+        self.direct = False
+        return True
+
+    def copy_in(self, data: memoryview) -> None:
+        """Append ``data`` to the staged bytes, handing each full buffer to the writing thread."""
+        if not len(data):
+            return
+        import numpy as np
+
+        src = np.frombuffer(data, dtype=np.uint8).ctypes.data  # read-only buffers too
+        pos, n = 0, len(data)
+        while pos < n:
+            k = min(n - pos, _STAGE_BYTES - self.fill)
+            ctypes.memmove(self._addrs[self.cur] + self.fill, src + pos, k)  # releases the GIL
+            self.fill += k
+            pos += k
+            if self.fill == _STAGE_BYTES:
+                self._submit(_STAGE_BYTES, _STAGE_BYTES)
+                self.cur = self._free.get()  # waits only while both buffers are on their way to disk
+                self._raise()
+
+    def _submit(self, length: int, real: int) -> None:
+        self._todo.put((self.cur, self.offset, length, real))
+        self.offset += real
+        self.fill = 0
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> int:
+        """Write the rest (padded to a block), wait for every write; the padding's size in bytes."""
+        pad = 0
+        if self.fill:
+            real = self.fill
+            padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
+            ctypes.memset(self._addrs[self.cur] + real, 0, padded - real)
+            pad = padded - real
+            self._submit(padded, real)
+        self.stop()
+        self._raise()
+        return pad
+
+    def stop(self) -> None:
+        """Wait for the writing thread and free the buffers (also after an error)."""
+        if self._thread.is_alive():
+            self._todo.put(None)
+            self._thread.join()
+        for m in self._maps:
+            m.close()
+        self._maps = []
+
+
 class _HashingSink:
     """Writes a file while a thread of its own hashes the same bytes (hashlib releases the GIL).
 
-    The writer never waits for the hasher: it hands over a reference to each chunk while the
-    hashers together hold less than ``_HASH_LAG_BYTES``, and past that only the chunk's
-    position, which the hasher then reads back from the file (from the page cache, as the
-    bytes were just written). So writing runs at the disk's pace, hashing at sha256's, each
-    file's hash on its own thread, and a hasher may still be working on one file while the
-    next is written (see :class:`PendingHashes`).
+    The writer never waits for the hasher: it hands over a reference to each chunk of the
+    source (always when ``hold_source``, else while the hashers together hold less than
+    ``_HASH_LAG_BYTES``), and past that only the chunk's position, which the hasher then reads
+    back from the file once it is written. So writing runs at the disk's pace, hashing at
+    sha256's, each file's hash on its own thread, and a hasher may still be working on one file
+    while the next is written (see :class:`PendingHashes`).
 
-    After every chunk the writer asks the kernel to start writing the new pages to disk
-    (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only), so that the disk works while the
-    rest is written and hashed, instead of all at once in the final ``fsync``. That is only a
-    hint: durability comes from ``fsync``.
+    With ``direct`` (files of at least ``_DIRECT_MIN_BYTES`` by default) the file is written
+    with ``O_DIRECT`` where the system has it: bytes are copied into page-aligned staging
+    buffers and written ``_STAGE_BYTES`` at a time straight from them (:class:`_Staging`), the
+    last block padded and the file cut back to its size. A filesystem that refuses direct I/O
+    gets page-cache writes instead, as smaller files do; after each ``_WRITEBACK_BYTES`` of
+    those the writer asks the kernel to start writing the new pages to disk
+    (``sync_file_range(SYNC_FILE_RANGE_WRITE)``, Linux only, a hint). Either way durability
+    comes from ``fsync``.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, size_hint: int | None = None, hold_source: bool = False, direct: bool | None = None):
         self.path = path
-        # Read and write: the hasher may read back what the writer wrote (pread, no seek).
-        self._fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), 0o666)
+        self._hold = hold_source
+        if direct is None:
+            direct = size_hint is not None and size_hint >= _DIRECT_MIN_BYTES
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
+        self._stage: _Staging | None = None
+        fd = None
+        if direct and _direct_io:
+            try:
+                fd = os.open(path, flags | os.O_DIRECT, 0o666)
+            except OSError as exc:  # tmpfs on older kernels, some FUSE filesystems
+                if exc.errno not in (errno.EINVAL, errno.EOPNOTSUPP):
+                    raise
+            else:
+                try:
+                    self._stage = _Staging(fd, path)
+                except BaseException:
+                    os.close(fd)
+                    raise
+        self._fd = os.open(path, flags, 0o666) if fd is None else fd
+        self._flushed = 0  # bytes written through the page cache
+        self._outbox: collections.deque = collections.deque()  # items waiting for their bytes to be written
         self._sha = hashlib.sha256()
         self._q: queue.SimpleQueue = queue.SimpleQueue()  # unbounded: put never blocks
         self._error: BaseException | None = None
@@ -427,26 +580,39 @@ class _HashingSink:
         self.size = 0
         self._kicked = 0  # bytes up to which writeback was started
 
+    @property
+    def direct(self) -> bool:
+        """Whether this file is being written with direct I/O."""
+        return self._stage is not None and self._stage.direct
+
+    # ---------------------------------------------------------------- hashing thread
     def _run(self) -> None:
         buf = bytearray(_CHUNK)
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            if self._error is not None:
-                if isinstance(item, memoryview):
-                    _lag.give(len(item))
-                continue  # drain; the error is reported by finish()
-            try:
-                if isinstance(item, memoryview):
-                    try:
-                        self._sha.update(item)
-                    finally:
-                        _lag.give(len(item))
-                else:
-                    self._hash_range(*item, buf)
-            except BaseException as exc:  # noqa: BLE001 -- handed to the writer's thread
-                self._error = exc
+        rfd: list[int] = []  # a plain read handle, opened on the first read-back
+        try:
+            while True:
+                item = self._q.get()
+                if item is None:
+                    break
+                kind, a, b = item
+                if self._error is not None:
+                    if kind == "mem" and b:
+                        _lag.give(len(a))
+                    continue  # drain; the error is reported by finish()
+                try:
+                    if kind == "mem":
+                        try:
+                            self._sha.update(a)
+                        finally:
+                            if b:
+                                _lag.give(len(a))
+                    else:
+                        self._hash_range(a, b, buf, rfd)
+                except BaseException as exc:  # noqa: BLE001 -- handed to the writer's thread
+                    self._error = exc
+        finally:
+            for fd in rfd:
+                os.close(fd)
         if self._sync_in_thread:  # finish_later: this thread owns the file from here on
             try:
                 if self._error is None:
@@ -456,14 +622,17 @@ class _HashingSink:
             finally:
                 os.close(self._fd)
 
-    def _hash_range(self, pos: int, n: int, buf: bytearray) -> None:
+    def _hash_range(self, pos: int, n: int, buf: bytearray, rfd: list[int]) -> None:
+        if not rfd:  # not the writer's handle: a direct one would need aligned reads
+            rfd.append(os.open(self.path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0)))
+        fd = rfd[0]
         view = memoryview(buf)
         while n > 0:
             want = min(n, len(buf))
             if _preadv is not None:
-                got = _preadv(self._fd, [view[:want]], pos)
+                got = _preadv(fd, [view[:want]], pos)
             else:  # no preadv (not Linux): one more copy
-                data = os.pread(self._fd, want, pos)
+                data = os.pread(fd, want, pos)
                 got = len(data)
                 view[:got] = data
             if got <= 0:
@@ -472,31 +641,59 @@ class _HashingSink:
             pos += got
             n -= got
 
+    # ---------------------------------------------------------------- writer
+    def _post(self) -> None:
+        """Hand the hasher every waiting item whose bytes it can now have, in file order."""
+        box = self._outbox
+        done = self._stage.written if self._stage is not None else self._flushed
+        while box and (box[0][0] == "mem" or box[0][1] + box[0][2] <= done):
+            self._q.put(box.popleft())
+
     def write(self, data: bytes | memoryview) -> None:
         data = memoryview(data).cast("B")
         n = len(data)
-        held = _lag.take(n)
-        if held:
-            self._q.put(data)
-        written = 0
-        while written < n:
-            written += os.write(self._fd, data[written:])
-        if not held:
-            self._q.put((self.size, n))
+        if self._hold:
+            self._outbox.append(("mem", data, False))
+        elif _lag.take(n):
+            self._outbox.append(("mem", data, True))
+        else:  # read back once written
+            self._outbox.append(("file", self.size, n))
+        self._post()
+        if self._stage is not None:
+            self._stage.copy_in(data)
+        else:
+            written = 0
+            while written < n:
+                written += os.write(self._fd, data[written:])
+            self._flushed += n
+            if _sync_file_range is not None and self._flushed - self._kicked >= _WRITEBACK_BYTES:
+                _sync_file_range(self._fd, self._kicked, self._flushed - self._kicked, _SYNC_FILE_RANGE_WRITE)
+                self._kicked = self._flushed
         self.size += n
-        if _sync_file_range is not None and self.size - self._kicked >= _WRITEBACK_BYTES:
-            _sync_file_range(self._fd, self._kicked, self.size - self._kicked, _SYNC_FILE_RANGE_WRITE)
-            self._kicked = self.size
+        self._post()
+
+    def _end_writes(self) -> None:
+        """Every byte written (direct: padding cut off again); every item handed to the hasher."""
+        if self._stage is not None:
+            pad = self._stage.close()
+            self._stage = None
+            if pad:
+                os.ftruncate(self._fd, self.size)
+        self._flushed = self.size
+        self._post()
+        assert not self._outbox
 
     def finish(self) -> str:
         """fsync (while the hasher finishes the last chunks), wait for the hash, close; the hex digest."""
         try:
             try:
+                self._end_writes()
                 os.fsync(self._fd)
             finally:
                 self._q.put(None)
                 self._thread.join()
         finally:
+            self._stop_stage()
             os.close(self._fd)
         if self._error is not None:
             raise self._error
@@ -504,6 +701,11 @@ class _HashingSink:
 
     def finish_later(self) -> None:
         """Return at once; the hashing thread finishes the hash, fsyncs and closes. Collect with :meth:`result`."""
+        try:
+            self._end_writes()
+        except BaseException:
+            self.abort()
+            raise
         self._sync_in_thread = True
         self._q.put(None)
 
@@ -514,9 +716,19 @@ class _HashingSink:
             raise self._error
         return self._sha.hexdigest()
 
+    def _stop_stage(self) -> None:
+        if self._stage is not None:
+            self._stage.stop()
+            self._stage = None
+
     def abort(self) -> None:
         """Stop after a failed write: let the hasher drain, close the file."""
         self._error = self._error or RuntimeError("write aborted")
+        self._stop_stage()
+        while self._outbox:  # never handed over: give back their share of the budget
+            kind, a, b = self._outbox.popleft()
+            if kind == "mem" and b:
+                _lag.give(len(a))
         self._q.put(None)
         self._thread.join()
         os.close(self._fd)
@@ -562,6 +774,8 @@ def _write_tensors(
     infos: Mapping[str, TensorInfo],
     get: Callable[[str], torch.Tensor],
     metadata: Mapping[str, str] | None,
+    hold_source: bool = False,
+    direct: bool | None = None,
 ) -> _HashingSink:
     """Stream the header and every tensor into ``path``; the sink still has to be finished."""
     names = sorted(infos)
@@ -573,7 +787,7 @@ def _write_tensors(
         offset += info.nbytes
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-(8 + len(raw)) % 8)  # data starts 8-byte aligned, as safetensors writes it
-    sink = _HashingSink(path)
+    sink = _HashingSink(path, size_hint=8 + len(raw) + offset, hold_source=hold_source, direct=direct)
     try:
         sink.write(struct.pack("<Q", len(raw)) + raw)
         for name in names:
@@ -594,6 +808,9 @@ def write_safetensors(
     infos: Mapping[str, TensorInfo],
     get: Callable[[str], torch.Tensor],
     metadata: Mapping[str, str] | None = None,
+    *,
+    hold_source: bool = False,
+    direct: bool | None = None,
 ) -> tuple[int, str]:
     """Write tensors to ``path`` one at a time, fsync it, and return its size and sha256.
 
@@ -602,8 +819,14 @@ def write_safetensors(
         infos: Name -> dtype/shape of every tensor to write, known before any data is read.
         get: Loads one tensor by name; called once per tensor, in sorted name order.
         metadata: The ``__metadata__`` strings; ``{"format": "pt"}`` is always set.
+        hold_source: The tensors ``get`` returns stay alive anyway (in memory or mapped from
+            a file): the hasher may keep references to all of them instead of reading bytes
+            back from the file when it falls behind.
+        direct: Write with ``O_DIRECT`` (where the filesystem allows it) from staging buffers
+            that add ``2 * _STAGE_BYTES`` to the process's memory while the file is written;
+            ``None``: for files of at least ``_DIRECT_MIN_BYTES``.
     """
-    sink = _write_tensors(Path(path), infos, get, metadata)
+    sink = _write_tensors(Path(path), infos, get, metadata, hold_source, direct)
     digest = sink.finish()
     return sink.size, digest
 
@@ -631,6 +854,8 @@ def write_sharded(
     metadata: Mapping[str, str] | None = None,
     *,
     pending: PendingHashes | None = None,
+    hold_source: bool = False,
+    direct: bool | None = None,
 ) -> tuple[list[dict[str, Any]], str | None]:
     """Write ``stem.safetensors`` or Hugging Face shards ``stem-0000i-of-0000N.safetensors`` plus an index.
 
@@ -640,6 +865,7 @@ def write_sharded(
         pending: Collects the files still being hashed; their entries get ``"sha256"`` when
             the caller calls ``pending.wait()`` (so that several calls hash in parallel too).
             Without it every file is hashed and fsynced before this returns.
+        hold_source, direct: As for :func:`write_safetensors`.
 
     Returns:
         File entries ``{"path", "size", "sha256"}`` for every file written (index last), and the
@@ -655,7 +881,7 @@ def write_sharded(
     try:
         for i, names in enumerate(shards, 1):
             name = f"{stem}.safetensors" if len(shards) == 1 else f"{stem}-{i:05d}-of-{len(shards):05d}.safetensors"
-            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata)
+            sink = _write_tensors(directory / name, {k: infos[k] for k in names}, get, metadata, hold_source, direct)
             entries.append({"path": name, "size": sink.size, "sha256": None})
             sink.finish_later()
             pending.add(entries[-1], sink)
