@@ -1,25 +1,64 @@
-"""Reading tensors in row chunks, one file handle per read, and giving freed memory back.
+"""Reading tensors in row chunks by file offset, output buffers, and the merge's thread setting.
 
-Each read opens and closes the file, because a kept-open ``safe_open`` maps the file and every
-page it touched stays in the process's RSS until it is closed (a 2 GB input would show as 2 GB).
+Inputs are read with ``preadv`` at the offsets the safetensors header gives, through one file
+descriptor per input file kept open for the whole merge (:class:`ChunkReader`), straight into
+buffers the merge reuses from chunk to chunk. Nothing is memory-mapped: a mapped file's pages
+count in the process's RSS once touched (a 2 GB input read through one ``safe_open`` shows as
+2 GB), while ``preadv`` copies from the page cache into a buffer we own, and the RSS stays the
+output tensor plus a few chunks.
 """
 
 from __future__ import annotations
 
 import ctypes
+import json
 import math
+import mmap
+import os
+import struct
+import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
 
-from ..tensorio import LazyTensors, TensorSet
+from ..errors import BundleError
+from ..tensorio import LazyTensors, TensorSet, _ITEMSIZE, _torch_dtype, json_loads_bounded, os_reason
+
+# Elements per chunk read from each source: 256 Ki float32 = 1 MiB per buffer, so a method's
+# handful of buffers (inputs, base, importances, scratch) stays mostly in the L2 cache between
+# the read and the arithmetic. Reads cost one preadv each, so small chunks are cheap; below
+# ~64 Ki elements the per-chunk Python overhead starts to show (docs/benchmarks-merge.md).
+CHUNK_ELEMS = 1 << 18
+
+# torch threads while a tensor is merged (restored afterwards); ``None`` leaves torch's setting.
+# The arithmetic is a few elementwise passes over cache-sized chunks: at torch's default (one
+# thread per core) the second thread costs more in OpenMP wake-ups than it computes, and it
+# takes the core that hashes the output while it is written (docs/benchmarks-merge.md).
+THREADS: int | None = 1
+
+# Output tensors at least this large are backed by transparent huge pages where the kernel has
+# them (``madvise`` mode): first-touch page faults on 4 KiB pages cost about as much as the
+# merge's arithmetic.
+_HUGE_BYTES = 4 << 20
+
+_preadv = getattr(os, "preadv", None)
 
 
-# Elements per chunk read from each source: 2 Mi float32 = 8 MiB per buffer. TIES holds about
-# ten such buffers, so the working set stays near 100-170 MiB besides the output tensor; smaller
-# chunks cost more CPU (a safe_open per read), larger ones more memory.
-CHUNK_ELEMS = 1 << 21
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``torch.set_num_threads(n)`` and restore the previous setting."""
+    old = torch.get_num_threads()
+    if n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _load_malloc_trim() -> Any:
@@ -36,11 +75,11 @@ _malloc_trim = _load_malloc_trim()
 
 
 def _release_freed_memory() -> None:
-    """Hand freed chunk buffers back to the OS after each tensor.
+    """Hand freed buffers back to the OS after each tensor.
 
-    Once glibc has seen 16 MiB blocks freed it serves them from its heap instead of mmap, and
+    Once glibc has seen large blocks freed it serves them from its heap instead of mmap, and
     keeps them when they are freed again: a merge would otherwise carry its peak working set of
-    chunks (≈ 100-250 MiB at 16 MiB chunks) on top of the tensor being written.
+    chunks on top of the tensor being written.
     """
     if _malloc_trim is not None:
         _malloc_trim(0)
@@ -57,15 +96,148 @@ def _chunks(shape: tuple[int, ...], chunk_elems: int | None = None) -> list[slic
     return [slice(a, min(a + rows, shape[0])) for a in range(0, shape[0], rows)]
 
 
-def _read(tensors: TensorSet, name: str, rows: slice | None, dtype: torch.dtype | None = torch.float32) -> torch.Tensor:
-    """A copy of ``tensors[name][rows]`` (as ``dtype``; ``None`` keeps it).
+def empty_output(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialized tensor for a merged tensor; large ones on huge pages where possible."""
+    nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+    advice = getattr(mmap, "MADV_HUGEPAGE", None)
+    if nbytes < _HUGE_BYTES or advice is None:
+        return torch.empty(shape, dtype=dtype)
+    # An anonymous mapping of our own: freed (munmap) when the last view of the tensor goes.
+    m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    try:
+        m.madvise(advice)
+    except OSError:
+        pass  # THP off: plain pages
+    return torch.frombuffer(m, dtype=dtype).view(shape)
 
-    Files are opened for this read only: a ``safe_open`` tensor is a view of the file's mapping,
-    and pages it touched count in the RSS until the mapping is closed.
+
+def _writable(t: torch.Tensor) -> Any:
+    """A writable buffer over a contiguous CPU tensor's bytes (for ``preadv``)."""
+    return (ctypes.c_char * (t.numel() * t.element_size())).from_address(t.data_ptr())
+
+
+class _File:
+    """One input file: an open descriptor and where each tensor's bytes start."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            self.fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        except OSError as exc:
+            raise BundleError(f"{path}: cannot read the file ({os_reason(exc)})") from None
+        try:
+            # The header was checked by read_header when the bundle was loaded; this re-reads
+            # the offsets from the descriptor we read through (the file may have been replaced).
+            head = os.pread(self.fd, 8, 0)
+            (n,) = struct.unpack("<Q", head) if len(head) == 8 else (-1,)
+            raw = os.pread(self.fd, n, 8) if n >= 0 else b""
+            header = json_loads_bounded(raw) if len(raw) == n else None
+            if not isinstance(header, dict):
+                raise ValueError
+            self.data_start = 8 + n
+            self.begin = {k: int(v["data_offsets"][0]) for k, v in header.items() if k != "__metadata__"}
+            self.dtype = {k: str(v["dtype"]) for k, v in header.items() if k != "__metadata__"}
+        except (ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError, struct.error):
+            os.close(self.fd)
+            raise BundleError(f"{path}: corrupted safetensors header (changed since the bundle was loaded?)") from None
+        except OSError as exc:
+            os.close(self.fd)
+            raise BundleError(f"{path}: cannot read the file ({os_reason(exc)})") from None
+
+    def read_into(self, name: str, byte_offset: int, out: torch.Tensor) -> None:
+        """Fill the contiguous tensor ``out`` with the bytes of ``name`` from ``byte_offset`` on."""
+        if name not in self.begin:
+            raise BundleError(f"{self.path}: tensor {name!r} is no longer in the file (changed since the bundle was loaded?)")
+        want = out.numel() * out.element_size()
+        if want == 0:
+            return
+        pos = self.data_start + self.begin[name] + byte_offset
+        view = memoryview(_writable(out)).cast("B")
+        done = 0
+        try:
+            while done < want:
+                if _preadv is not None:
+                    got = _preadv(self.fd, [view[done:]], pos + done)
+                else:  # no preadv (not Linux): one more copy
+                    data = os.pread(self.fd, want - done, pos + done)
+                    got = len(data)
+                    view[done : done + got] = data
+                if got <= 0:
+                    raise BundleError(f"{self.path}: truncated while reading tensor {name!r}")
+                done += got
+        except OSError as exc:
+            raise BundleError(f"{self.path}: cannot read tensor {name!r} ({os_reason(exc)})") from None
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def _close_all(files: dict[Path, _File]) -> None:
+    for f in files.values():
+        f.close()
+    files.clear()
+
+
+class ChunkReader:
+    """Reads row chunks of tensors into caller-given buffers, one descriptor per file.
+
+    Files are opened on first use and stay open until :meth:`close` (or until the reader is
+    garbage collected), so a merge opens each input file once.
     """
-    if isinstance(tensors, LazyTensors):
-        with safe_open(str(tensors.file_of(name)), framework="pt", device="cpu") as f:
-            t = f.get_tensor(name) if rows is None else f.get_slice(name)[rows]
-            return t.to(dtype=dtype or t.dtype, copy=True)
-    t = tensors[name] if rows is None else tensors[name][rows]
-    return t.to(dtype=dtype or t.dtype, copy=True)
+
+    def __init__(self) -> None:
+        self._files: dict[Path, _File] = {}
+        self._raw: torch.Tensor | None = None  # staging for sources of another dtype
+        self._finalizer = weakref.finalize(self, _close_all, self._files)
+
+    def close(self) -> None:
+        """Close every file; a later read opens them again."""
+        _close_all(self._files)
+        self._raw = None
+
+    def _file(self, path: Path) -> _File:
+        f = self._files.get(path)
+        if f is None:
+            f = self._files[path] = _File(path)
+        return f
+
+    def _staging(self, nbytes: int) -> torch.Tensor:
+        if self._raw is None or self._raw.numel() < nbytes:
+            self._raw = torch.empty(max(nbytes, 4 * CHUNK_ELEMS), dtype=torch.uint8)
+        return self._raw[:nbytes]
+
+    def read_into(self, tensors: TensorSet, name: str, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
+        """Fill ``out`` (contiguous, shaped like ``tensors[name][rows]``) with those values, cast
+        to ``out``'s dtype; returns ``out``."""
+        if not isinstance(tensors, LazyTensors):
+            t = tensors[name] if rows is None else tensors[name][rows]
+            return out.copy_(t.reshape(out.shape))
+        f = self._file(tensors.file_of(name))
+        info = tensors.info(name)
+        src_dtype = f.dtype.get(name, info.dtype)
+        item = _ITEMSIZE[src_dtype]
+        first = 0 if rows is None else rows.start
+        row_bytes = (info.numel // info.shape[0]) * item if info.shape and info.shape[0] else 0
+        if _torch_dtype(src_dtype) == out.dtype:
+            f.read_into(name, first * row_bytes, out)
+            return out
+        raw = self._staging(out.numel() * item).view(_torch_dtype(src_dtype))
+        f.read_into(name, first * row_bytes, raw)
+        return out.copy_(raw.view(out.shape))
+
+    def read(self, tensors: TensorSet, name: str, rows: slice | None, dtype: torch.dtype | None = torch.float32) -> torch.Tensor:
+        """A new tensor holding ``tensors[name][rows]`` as ``dtype`` (``None``: the stored dtype)."""
+        info = tensors.info(name)
+        shape = info.shape if rows is None else (len(range(*rows.indices(info.shape[0]))), *info.shape[1:])
+        return self.read_into(tensors, name, rows, torch.empty(shape, dtype=dtype or info.torch_dtype))
+
+
+def _read(tensors: TensorSet, name: str, rows: slice | None, dtype: torch.dtype | None = torch.float32) -> torch.Tensor:
+    """A copy of ``tensors[name][rows]`` (as ``dtype``; ``None`` keeps it), through a reader of its own."""
+    reader = ChunkReader()
+    try:
+        return reader.read(tensors, name, rows, dtype)
+    finally:
+        reader.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 
@@ -12,7 +13,8 @@ from .config import MergeConfig
 from .methods import METHODS
 from .methods.base import TensorJob
 from .statistics import NEG_TOLERANCE, StatTerm
-from .stream import _chunks, _read, _release_freed_memory
+from . import stream
+from .stream import ChunkReader, _chunks, _release_freed_memory, empty_output, torch_threads
 
 class MergedWeights(TensorSet):
     """The merged weights, computed one tensor at a time when :meth:`Bundle.save` asks for them."""
@@ -33,6 +35,7 @@ class MergedWeights(TensorSet):
         self._infos = dict(sorted(infos.items()))
         self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
         self._done: set[str] = set()
+        self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._infos)
@@ -48,34 +51,38 @@ class MergedWeights(TensorSet):
         return not self._config.includes(name) or not self._infos[name].torch_dtype.is_floating_point
 
     def __getitem__(self, name: str) -> torch.Tensor:
-        info = self._infos[name]
-        out = torch.empty(info.shape, dtype=info.torch_dtype)
-        if self.passthrough(name):
-            src = self._base if self._base is not None else self._inputs[0]
-            for rows in _chunks(info.shape):
-                part = _read(src, name, rows, dtype=None)
-                (out if rows is None else out[rows]).copy_(part)
-            del part
-            _release_freed_memory()
-            self._tick(name)
-            return out
-        imps = None
-        if self._method.uses_importance and all(i is not None and name in i for i in self._imps):
-            imps = self._imps
-        job = TensorJob(name, info, self._config, self._inputs, self._base, imps)  # type: ignore[arg-type]
-        state = self._method.prepare(job)
-        for rows in job.chunks():
-            xs = job.read_inputs(rows)
-            base = job.read_base(rows) if self._base is not None else None
-            merged = self._method.combine(job, rows, xs, base, state)
-            (out if rows is None else out[rows]).copy_(merged)
-        del xs, base, merged
+        with torch_threads(stream.THREADS):
+            out = self._merge(name)
         _release_freed_memory()
         self._tick(name)
         return out
 
+    def _merge(self, name: str) -> torch.Tensor:
+        info = self._infos[name]
+        out = empty_output(info.shape, info.torch_dtype)
+        if self.passthrough(name):
+            src = self._base if self._base is not None else self._inputs[0]
+            for rows in _chunks(info.shape):
+                self._reader.read_into(src, name, rows, out if rows is None else out[rows])
+            return out
+        imps = None
+        if self._method.uses_importance and all(i is not None and name in i for i in self._imps):
+            imps = self._imps
+        job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader)  # type: ignore[arg-type]
+        state = self._method.prepare(job)
+        direct = out.dtype == torch.float32
+        for rows in job.chunks():
+            dst = out if rows is None else out[rows]
+            # Computed in the output's memory; other dtypes through a float32 chunk, cast once.
+            self._method.combine_into(job, rows, state, dst if direct else job.buffer(-1, rows))
+            if not direct:
+                dst.copy_(job.buffer(-1, rows))
+        return out
+
     def _tick(self, name: str) -> None:
         self._done.add(name)
+        if len(self._done) == len(self._infos):
+            self._reader.close()  # every tensor served (a later read opens the files again)
         if self.progress is not None:
             self.progress(len(self._done), len(self._infos))
 
@@ -91,6 +98,8 @@ class MergedImportance(TensorSet):
         self._infos = {n: TensorInfo("F32", infos[n].shape) for n in self._names}
         self.clamped: dict[str, int] = {}  # tensor -> values below 0 set to 0 (last computation)
         self._warned: set[str] = set()
+        self._served: set[str] = set()
+        self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._names)
@@ -102,25 +111,63 @@ class MergedImportance(TensorSet):
         return self._infos[name]
 
     def __getitem__(self, name: str) -> torch.Tensor:
+        with torch_threads(stream.THREADS):
+            out, clamped, worst = self._merge(name)
+        self.clamped[name] = clamped
+        _release_freed_memory()
+        self._served.add(name)
+        if len(self._served) == len(self._names):
+            self._reader.close()  # every tensor served (a later read opens the files again)
+        if worst > 0 and name not in self._warned:
+            self._warned.add(name)
+            warnings.warn(
+                f"importance {name!r}: inclusion–exclusion left values below 0 by up to {worst:.2g} of their terms "
+                "(more than rounding), clamped to 0; was the ancestor's Ω̄ the one the branches started from?",
+                stacklevel=2,
+            )
+        return out
+
+    def _merge(self, name: str) -> tuple[torch.Tensor, int, float]:
+        """The merged tensor, how many values were clamped, and the worst relative excess below 0."""
         info = self._infos[name]
-        out = torch.empty(info.shape, dtype=torch.float32)
+        out = empty_output(info.shape, torch.float32)
+        chunks = _chunks(info.shape)
+        biggest = max(math.prod(_chunk_shape(info.shape, r)) for r in chunks)
+        flat: dict[str, torch.Tensor] = {}
+
+        def buffer(key: str, shape: tuple[int, ...]) -> torch.Tensor:
+            if key not in flat:
+                flat[key] = torch.empty(biggest, dtype=torch.float32)
+            return flat[key][: math.prod(shape)].view(shape)
+
+        subtracted = any(t.sign < 0 for t in self._terms)
+        assert any(t.sign > 0 for t in self._terms)
         clamped = 0
         worst = 0.0
-        for rows in _chunks(info.shape):
+        for rows in chunks:
+            shape = _chunk_shape(info.shape, rows)
+            dst = out if rows is None else out[rows]
             # Positive and subtracted terms are summed apart: their difference is the result and
             # their sum the scale rounding errors are relative to.
-            pos = neg = None
+            pos = buffer("pos", shape) if subtracted else dst
+            neg = buffer("neg", shape)
+            seen_pos = seen_neg = False
             for t in self._terms:
                 coef = t.task_count.total / self._total
-                x = _read(t.bundle.importance, name, rows)  # type: ignore[union-attr]
+                imp = t.bundle.importance  # type: ignore[union-attr]
                 if t.sign > 0:
-                    pos = x.mul_(coef) if pos is None else pos.add_(x, alpha=coef)
+                    if not seen_pos:
+                        self._reader.read_into(imp, name, rows, pos).mul_(coef)
+                    else:
+                        pos.add_(self._reader.read_into(imp, name, rows, buffer("x", shape)), alpha=coef)
+                    seen_pos = True
                 else:
-                    neg = x.mul_(coef) if neg is None else neg.add_(x, alpha=coef)
-            assert pos is not None
-            dst = out if rows is None else out[rows]
-            if neg is None:
-                dst.copy_(pos)
+                    if not seen_neg:
+                        self._reader.read_into(imp, name, rows, neg).mul_(coef)
+                    else:
+                        neg.add_(self._reader.read_into(imp, name, rows, buffer("x", shape)), alpha=coef)
+                    seen_neg = True
+            if not subtracted:
                 continue
             torch.sub(pos, neg, out=dst)
             if dst.numel() and float(dst.min()) < 0:
@@ -132,14 +179,8 @@ class MergedImportance(TensorSet):
                     rel = (neg[beyond] - pos[beyond]) / (neg[beyond] + pos[beyond])
                     worst = max(worst, float(rel.max()))
                 dst.clamp_min_(0.0)
-        self.clamped[name] = clamped
-        pos = neg = None
-        _release_freed_memory()
-        if worst > 0 and name not in self._warned:
-            self._warned.add(name)
-            warnings.warn(
-                f"importance {name!r}: inclusion–exclusion left values below 0 by up to {worst:.2g} of their terms "
-                "(more than rounding), clamped to 0; was the ancestor's Ω̄ the one the branches started from?",
-                stacklevel=2,
-            )
-        return out
+        return out, clamped, worst
+
+
+def _chunk_shape(shape: tuple[int, ...], rows: slice | None) -> tuple[int, ...]:
+    return shape if rows is None else (len(range(*rows.indices(shape[0]))), *shape[1:])

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 
 from ...params import Param
 from ...tensorio import TensorInfo, TensorSet
-from ..stream import _chunks, _read
+from ..stream import ChunkReader, _chunks
 
 if TYPE_CHECKING:
     from ..config import MergeConfig
@@ -20,7 +21,12 @@ ParamValue = float | tuple[float, ...]
 
 @dataclass
 class TensorJob:
-    """What a method sees of one tensor: its name, parameters and row-chunk readers."""
+    """What a method sees of one tensor: its name, parameters and row-chunk readers.
+
+    ``read_*`` return new float32 tensors (the method's to modify). ``read_*_into`` fill a
+    buffer the caller owns instead, e.g. one from :meth:`buffer`, which is reused from chunk to
+    chunk so that a merge allocates nothing per chunk.
+    """
 
     name: str
     info: TensorInfo
@@ -28,6 +34,8 @@ class TensorJob:
     inputs: Sequence[TensorSet]
     base: TensorSet | None
     importances: Sequence[TensorSet] | None  # every input's Ω̄ covers this tensor, or None
+    reader: ChunkReader = field(default_factory=ChunkReader)
+    _buffers: dict[tuple[int, torch.dtype], torch.Tensor] = field(default_factory=dict, repr=False)
 
     def param(self, name: str) -> ParamValue:
         return self.config.value(name, self.name)
@@ -35,24 +43,52 @@ class TensorJob:
     def chunks(self) -> list[slice | None]:
         return _chunks(self.info.shape)
 
+    def shape_of(self, rows: slice | None) -> tuple[int, ...]:
+        """The shape of chunk ``rows`` of this tensor."""
+        if rows is None:
+            return self.info.shape
+        return (len(range(*rows.indices(self.info.shape[0]))), *self.info.shape[1:])
+
+    def buffer(self, slot: int, rows: slice | None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Scratch buffer number ``slot``, shaped like chunk ``rows`` (kept for the next chunk)."""
+        shape = self.shape_of(rows)
+        n = math.prod(shape)
+        buf = self._buffers.get((slot, dtype))
+        if buf is None or buf.numel() < n:
+            biggest = max((math.prod(self.shape_of(r)) for r in self.chunks()), default=0)
+            buf = self._buffers[(slot, dtype)] = torch.empty(max(n, biggest), dtype=dtype)
+        return buf[:n].view(shape)
+
     def read_inputs(self, rows: slice | None) -> list[torch.Tensor]:
-        return [_read(t, self.name, rows) for t in self.inputs]
+        return [self.reader.read(t, self.name, rows) for t in self.inputs]
 
     def read_base(self, rows: slice | None) -> torch.Tensor:
         assert self.base is not None
-        return _read(self.base, self.name, rows)
+        return self.reader.read(self.base, self.name, rows)
 
     def read_importances(self, rows: slice | None) -> list[torch.Tensor]:
         assert self.importances is not None
-        return [_read(t, self.name, rows) for t in self.importances]
+        return [self.reader.read(t, self.name, rows) for t in self.importances]
 
+    def read_input_into(self, j: int, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
+        return self.reader.read_into(self.inputs[j], self.name, rows, out)
+
+    def read_base_into(self, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
+        assert self.base is not None
+        return self.reader.read_into(self.base, self.name, rows, out)
+
+    def read_importance_into(self, j: int, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
+        assert self.importances is not None
+        return self.reader.read_into(self.importances[j], self.name, rows, out)
 
 
 class MergeMethod:
     """A weight-merge method: per-chunk elementwise arithmetic in float32.
 
     Subclasses set the class attributes, implement :meth:`combine`, and may implement
-    :meth:`prepare` (a pass over the tensor before combining, e.g. TIES thresholds).
+    :meth:`prepare` (a pass over the tensor before combining, e.g. TIES thresholds). A method
+    that can write its result into the output's memory directly implements :meth:`combine_into`
+    instead (the built-in ones do: no per-chunk allocations, no copy of the result).
     """
 
     name: ClassVar[str]
@@ -72,6 +108,16 @@ class MergeMethod:
 
     def combine(self, job: TensorJob, rows: slice | None, xs: list[torch.Tensor], base: torch.Tensor | None, state: Any) -> torch.Tensor:
         raise NotImplementedError
+
+    def combine_into(self, job: TensorJob, rows: slice | None, state: Any, out: torch.Tensor) -> None:
+        """Write the merged chunk ``rows`` into ``out`` (float32, contiguous, the chunk's shape).
+
+        The default reads every input (and the base) as new tensors and copies what
+        :meth:`combine` returns.
+        """
+        xs = job.read_inputs(rows)
+        base = job.read_base(rows) if job.base is not None else None
+        out.copy_(self.combine(job, rows, xs, base, state))
 
 
 METHODS: dict[str, type[MergeMethod]] = {}

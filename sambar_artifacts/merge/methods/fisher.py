@@ -10,6 +10,20 @@ from ...params import Param
 from .base import MergeMethod, TensorJob
 from .registry import METHODS
 
+_TINY = torch.finfo(torch.float32).tiny
+
+
+def _mean_into(job: TensorJob, rows: slice | None, xs: list[torch.Tensor], out: torch.Tensor) -> torch.Tensor:
+    """``torch.stack(xs).mean(0)`` into ``out``, bit for bit."""
+    if len(xs) == 1:
+        return out.copy_(xs[0])
+    if len(xs) == 2:
+        # One order for a sum of two: mean(0) is (x₀ + x₁) / 2 exactly, without the stack.
+        return torch.add(xs[0], xs[1], out=out).div_(2)
+    # Over three or more, torch's reduction order depends on the sizes: do what mean(0) does.
+    return torch.mean(torch.stack(xs), 0, out=out)
+
+
 @METHODS.register()
 class Fisher(MergeMethod):
     """Importance-weighted mean, with the importances the bundles carry (Fisher merging).
@@ -28,9 +42,12 @@ class Fisher(MergeMethod):
     def prepare(self, job: TensorJob) -> Any:
         if job.importances is None:
             return None
+        # The largest importance, read into one reused buffer (no copies per chunk).
         scale = 0.0
         for rows in job.chunks():
-            for imp in job.read_importances(rows):
+            buf = job.buffer(0, rows)
+            for j in range(len(job.importances)):
+                imp = job.read_importance_into(j, rows, buf)
                 if imp.numel():
                     scale = max(scale, float(imp.max()))
         return scale
@@ -48,4 +65,31 @@ class Fisher(MergeMethod):
                 imp.div_(scale)
                 num.addcmul_(imp, x)
                 den.add_(imp)
-        return torch.where(den > 0, num / den.clamp_min(torch.finfo(torch.float32).tiny), mean)
+        return torch.where(den > 0, num / den.clamp_min(_TINY), mean)
+
+    def combine_into(self, job, rows, state, out):
+        # combine's operations in combine's order, on reused buffers and the output's memory.
+        n = len(job.inputs)
+        xs = [job.read_input_into(j, rows, job.buffer(1 + j, rows)) for j in range(n)]
+        if job.importances is None:
+            _mean_into(job, rows, xs, out)
+            return
+        mean = _mean_into(job, rows, xs, job.buffer(0, rows))
+        scale = state or 0.0
+        eps = float(job.param("epsilon"))  # type: ignore[arg-type]
+        num = torch.mul(mean, eps, out=out)
+        den = job.buffer(n + 1, rows).fill_(eps)
+        if scale > 0:
+            imp = job.buffer(n + 2, rows)
+            for j, x in enumerate(xs):
+                job.read_importance_into(j, rows, imp).div_(scale)
+                num.addcmul_(imp, x)
+                den.add_(imp)
+        if not den.numel():
+            return
+        if float(den.min()) >= _TINY:  # den > 0 everywhere and clamp_min a no-op (NaN fails this)
+            num.div_(den)
+            return
+        positive = den > 0
+        num.div_(den.clamp_min_(_TINY))
+        torch.where(positive, num, mean, out=out)

@@ -33,3 +33,12 @@ class Linear(MergeMethod):
         for x, wj in zip(xs[1:], w[1:]):
             acc.add_(x, alpha=wj / total)
         return acc
+
+    def combine_into(self, job, rows, state, out):
+        # The same operations as combine, in the same order, on the output's memory.
+        w = _per_input(job.param("weights"), len(job.inputs))
+        total = sum(w)
+        job.read_input_into(0, rows, out).mul_(w[0] / total)
+        x = job.buffer(0, rows)
+        for j, wj in enumerate(w[1:], start=1):
+            out.add_(job.read_input_into(j, rows, x), alpha=wj / total)

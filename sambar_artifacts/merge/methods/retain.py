@@ -20,3 +20,7 @@ class Retain(MergeMethod):
     def combine(self, job, rows, xs, base, state):
         a = float(job.param("alpha"))  # type: ignore[arg-type]
         return base.mul_(1.0 - a).add_(xs[0], alpha=a)
+
+    def combine_into(self, job, rows, state, out):
+        a = float(job.param("alpha"))  # type: ignore[arg-type]
+        job.read_base_into(rows, out).mul_(1.0 - a).add_(job.read_input_into(0, rows, job.buffer(0, rows)), alpha=a)

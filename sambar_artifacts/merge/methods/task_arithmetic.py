@@ -22,3 +22,11 @@ class TaskArithmetic(MergeMethod):
         for x, lj in zip(xs, lam):
             out.add_(x.sub_(base), alpha=lj)
         return out
+
+    def combine_into(self, job, rows, state, out):
+        lam = _per_input(job.param("lambda"), len(job.inputs))
+        base = job.read_base_into(rows, job.buffer(0, rows))
+        out.copy_(base)
+        tau = job.buffer(1, rows)
+        for j, lj in enumerate(lam):
+            out.add_(job.read_input_into(j, rows, tau).sub_(base), alpha=lj)

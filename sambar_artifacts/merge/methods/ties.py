@@ -29,20 +29,26 @@ def _kth_largest(job: TensorJob, k: int) -> list[float]:
     the base is read once per chunk for all inputs.
     """
 
-    def bits(rows: slice | None) -> list[torch.Tensor]:
-        base = job.read_base(rows)
-        return [x.sub_(base).abs_().reshape(-1).view(torch.int32) for x in job.read_inputs(rows)]
-
     n = len(job.inputs)
+
+    def bits(rows: slice | None) -> list[torch.Tensor]:
+        base = job.read_base_into(rows, job.buffer(0, rows))
+        return [
+            job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base).abs_().reshape(-1).view(torch.int32)
+            for j in range(n)
+        ]
+
     high = [torch.zeros(1 << 15, dtype=torch.int64) for _ in range(n)]
     for rows in job.chunks():
+        top = job.buffer(0, rows, torch.int32).reshape(-1)
         for h, b in zip(high, bits(rows)):
-            h += torch.bincount(b >> 16, minlength=1 << 15)[: 1 << 15]
+            h += torch.bincount(torch.bitwise_right_shift(b, 16, out=top), minlength=1 << 15)[: 1 << 15]
     buckets = [_top_bucket(h, k) for h in high]
     low = [torch.zeros(1 << 16, dtype=torch.int64) for _ in range(n)]
     for rows in job.chunks():
+        top = job.buffer(0, rows, torch.int32).reshape(-1)
         for lo, b, (hi, _) in zip(low, bits(rows), buckets):
-            lo += torch.bincount(b[(b >> 16) == hi] & 0xFFFF, minlength=1 << 16)
+            lo += torch.bincount(b[torch.bitwise_right_shift(b, 16, out=top) == hi] & 0xFFFF, minlength=1 << 16)
     out = []
     for lo, (hi, k_in) in zip(low, buckets):
         lo_bucket, _ = _top_bucket(lo, k_in)
@@ -91,3 +97,31 @@ class Ties(MergeMethod):
             num.addcmul_(tau, agree)
             cnt.add_(agree)
         return base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
+
+    def combine_into(self, job, rows, state, out):
+        # combine's operations in combine's order, on reused buffers and the output's memory.
+        lam = float(job.param("lambda"))  # type: ignore[arg-type]
+        n = len(job.inputs)
+        base = job.read_base_into(rows, out)
+        tmp = job.buffer(n + 1, rows)
+        below = job.buffer(0, rows, torch.bool)
+        taus = []
+        for j, thr in enumerate(state):
+            tau = job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base)
+            if thr > 0:
+                tau.masked_fill_(torch.lt(torch.abs(tau, out=tmp), thr, out=below), 0.0)
+            taus.append(tau)
+        # sign(Σ τ̂): the sum's zeros may differ in sign from Python's sum(); sign(±0) only
+        # meets "τ · sign > 0" below, which is false for both.
+        elected = job.buffer(n + 2, rows).copy_(taus[0])
+        for tau in taus[1:]:
+            elected.add_(tau)
+        torch.sign(elected, out=elected)
+        num = job.buffer(n + 3, rows).zero_()
+        cnt = job.buffer(n + 4, rows).zero_()
+        agree = job.buffer(n + 5, rows)
+        for tau in taus:
+            torch.gt(torch.mul(tau, elected, out=tmp), 0, out=agree)  # nonzero and of the elected sign, as 1.0 / 0.0
+            num.addcmul_(tau, agree)
+            cnt.add_(agree)
+        base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
