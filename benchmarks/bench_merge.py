@@ -1,27 +1,32 @@
-"""Merge benchmark: peak RSS and throughput of ``sambar merge`` on multi-GB bundles.
+"""Merge benchmark: wall time ÷ a file copy, and peak RSS ÷ the largest tensor, of ``merge``.
 
 Builds a three-bundle lineage of synthetic float32 bundles (P pretrained on 2 tasks; A and B
 derived from P with ``Bundle.derive``, each with one new task and Ω̄ by eq. 11), each holding
-``--size-gb`` of tensor files (default 2 GB: weights and an importance for every weight, half
+``--size-gb`` of tensor files (default 1 GB: weights and an importance for every weight, half
 each). One weight (and its importance) is much larger than the others, so the memory bound
-"peak RSS ≤ 2 × the largest tensor + a constant" is tested where it is tight.
+"peak RSS ≤ 2 × the largest tensor" is tested where it is tight.
 
-Each measurement runs in a fresh child process, which resets its peak-RSS counter after its
-imports (``/proc/self/clear_refs`` = 5) and reports ``VmHWM`` from ``/proc/self/status`` when
-done, so the figure is the merge's own peak over the interpreter + torch baseline:
+Everything runs in this one process, in interleaved rounds: each round times
 
 - copy   -- ``shutil.copyfile`` of every file of A (weights + importance + manifest + card) into a
-            new directory, then ``fsync`` of each file (a merge's output is fsynced as well).
+            new directory, then ``fsync`` of each file (a merge's output is fsynced as well);
 - METHOD -- ``merge(A, B)`` with METHOD (``--ancestor P``; ``--base P`` for the methods that need
-            one; retain merges A alone onto P). The output has the same size as A.
+            one; retain merges A alone onto P), the whole call: loading, checking, computing,
+            writing, hashing, fsync, reloading. The output has the same size as A;
+- METHOD@default-threads -- the same with torch's own thread count during the merge instead of
+            the merge's setting (``sambar_artifacts.merge.stream.THREADS``), for ``--threads-for``.
 
-Throughput is the output's bytes per second; the ratio is merge time / copy time. All inputs
-were just written, so they are read from the page cache in both cases (the machine has far more
-RAM than the 6 GB of inputs); neither number includes a cold disk read.
+Each merge's time is divided by the copy time *of the same round*, so that a burst of load from
+other processes on a shared machine inflates both; the report gives the minimum and median of
+those ratios over the rounds. Peak RSS is ``VmHWM`` after resetting it (``/proc/self/clear_refs``
+= 5) just before the run, minus the RSS at that moment, divided by the largest tensor's bytes
+(the worst round is reported). All inputs were just written, so they come from the page cache
+in both the copy and the merges; neither includes a cold disk read. The load average is
+recorded at the start, after every round and at the end.
 
-    python benchmarks/bench_merge.py                    # 2 GB bundles, all methods
-    python benchmarks/bench_merge.py --quick            # 256 MB bundles
-    python benchmarks/bench_merge.py --write-docs       # also write docs/benchmarks-merge.md
+    python benchmarks/bench_merge.py                       # 1 GB bundles, all methods, 5 rounds
+    python benchmarks/bench_merge.py --quick               # 256 MB bundles, 3 rounds
+    python benchmarks/bench_merge.py --write-docs          # also write docs/benchmarks-merge.md
 """
 
 from __future__ import annotations
@@ -33,12 +38,13 @@ import os
 import platform
 import resource
 import shutil
-import subprocess
+import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
-from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
+from _common import cpu_model, loadavg  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -48,9 +54,10 @@ MB = 1 << 20
 COLS = 1024  # float32 columns per row (4 KiB rows)
 N_LAYERS = 24
 METHOD_ORDER = ("linear", "fisher", "task-arithmetic", "ties", "retain")
+DEFAULT_THREADS_SUFFIX = "@default-threads"
 
 
-# ---------------------------------------------------------------------------- child side
+# ---------------------------------------------------------------------------- measuring
 def _status_kb(key: str) -> int:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith(key + ":"):
@@ -58,43 +65,52 @@ def _status_kb(key: str) -> int:
     return -1
 
 
-def child(spec: dict) -> None:
-    """Run one measurement and print a JSON line (peak RSS counted from after the imports)."""
-    import torch  # noqa: F401  (part of the baseline)
+def _reset_peak() -> bool:
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # VmHWM := the current RSS
+        return True
+    except OSError:
+        return False
 
+
+def _copy(src: Path, out: Path) -> None:
+    out.mkdir()
+    for f in sorted(src.iterdir()):
+        shutil.copyfile(f, out / f.name)
+        fd = os.open(out / f.name, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)
+
+
+def measure(kind: str, root: Path, cfgs: dict[str, dict]) -> dict:
+    """Run one copy or merge in this process: wall and CPU seconds, peak RSS over the RSS before."""
+    import sambar_artifacts.merge.stream as stream
     from sambar_artifacts.merge import MergeConfig, merge
 
-    baseline = _status_kb("VmRSS")
+    out = root / "out"
+    method, _, variant = kind.partition("@")
+    threads = getattr(stream, "THREADS", None)
+    if variant:
+        stream.THREADS = None  # torch's own setting
     try:
-        Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
-        reset = True
-    except OSError:
-        reset = False
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    cpu0 = ru.ru_utime + ru.ru_stime
-    t0 = time.perf_counter()
-    if spec["kind"] == "copy":
-        out = Path(spec["out"])
-        out.mkdir()
-        for f in sorted(Path(spec["src"]).iterdir()):
-            shutil.copyfile(f, out / f.name)
-            fd = os.open(out / f.name, os.O_RDONLY)
-            os.fsync(fd)
-            os.close(fd)
-    else:
-        cfg = MergeConfig.from_dict(spec["config"])
-        merge(cfg, spec["out"])
-    seconds = time.perf_counter() - t0
-    ru = resource.getrusage(resource.RUSAGE_SELF)
-    cpu = ru.ru_utime + ru.ru_stime - cpu0
-    print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "peak_kb": _status_kb("VmHWM"), "baseline_kb": baseline, "hwm_reset": reset}))
-
-
-def run_child(spec: dict) -> dict:
-    r = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"child {spec['kind']} failed:\n{r.stderr}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+        cfg = None if kind == "copy" else MergeConfig.from_dict(cfgs[method])
+        reset = _reset_peak()
+        before = _status_kb("VmRSS")
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        cpu0 = ru.ru_utime + ru.ru_stime
+        t0 = time.perf_counter()
+        if cfg is None:
+            _copy(root / "A", out)
+        else:
+            merge(cfg, out)
+        seconds = time.perf_counter() - t0
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+    finally:
+        if variant:
+            stream.THREADS = threads
+    peak = _status_kb("VmHWM")
+    shutil.rmtree(out)
+    return {"seconds": seconds, "cpu_seconds": ru.ru_utime + ru.ru_stime - cpu0, "peak_over_kb": peak - before, "hwm_reset": reset}
 
 
 # ---------------------------------------------------------------------------- building bundles
@@ -179,125 +195,129 @@ def machine() -> str:
     cpu = cpu_model()
     import torch
 
-    return f"{cpu}, {os.cpu_count()} cores, Linux {platform.release()}, Python {platform.python_version()}, torch {torch.__version__}"
+    return f"{cpu}, {os.cpu_count()} cores, Linux {platform.release()}, Python {platform.python_version()}, torch {torch.__version__} (default {torch.get_num_threads()} threads)"
 
 
-def render(results: dict, layout: dict, args: argparse.Namespace) -> str:
-    gb = lambda n: n / 1e9  # noqa: E731
+def summarize(runs: list[dict], copies: list[dict], largest: int, bundle_bytes: int) -> dict:
+    ratios = [r["seconds"] / c["seconds"] for r, c in zip(runs, copies)]
+    walls = [r["seconds"] for r in runs]
+    return {
+        "ratio_min": min(ratios),
+        "ratio_median": statistics.median(ratios),
+        "wall_min": min(walls),
+        "wall_median": statistics.median(walls),
+        "cpu_median": statistics.median(r["cpu_seconds"] for r in runs),
+        "mb_s_median": bundle_bytes / statistics.median(walls) / 1e6,
+        "rss_ratio_max": max(r["peak_over_kb"] * 1024 / largest for r in runs),
+        "rss_mib_max": max(r["peak_over_kb"] / 1024 for r in runs),
+    }
+
+
+def render(saved: dict) -> str:
+    layout, runs, meta = saved["layout"], saved["runs"], saved["meta"]
     largest = layout["largest"]
-    copy = results["copy"]
+    kinds = [k for k in runs if k != "copy"]
+    rounds = len(runs["copy"])
     lines = [
         "# Merge benchmark",
         "",
-        f"Measured with `python benchmarks/bench_merge.py{' --quick' if args.quick else ''}` on "
-        f"{_dt.date.today().isoformat()}: {machine()}.",
+        f"Measured with `python benchmarks/bench_merge.py {meta['argv']}`".rstrip() + f" on {meta['date']}: {meta['machine']}.",
         "",
-        f"Bundles: P, A, B (A and B derived from P), each {gb(layout['bundle_bytes']):.2f} GB of files "
+        f"Bundles: P, A, B (A and B derived from P), each {layout['bundle_bytes'] / 1e9:.2f} GB of files "
         f"({layout['tensors']} float32 weights and as many float32 importance tensors; the largest tensor is "
         f"{largest / MB:.0f} MiB). A merge of A and B counts P's tasks once, so it reads A's, B's and P's importance "
-        "(and, for task-arithmetic, ties and retain, P's weights as the base).",
+        "(and, for task-arithmetic, ties and retain, P's weights as the base); its output is as large as A.",
         "",
-        "Peak RSS is the child process's `VmHWM` after resetting it following its imports (interpreter + torch "
-        f"baseline ≈ {copy['baseline_kb'] / 1024:.0f} MiB, not included). Throughput is the output's bytes per second; "
-        "inputs come from the page cache.",
+        f"{rounds} interleaved rounds in one process; each round runs the copy and then every merge, and each merge's "
+        "wall time is divided by that round's copy time (`shutil.copyfile` + `fsync` of A's files). A merge is the "
+        "whole `merge()` call: load and check the inputs, compute, write, hash (sha256, on the writer's threads), fsync, "
+        "reload. Peak RSS is `VmHWM` reset just before the run, over the RSS at that moment, ÷ the largest tensor "
+        "(worst round). Inputs come from the page cache.",
         "",
-        f"The machine is shared: load average {results['load'][0]} at the start and {results['load'][1]} at the end "
-        "on 2 cores, so wall times are inflated by other work; CPU time (user + sys of the child) is less affected.",
+        f"The machine is shared with other agents: load average (1, 5, 15 min) {meta['load_start']} at the start, "
+        f"{meta['load_end']} at the end; 1-minute load after each round: {', '.join(meta['load_rounds'])}.",
         "",
-        "| run | wall (s) | CPU (s) | throughput (MB/s) | × copy time | peak RSS over baseline (MiB) | peak / largest tensor |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| run | × copy time, min | × copy time, median | wall (s), median | CPU (s), median | MB/s, median | peak RSS (MiB) | peak / largest tensor |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for name in ("copy", *[m for m in METHOD_ORDER if m in results]):
-        r = results[name]
-        peak = r["peak_kb"] * 1024 - r["baseline_kb"] * 1024
-        thr = layout["bundle_bytes"] / r["seconds"] / 1e6
-        label = "plain copy (`shutil.copyfile` + fsync)" if name == "copy" else f"merge `{name}`"
+    copy = summarize(runs["copy"], runs["copy"], largest, layout["bundle_bytes"])
+    lines.append(
+        f"| copy (`shutil.copyfile` + fsync) | 1.00 | 1.00 | {copy['wall_median']:.2f} | {copy['cpu_median']:.2f} | {copy['mb_s_median']:.0f} | {copy['rss_mib_max']:.0f} | {copy['rss_ratio_max']:.2f} |"
+    )
+    for k in kinds:
+        s = summarize(runs[k], runs["copy"], largest, layout["bundle_bytes"])
+        method, _, variant = k.partition("@")
+        label = f"merge `{method}`" + (" at torch's default threads" if variant else "")
         lines.append(
-            f"| {label} | {r['seconds']:.1f} | {r['cpu_seconds']:.1f} | {thr:.0f} | {r['seconds'] / copy['seconds']:.1f} | {peak / MB:.0f} | {peak / largest:.2f} |"
+            f"| {label} | {s['ratio_min']:.2f} | {s['ratio_median']:.2f} | {s['wall_median']:.2f} | {s['cpu_median']:.2f} | {s['mb_s_median']:.0f} | {s['rss_mib_max']:.0f} | {s['rss_ratio_max']:.2f} |"
         )
-    worst = max((results[m]["peak_kb"] - results[m]["baseline_kb"]) * 1024 for m in METHOD_ORDER if m in results)
-    if not copy["hwm_reset"]:
-        lines += ["", "(/proc/self/clear_refs was not writable: the peaks include the baseline.)"]
-    lines += [
-        "",
-        f"Bound: peak RSS ≤ 2 × largest tensor + a constant. Worst merge: {worst / MB:.0f} MiB = "
-        f"{worst / largest:.2f} × the largest tensor ({largest / MB:.0f} MiB; 2 × largest = {2 * largest / MB:.0f} MiB)"
-        + (
-            ", inside the bound with no constant needed."
-            if worst <= 2 * largest
-            else f", so the constant part is {(worst - 2 * largest) / MB:.0f} MiB."
-        ),
-        "",
-        "Where the memory goes: the output tensor being computed (float32 here), the previous tensor that "
-        "`Bundle.save` is still writing and hashing when it asks for the next one, and a few row chunks per input "
-        "(2 Mi elements, 8 MiB per buffer; TIES holds about ten). Freed chunk buffers are handed back to the OS "
-        "after each tensor (`malloc_trim`): glibc otherwise keeps them on its heap once it has seen blocks of that "
-        "size freed, which added 100-250 MiB with 16 MiB chunks. `Bundle.create` checks the merged Ω̄ values one "
-        "tensor at a time (`aminmax`, no temporaries), so it stays under the same bound.",
-        "",
-        "Inputs are read through `safe_open`, opened for each chunk: a kept-open `safe_open` maps the file, and "
-        "every page a read touched stays in the process's RSS until the handle closes (a 2 GB input read through "
-        "one handle shows as 2 GB of RSS).",
-        "",
-        "Why a merge is slower than a copy: it reads 2–3 inputs per output byte, computes in float32, and "
-        "the merged Ω̄ is computed once, its values (NaN, negative) checked tensor by tensor as `Bundle.save` writes them. "
-        "`ties` makes two counting passes over "
-        "each task vector to find its exact top-k threshold; `fisher` one pass over the importances for their scale.",
-        "",
-    ]
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size-gb", type=float, default=2.0, help="tensor bytes per bundle (weights + importance)")
-    ap.add_argument("--quick", action="store_true", help="256 MB bundles")
+    ap.add_argument("--size-gb", type=float, default=1.0, help="tensor bytes per bundle (weights + importance)")
+    ap.add_argument("--quick", action="store_true", help="256 MB bundles, 3 rounds")
+    ap.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default 5; 3 with --quick)")
     ap.add_argument("--methods", default=",".join(METHOD_ORDER))
+    ap.add_argument("--threads-for", default="linear,fisher", help="methods also run at torch's default thread count")
     ap.add_argument("--tmp", default=None, help="parent directory for the bundles (default: system temp)")
+    ap.add_argument("--json", default=None, help="also write the raw results to this file")
     ap.add_argument("--write-docs", action="store_true", help=f"write {DOC_PATH.relative_to(ROOT)}")
-    ap.add_argument("--from-results", help="re-render the report from the JSON line a run printed last")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--from-results", help="re-render the report from a --json file")
     args = ap.parse_args()
-    if args.child:
-        child(json.loads(args.child))
-        return
     if args.from_results:
-        saved = json.loads(Path(args.from_results).read_text())
-        args.quick = saved.get("quick", False)
-        text = render(saved["results"], saved["layout"], args)
+        text = render(json.loads(Path(args.from_results).read_text()))
         print(text)
         if args.write_docs:
             DOC_PATH.write_text(text)
             print(f"wrote {DOC_PATH}")
         return
     size = 0.25 if args.quick else args.size_gb
+    rounds = args.rounds or (3 if args.quick else 5)
     methods = [m for m in args.methods.split(",") if m]
+    kinds = ["copy"]
+    for m in methods:
+        kinds.append(m)
+        if m in args.threads_for.split(","):
+            kinds.append(m + DEFAULT_THREADS_SUFFIX)
+    meta = {
+        "argv": " ".join(sys.argv[1:]),
+        "date": _dt.date.today().isoformat(),
+        "machine": machine(),
+        "load_start": loadavg(),
+        "load_rounds": [],
+    }
     with tempfile.TemporaryDirectory(prefix="sambar-bench-merge-", dir=args.tmp) as tmp:
         root = Path(tmp)
         print(f"building P, A, B of {size:g} GB each under {root} ...", flush=True)
         layout = build_lineage(root, size)
         print(f"  built in {layout['build_s']:.0f} s; largest tensor {layout['largest'] / MB:.0f} MiB", flush=True)
-        results: dict = {}
-        load0 = " ".join(f"{x:.1f}" for x in os.getloadavg())
-        results["copy"] = run_child({"kind": "copy", "src": str(root / "A"), "out": str(root / "copy")})
-        shutil.rmtree(root / "copy")
-        print(f"  copy: {results['copy']['seconds']:.1f} s", flush=True)
         cfgs = configs(root)
-        for m in methods:
-            out = root / f"merged-{m}"
-            results[m] = run_child({"kind": "merge", "config": cfgs[m], "out": str(out)})
-            r = results[m]
-            print(f"  {m}: {r['seconds']:.1f} s, peak {(r['peak_kb'] - r['baseline_kb']) / 1024:.0f} MiB over baseline", flush=True)
-            shutil.rmtree(out)
-        results["load"] = (load0, " ".join(f"{x:.1f}" for x in os.getloadavg()))
-    text = render(results, layout, args)
+        measure("linear", root, cfgs)  # warm-up: imports, first-call costs
+        runs: dict[str, list[dict]] = {k: [] for k in kinds}
+        for r in range(rounds):
+            for k in kinds:
+                runs[k].append(measure(k, root, cfgs))
+            copy_s = runs["copy"][-1]["seconds"]
+            meta["load_rounds"].append(loadavg().split()[0])
+            print(
+                f"  round {r + 1}: copy {copy_s:.2f} s; "
+                + ", ".join(f"{k} {runs[k][-1]['seconds'] / copy_s:.2f}×" for k in kinds[1:])
+                + f" (load {meta['load_rounds'][-1]})",
+                flush=True,
+            )
+    meta["load_end"] = loadavg()
+    saved = {"layout": layout, "runs": runs, "meta": meta}
+    text = render(saved)
     print()
     print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(saved, indent=1))
     if args.write_docs:
         DOC_PATH.parent.mkdir(exist_ok=True)
         DOC_PATH.write_text(text)
         print(f"wrote {DOC_PATH}")
-    print(json.dumps({"layout": layout, "results": results, "quick": args.quick}))
 
 
 if __name__ == "__main__":

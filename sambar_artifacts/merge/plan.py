@@ -14,8 +14,10 @@ from ..bundle import Bundle, TaskCount, agreement_problems
 from ..constants import DEFAULT_MAX_SHARD_BYTES
 from ..errors import BundleError, SambarError
 from .config import MergeConfig
+from . import stream
 from .methods import METHODS
 from .statistics import StatTerm, _ancestor_ids, _merged_provenance, _not_a_count_weighted_mean, _provenance_differences, _statistics_terms, _union_ledger
+from .stream import torch_threads
 from .tensors import MergedImportance, MergedWeights
 
 @dataclass
@@ -227,7 +229,8 @@ def merge(
     plan = plan_merge(config, config_file)
     if progress is not None and isinstance(plan.bundle.weights, MergedWeights):
         plan.bundle.weights.progress = progress
-    plan.bundle.save(out, overwrite=overwrite, max_shard_bytes=max_shard_bytes)
+    with torch_threads(stream.THREADS):  # Bundle.save's own passes (Ω̄ value checks) too
+        plan.bundle.save(out, overwrite=overwrite, max_shard_bytes=max_shard_bytes)
     clamped = sum(plan.importance.clamped.values()) if plan.importance is not None else 0
     return MergeResult(out, Bundle.load(out), plan, clamped)
 

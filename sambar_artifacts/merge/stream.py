@@ -189,24 +189,33 @@ class ChunkReader:
 
     def __init__(self) -> None:
         self._files: dict[Path, _File] = {}
-        self._raw: torch.Tensor | None = None  # staging for sources of another dtype
+        self._buffers: dict[tuple[Any, torch.dtype], torch.Tensor] = {}
         self._finalizer = weakref.finalize(self, _close_all, self._files)
 
     def close(self) -> None:
-        """Close every file; a later read opens them again."""
+        """Close every file and free the scratch buffers; a later read opens them again."""
         _close_all(self._files)
-        self._raw = None
+        self._buffers.clear()
+
+    def scratch(self, key: Any, numel: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """A flat buffer of at least ``numel`` elements, the same one for the same ``key`` until
+        :meth:`trim`: reused from chunk to chunk and tensor to tensor, so that its pages are
+        faulted in (zeroed by the kernel) once per merge rather than once per tensor."""
+        buf = self._buffers.get((key, dtype))
+        if buf is None or buf.numel() < numel:
+            buf = self._buffers[(key, dtype)] = torch.empty(max(numel, CHUNK_ELEMS), dtype=dtype)
+        return buf[:numel]
+
+    def trim(self) -> None:
+        """Free the scratch buffers grown past a chunk (for a tensor whose rows are that long)."""
+        for k in [k for k, b in self._buffers.items() if b.numel() > CHUNK_ELEMS]:
+            del self._buffers[k]
 
     def _file(self, path: Path) -> _File:
         f = self._files.get(path)
         if f is None:
             f = self._files[path] = _File(path)
         return f
-
-    def _staging(self, nbytes: int) -> torch.Tensor:
-        if self._raw is None or self._raw.numel() < nbytes:
-            self._raw = torch.empty(max(nbytes, 4 * CHUNK_ELEMS), dtype=torch.uint8)
-        return self._raw[:nbytes]
 
     def read_into(self, tensors: TensorSet, name: str, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
         """Fill ``out`` (contiguous, shaped like ``tensors[name][rows]``) with those values, cast
@@ -223,7 +232,7 @@ class ChunkReader:
         if _torch_dtype(src_dtype) == out.dtype:
             f.read_into(name, first * row_bytes, out)
             return out
-        raw = self._staging(out.numel() * item).view(_torch_dtype(src_dtype))
+        raw = self.scratch("staging", out.numel(), _torch_dtype(src_dtype))
         f.read_into(name, first * row_bytes, raw)
         return out.copy_(raw.view(out.shape))
 

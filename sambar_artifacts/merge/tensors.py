@@ -32,6 +32,7 @@ class MergedWeights(TensorSet):
         self._inputs = list(inputs)
         self._base = base
         self._imps = list(importances)
+        self._imp_names = [None if i is None else frozenset(i) for i in self._imps]
         self._infos = dict(sorted(infos.items()))
         self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
         self._done: set[str] = set()
@@ -53,6 +54,7 @@ class MergedWeights(TensorSet):
     def __getitem__(self, name: str) -> torch.Tensor:
         with torch_threads(stream.THREADS):
             out = self._merge(name)
+        self._reader.trim()
         _release_freed_memory()
         self._tick(name)
         return out
@@ -66,7 +68,8 @@ class MergedWeights(TensorSet):
                 self._reader.read_into(src, name, rows, out if rows is None else out[rows])
             return out
         imps = None
-        if self._method.uses_importance and all(i is not None and name in i for i in self._imps):
+        # Names from the headers: ``name in imp`` would be Mapping's, which loads the tensor.
+        if self._method.uses_importance and all(names is not None and name in names for names in self._imp_names):
             imps = self._imps
         job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader)  # type: ignore[arg-type]
         state = self._method.prepare(job)
@@ -113,6 +116,7 @@ class MergedImportance(TensorSet):
     def __getitem__(self, name: str) -> torch.Tensor:
         with torch_threads(stream.THREADS):
             out, clamped, worst = self._merge(name)
+        self._reader.trim()
         self.clamped[name] = clamped
         _release_freed_memory()
         self._served.add(name)
@@ -132,13 +136,9 @@ class MergedImportance(TensorSet):
         info = self._infos[name]
         out = empty_output(info.shape, torch.float32)
         chunks = _chunks(info.shape)
-        biggest = max(math.prod(_chunk_shape(info.shape, r)) for r in chunks)
-        flat: dict[str, torch.Tensor] = {}
 
         def buffer(key: str, shape: tuple[int, ...]) -> torch.Tensor:
-            if key not in flat:
-                flat[key] = torch.empty(biggest, dtype=torch.float32)
-            return flat[key][: math.prod(shape)].view(shape)
+            return self._reader.scratch(key, math.prod(shape)).view(shape)
 
         subtracted = any(t.sign < 0 for t in self._terms)
         assert any(t.sign > 0 for t in self._terms)

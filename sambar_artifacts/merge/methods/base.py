@@ -35,7 +35,6 @@ class TensorJob:
     base: TensorSet | None
     importances: Sequence[TensorSet] | None  # every input's Ω̄ covers this tensor, or None
     reader: ChunkReader = field(default_factory=ChunkReader)
-    _buffers: dict[tuple[int, torch.dtype], torch.Tensor] = field(default_factory=dict, repr=False)
 
     def param(self, name: str) -> ParamValue:
         return self.config.value(name, self.name)
@@ -50,14 +49,10 @@ class TensorJob:
         return (len(range(*rows.indices(self.info.shape[0]))), *self.info.shape[1:])
 
     def buffer(self, slot: int, rows: slice | None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """Scratch buffer number ``slot``, shaped like chunk ``rows`` (kept for the next chunk)."""
+        """Scratch buffer number ``slot``, shaped like chunk ``rows`` (the same memory for the
+        next chunk and, through the reader, the next tensor)."""
         shape = self.shape_of(rows)
-        n = math.prod(shape)
-        buf = self._buffers.get((slot, dtype))
-        if buf is None or buf.numel() < n:
-            biggest = max((math.prod(self.shape_of(r)) for r in self.chunks()), default=0)
-            buf = self._buffers[(slot, dtype)] = torch.empty(max(n, biggest), dtype=dtype)
-        return buf[:n].view(shape)
+        return self.reader.scratch(("job", slot), math.prod(shape), dtype).view(shape)
 
     def read_inputs(self, rows: slice | None) -> list[torch.Tensor]:
         return [self.reader.read(t, self.name, rows) for t in self.inputs]

@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
 
+from ...errors import BundleError
 from ...params import Param
+from ...tensorio import LazyTensors, TensorSet
 from .base import MergeMethod, TensorJob
 from .registry import METHODS
 
 _TINY = torch.finfo(torch.float32).tiny
+
+
+def _where(tensors: TensorSet, name: str) -> str:
+    """The bundle directory an importance tensor was read from (for error messages)."""
+    return str(tensors.file_of(name).parent) if isinstance(tensors, LazyTensors) else "importance"
 
 
 def _mean_into(job: TensorJob, rows: slice | None, xs: list[torch.Tensor], out: torch.Tensor) -> torch.Tensor:
@@ -42,14 +50,24 @@ class Fisher(MergeMethod):
     def prepare(self, job: TensorJob) -> Any:
         if job.importances is None:
             return None
-        # The largest importance, read into one reused buffer (no copies per chunk).
+        # The largest importance (ε's scale), read into one reused buffer. The same pass checks
+        # the values, as a bundle's importance is checked on its first read: NaN, Inf or
+        # negatives are refused (the rest of the merge reads Ω̄ by offset, not through the bundle).
         scale = 0.0
+        low = [0.0] * len(job.importances)
         for rows in job.chunks():
             buf = job.buffer(0, rows)
             for j in range(len(job.importances)):
                 imp = job.read_importance_into(j, rows, buf)
                 if imp.numel():
-                    scale = max(scale, float(imp.max()))
+                    lo, hi = (float(v) for v in imp.aminmax())
+                    if not (math.isfinite(lo) and math.isfinite(hi)):
+                        raise BundleError(f"{_where(job.importances[j], job.name)}: tensor {job.name!r} has NaN or Inf values (run sambar verify)")
+                    low[j] = min(low[j], lo)
+                    scale = max(scale, hi)
+        for j, lo in enumerate(low):
+            if lo < 0:
+                raise BundleError(f"{_where(job.importances[j], job.name)}: tensor {job.name!r} has negative values (min {lo:.3g}) (run sambar verify)")
         return scale
 
     def combine(self, job, rows, xs, base, state):
