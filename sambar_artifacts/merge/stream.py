@@ -16,6 +16,7 @@ import math
 import mmap
 import os
 import struct
+import sys
 import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -96,19 +97,52 @@ def _chunks(shape: tuple[int, ...], chunk_elems: int | None = None) -> list[slic
     return [slice(a, min(a + rows, shape[0])) for a in range(0, shape[0], rows)]
 
 
-def empty_output(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An uninitialized tensor for a merged tensor; large ones on huge pages where possible."""
-    nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-    advice = getattr(mmap, "MADV_HUGEPAGE", None)
-    if nbytes < _HUGE_BYTES or advice is None:
-        return torch.empty(shape, dtype=dtype)
-    # An anonymous mapping of our own: freed (munmap) when the last view of the tensor goes.
-    m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    try:
-        m.madvise(advice)
-    except OSError:
-        pass  # THP off: plain pages
-    return torch.frombuffer(m, dtype=dtype).view(shape)
+def _refs(entry: list[mmap.mmap]) -> int:
+    """References to the mapping held in ``entry``: the entry's and this call's, plus one per
+    tensor storage made from it (``torch.frombuffer`` keeps the buffer object alive)."""
+    return sys.getrefcount(entry[0])
+
+
+_IDLE_REFS = _refs([mmap.mmap(-1, mmap.PAGESIZE)])  # a mapping nothing else references
+
+
+class OutputBuffers:
+    """Memory for merged tensors, reused once the writer has let go of it.
+
+    ``Bundle.save`` writes (and hashes) one tensor while it asks for the next, so two output
+    tensors are alive at a time; a fresh allocation for each tensor would have the kernel zero
+    every page of the output once more (a fifth of a merge's CPU time). Large tensors are carved
+    from anonymous mappings kept here, on transparent huge pages where the kernel has them
+    (``madvise`` mode), and a mapping is handed out again only when nothing references it any
+    more: each tensor made from it holds a reference to the mapping (``torch.frombuffer``) until
+    the tensor, its views and the writer's memoryviews of it are all gone.
+    """
+
+    def __init__(self) -> None:
+        self._maps: list[list[mmap.mmap]] = []  # one-element lists: see _refs
+
+    def empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        """An uninitialized tensor of ``shape`` and ``dtype``."""
+        nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        if nbytes < _HUGE_BYTES:
+            return torch.empty(shape, dtype=dtype)
+        free = [(len(e[0]), i) for i, e in enumerate(self._maps) if len(e[0]) >= nbytes and _refs(e) == _IDLE_REFS]
+        if free:
+            m = self._maps[min(free)[1]][0]
+        else:
+            m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+            advice = getattr(mmap, "MADV_HUGEPAGE", None)
+            if advice is not None:
+                try:
+                    m.madvise(advice)
+                except OSError:
+                    pass  # THP off: plain pages
+            self._maps.append([m])
+        return torch.frombuffer(m, dtype=dtype, count=math.prod(shape)).view(shape)
+
+    def clear(self) -> None:
+        """Forget every mapping (each is unmapped when the last tensor made from it goes)."""
+        self._maps.clear()
 
 
 def _writable(t: torch.Tensor) -> Any:

@@ -14,7 +14,7 @@ from .methods import METHODS
 from .methods.base import TensorJob
 from .statistics import NEG_TOLERANCE, StatTerm
 from . import stream
-from .stream import ChunkReader, _chunks, _release_freed_memory, empty_output, torch_threads
+from .stream import ChunkReader, OutputBuffers, _chunks, _release_freed_memory, torch_threads
 
 class MergedWeights(TensorSet):
     """The merged weights, computed one tensor at a time when :meth:`Bundle.save` asks for them."""
@@ -37,6 +37,7 @@ class MergedWeights(TensorSet):
         self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
         self._done: set[str] = set()
         self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
+        self._outputs = OutputBuffers()  # output memory, reused once the writer is done with it
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._infos)
@@ -61,7 +62,7 @@ class MergedWeights(TensorSet):
 
     def _merge(self, name: str) -> torch.Tensor:
         info = self._infos[name]
-        out = empty_output(info.shape, info.torch_dtype)
+        out = self._outputs.empty(info.shape, info.torch_dtype)
         if self.passthrough(name):
             src = self._base if self._base is not None else self._inputs[0]
             for rows in _chunks(info.shape):
@@ -86,6 +87,7 @@ class MergedWeights(TensorSet):
         self._done.add(name)
         if len(self._done) == len(self._infos):
             self._reader.close()  # every tensor served (a later read opens the files again)
+            self._outputs.clear()
         if self.progress is not None:
             self.progress(len(self._done), len(self._infos))
 
@@ -103,6 +105,7 @@ class MergedImportance(TensorSet):
         self._warned: set[str] = set()
         self._served: set[str] = set()
         self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
+        self._outputs = OutputBuffers()  # output memory, reused once the writer is done with it
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._names)
@@ -122,6 +125,7 @@ class MergedImportance(TensorSet):
         self._served.add(name)
         if len(self._served) == len(self._names):
             self._reader.close()  # every tensor served (a later read opens the files again)
+            self._outputs.clear()
         if worst > 0 and name not in self._warned:
             self._warned.add(name)
             warnings.warn(
@@ -134,7 +138,7 @@ class MergedImportance(TensorSet):
     def _merge(self, name: str) -> tuple[torch.Tensor, int, float]:
         """The merged tensor, how many values were clamped, and the worst relative excess below 0."""
         info = self._infos[name]
-        out = empty_output(info.shape, torch.float32)
+        out = self._outputs.empty(info.shape, torch.float32)
         chunks = _chunks(info.shape)
 
         def buffer(key: str, shape: tuple[int, ...]) -> torch.Tensor:
