@@ -500,3 +500,123 @@ def test_config_round_trips(lineage):
     assert cfg.value("lambda", "x.w") == 2.0 and cfg.value("lambda", "y") == 1.0 and cfg.value("density", "y") == 0.3
     with pytest.raises(Exception):
         cfg.method = "linear"  # frozen
+
+
+# ============================================================================ streaming engine
+@pytest.mark.parametrize("method", list(METHODS))
+@pytest.mark.parametrize("case", ["plain", "zero-importance", "all-zero-importance", "epsilon-0", "three-inputs"])
+def test_combine_into_gives_combine_s_bits(method, case, monkeypatch):
+    """The in-place path (reused buffers, the output's memory) does combine's arithmetic exactly."""
+    from sambar_artifacts.tensorio import MemoryTensors, TensorInfo
+
+    g = torch.Generator().manual_seed(7)
+    n = 3 if case == "three-inputs" and METHODS[method].max_inputs is None else (1 if METHODS[method].max_inputs == 1 else 2)
+    shape = (23, 9)
+    xs = [MemoryTensors({"w": torch.randn(shape, generator=g)}) for _ in range(n)]
+    base = MemoryTensors({"w": torch.randn(shape, generator=g)})
+    imps = [torch.rand(shape, generator=g) ** 4 for _ in range(n)]
+    if case == "zero-importance":
+        for i in imps:
+            i[:5].zero_()
+        imps[0][7:9] = 0.0
+    if case == "all-zero-importance":
+        for i in imps:
+            i.zero_()
+    params = {"fisher": {"epsilon": 0.0 if case == "epsilon-0" else 1e-3}, "ties": {"density": 0.4, "lambda": 0.7},
+              "linear": {"weights": [1.0, 2.5, 0.5][:n]}, "task-arithmetic": {"lambda": [0.5, 1.5, -0.3][:n]}, "retain": {"alpha": 0.3}}[method]
+    cfg = MergeConfig(method, tuple(f"in{j}" for j in range(n)), base="base" if METHODS[method].needs_base else None, parameters=params)
+    m = METHODS[method]()
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 40)  # several chunks of 4 rows
+    job = merge_mod.TensorJob("w", TensorInfo("F32", shape), cfg, xs, base if m.needs_base else None,
+                              [MemoryTensors({"w": i}) for i in imps] if m.uses_importance else None)
+    state = m.prepare(job)
+    assert len(job.chunks()) > 1
+    for rows in job.chunks():
+        ref = m.combine(job, rows, job.read_inputs(rows), job.read_base(rows) if job.base is not None else None, state)
+        out = torch.full(job.shape_of(rows), float("nan"))
+        m.combine_into(job, rows, state, out)
+        assert torch.equal(out, ref), (method, case, rows)
+
+
+def test_fisher_refuses_nan_or_negative_input_importance(lineage, tmp_path):
+    from safetensors.torch import save_file
+
+    imp = Bundle.load(_path(lineage, "B")).importance.to_dict()
+    name = sorted(imp)[0]
+    imp[name] = imp[name].clone()
+    imp[name].view(-1)[3] = float("nan")
+    save_file(imp, lineage["root"] / "B" / "importance.safetensors", metadata={"format": "pt", "sambar_task_count": "3"})
+    cfg = MergeConfig("fisher", (_path(lineage, "A"), _path(lineage, "B")), ancestors=(_path(lineage, "P"),))
+    with pytest.raises(SambarError, match=rf"B: tensor {name!r} has NaN or Inf values"):
+        merge(cfg, tmp_path / "M")
+    assert not (tmp_path / "M").exists()
+    imp[name].view(-1)[3] = -0.5
+    save_file(imp, lineage["root"] / "B" / "importance.safetensors", metadata={"format": "pt", "sambar_task_count": "3"})
+    with pytest.raises(SambarError, match=rf"tensor {name!r} has negative values"):
+        merge(cfg, tmp_path / "M")
+
+
+def test_merge_sets_torch_threads_and_restores_them(lineage, tmp_path):
+    cfg = MergeConfig("linear", (_path(lineage, "A"), _path(lineage, "B")), ancestors=(_path(lineage, "P"),))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        seen: list[int] = []
+        merge(cfg, tmp_path / "M", progress=lambda done, total: seen.append(torch.get_num_threads()))
+        assert seen and set(seen) == {merge_stream.THREADS}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_chunks_are_read_by_offset_through_one_descriptor_per_file(tmp_path, monkeypatch):
+    """Row chunks of every dtype equal the tensor's rows; a file is opened once, not per chunk."""
+    import os
+
+    from sambar_artifacts.merge.stream import ChunkReader
+    from sambar_artifacts.tensorio import LazyTensors
+    from safetensors.torch import save_file
+
+    g = torch.Generator().manual_seed(1)
+    tensors = {
+        "f32": torch.randn(13, 5, generator=g), "bf16": torch.randn(11, 3, generator=g).to(torch.bfloat16),
+        "f16": torch.randn(9, generator=g).to(torch.float16), "i64": torch.arange(14).reshape(7, 2), "scalar": torch.tensor(2.5),
+        "empty": torch.zeros(0, 4),
+    }
+    save_file(dict(list(tensors.items())[:3]), tmp_path / "a.safetensors")
+    save_file(dict(list(tensors.items())[3:]), tmp_path / "b.safetensors")
+    lazy = LazyTensors([tmp_path / "a.safetensors", tmp_path / "b.safetensors"])
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 6)
+    reader = ChunkReader()
+    fds_before = len(os.listdir("/proc/self/fd"))
+    for name, t in tensors.items():
+        for rows in merge_stream._chunks(tuple(t.shape)):
+            want = t if rows is None else t[rows]
+            assert torch.equal(reader.read(lazy, name, rows, dtype=None), want), name
+            if t.dtype.is_floating_point:
+                assert torch.equal(reader.read(lazy, name, rows), want.to(torch.float32)), name
+    assert len(os.listdir("/proc/self/fd")) - fds_before == 2  # one per file, kept open
+    reader.close()
+    assert len(os.listdir("/proc/self/fd")) == fds_before
+
+
+def test_output_memory_is_reused_only_once_nothing_references_it():
+    from sambar_artifacts.merge.stream import OutputBuffers
+
+    pool = OutputBuffers()
+    a = pool.empty((1024, 2048), torch.float32)  # 8 MiB: from a mapping of the pool
+    a_ptr = a.data_ptr()
+    b = pool.empty((1024, 2048), torch.float32)
+    assert b.data_ptr() != a_ptr  # a is alive
+    held = memoryview(a[3:5].reshape(-1).view(torch.uint8).numpy())  # what a writer keeps to hash
+    del a
+    c = pool.empty((1024, 1024), torch.float32)
+    assert c.data_ptr() != a_ptr  # a view of a's memory is still alive
+    del held
+    d = pool.empty((1024, 1024), torch.float32)
+    assert d.data_ptr() == a_ptr  # released: handed out again, not zeroed by the kernel once more
+    b.fill_(2.0)
+    d.fill_(1.0)
+    assert bool((b == 2.0).all())  # no aliasing between live tensors
+    small = pool.empty((3,), torch.float32)
+    assert small.shape == (3,)
