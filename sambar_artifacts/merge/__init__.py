@@ -16,11 +16,13 @@ Weights merge with one of a small registry of methods (:data:`METHODS`, mergekit
 computed in float32 and cast back to each tensor's dtype; importance is always float32.
 
 Everything streams: tensors are described by their headers, and each output tensor is computed
-from row chunks read through ``safe_open`` when :meth:`Bundle.save` asks for it, one tensor at a
-time. Each read opens and closes the file, because a kept-open ``safe_open`` maps the file and
-every page it touched stays in the process's RSS until it is closed (a 2 GB input would show as
-2 GB). Peak memory is about the output tensor being computed, the one being written, and a few
-chunks (see ``docs/benchmarks-merge.md``).
+from row chunks when :meth:`Bundle.save` asks for it, one tensor at a time. Chunks are read with
+``preadv`` at the header's offsets through one descriptor per input file, kept open for the whole
+merge, into scratch buffers reused from chunk to chunk; the built-in methods compute straight into
+the output tensor's memory, which is itself reused once the writer is done with it; torch runs on
+:data:`stream.THREADS` threads during the merge. Nothing is memory-mapped, so the RSS is about the
+output tensor being computed, the one being written, and a few chunks (see
+``docs/benchmarks-merge.md``).
 """
 
 from __future__ import annotations

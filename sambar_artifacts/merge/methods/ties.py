@@ -48,7 +48,10 @@ def _kth_largest(job: TensorJob, k: int) -> list[float]:
     for rows in job.chunks():
         top = job.buffer(0, rows, torch.int32).reshape(-1)
         for lo, b, (hi, _) in zip(low, bits(rows), buckets):
-            lo += torch.bincount(b[torch.bitwise_right_shift(b, 16, out=top) == hi] & 0xFFFF, minlength=1 << 16)
+            # The low 16 bits of the values in bucket hi, as bins 1..65536 of b − (hi << 16) + 1
+            # clamped to [0, 65537] (the ends gather the values below and above the bucket):
+            # no boolean-mask selection, which costs more than the bins it saves.
+            lo += torch.bincount(torch.sub(b, hi << 16, out=top).clamp_(-1, 1 << 16).add_(1), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
     out = []
     for lo, (hi, k_in) in zip(low, buckets):
         lo_bucket, _ = _top_bucket(lo, k_in)
