@@ -251,7 +251,68 @@ def render(saved: dict) -> str:
         lines.append(
             f"| {label} | {s['ratio_min']:.2f} | {s['ratio_median']:.2f} | {s['wall_median']:.2f} | {s['cpu_median']:.2f} | {s['mb_s_median']:.0f} | {s['rss_mib_max']:.0f} | {s['rss_ratio_max']:.2f} |"
         )
+    before = saved.get("before")
+    if before:
+        b_meta, b_runs = before["meta"], before["runs"]
+        lines += [
+            "",
+            f"Before ({before['label']}), the same script and sizes, {len(b_runs['copy'])} rounds, run just before on the same "
+            f"machine: load average {b_meta['load_start']} at the start, {b_meta['load_end']} at the end.",
+            "",
+            "| method | before: × copy, min / median | after: × copy, min / median | before: peak / largest | after: peak / largest | target |",
+            "| --- | ---: | ---: | ---: | ---: | --- |",
+        ]
+        for m in METHOD_ORDER:
+            if m not in b_runs or m not in runs:
+                continue
+            b = summarize(b_runs[m], b_runs["copy"], before["layout"]["largest"], before["layout"]["bundle_bytes"])
+            a = summarize(runs[m], runs["copy"], largest, layout["bundle_bytes"])
+            target = "≤ 4" if m in ("fisher", "ties") else "≤ 2"
+            lines.append(
+                f"| `{m}` | {b['ratio_min']:.2f} / {b['ratio_median']:.2f} | {a['ratio_min']:.2f} / {a['ratio_median']:.2f} | "
+                f"{b['rss_ratio_max']:.2f} | {a['rss_ratio_max']:.2f} | {target} |"
+            )
+    lines += ["", NOTES]
     return "\n".join(lines) + "\n"
+
+
+NOTES = """How a merge reads and writes (`sambar_artifacts/merge/stream.py`):
+
+- One file descriptor per input file for the whole merge; row chunks (256 Ki elements, 1 MiB of
+  float32) are read with `preadv` at the offsets of the safetensors header straight into scratch
+  buffers that are reused from chunk to chunk and tensor to tensor, so their pages are faulted in
+  once. Nothing is memory-mapped: no input page counts in the RSS. (Before, every chunk opened
+  the file with `safe_open` and copied the slice once more.)
+- The built-in methods compute into the output tensor's memory with in-place operations
+  (`MergeMethod.combine_into`; the same operations in the same order as `combine`, so the results
+  are bit for bit those of before, which `tests/test_merge.py` checks for every method). Plug-in
+  methods that only implement `combine` go through a copy, as before.
+- Output tensors of 4 MiB and more come from anonymous mappings on transparent huge pages that are
+  handed out again once nothing references them (the writer's memoryviews included): a fresh
+  allocation per tensor had the kernel zero every output page again, about a fifth of a merge's
+  CPU time in `perf`.
+- torch runs on one thread during the merge (`stream.THREADS`, restored afterwards). The
+  arithmetic is a few elementwise passes over cache-sized chunks; a second OpenMP thread mostly
+  waits for a core on a loaded machine, and the writer's hashing thread needs that core: see the
+  "default threads" rows.
+- `fisher` reads every importance once for ε's scale (its largest value) and, in the same pass,
+  checks it (NaN, Inf, negative are refused, as a bundle's first read of an importance does).
+  Before, `name in importance` went through `Mapping.__contains__`, which loaded each importance
+  tensor through `safe_open` (an extra full read, and its mapped pages stayed in the RSS), and then
+  read it again for the scale. The scale needs the whole tensor before the first chunk can be
+  combined, so one more read remains; caching the importances instead would cost as much memory
+  traffic (they no longer fit in the cache) and break the RSS bound for the largest tensor.
+- `ties` makes two counting passes over each task vector for its exact top-k threshold; the
+  second one bins `b − (hi << 16)` clamped instead of selecting the bucket with a boolean mask.
+
+What a merge costs beyond a copy: it reads 2–3 inputs per output byte (`copyfile` moves bytes
+inside the kernel), computes in float32, writes through the page cache with `write` and hashes
+every byte it writes (sha256, on the writer's threads: `Bundle.save`), and `Bundle.save` checks
+the merged Ω̄'s values (one `aminmax` per tensor). On a machine with a free core for the hashing
+thread the merge's own thread and the hash overlap; on a loaded one they queue for the cores, and
+the copy, which mostly waits for the disk, is hardly slowed. So the ratios measured under load
+are upper bounds of what an idle machine gives.
+"""
 
 
 def main() -> None:
@@ -265,9 +326,18 @@ def main() -> None:
     ap.add_argument("--json", default=None, help="also write the raw results to this file")
     ap.add_argument("--write-docs", action="store_true", help=f"write {DOC_PATH.relative_to(ROOT)}")
     ap.add_argument("--from-results", help="re-render the report from a --json file")
+    ap.add_argument("--before", help="a --json file of an earlier run (e.g. the previous code) to compare with")
+    ap.add_argument("--before-label", default="the previous code", help="what --before measured")
     args = ap.parse_args()
+    before = None
+    if args.before:
+        before = json.loads(Path(args.before).read_text())
+        before["label"] = args.before_label
     if args.from_results:
-        text = render(json.loads(Path(args.from_results).read_text()))
+        saved = json.loads(Path(args.from_results).read_text())
+        if before is not None:
+            saved["before"] = before
+        text = render(saved)
         print(text)
         if args.write_docs:
             DOC_PATH.write_text(text)
@@ -282,7 +352,7 @@ def main() -> None:
         if m in args.threads_for.split(","):
             kinds.append(m + DEFAULT_THREADS_SUFFIX)
     meta = {
-        "argv": " ".join(sys.argv[1:]),
+        "argv": " ".join(a for a, prev in zip(sys.argv[1:], ["", *sys.argv[1:]]) if a not in ("--json", "--before", "--before-label", "--write-docs") and prev not in ("--json", "--before", "--before-label")),
         "date": _dt.date.today().isoformat(),
         "machine": machine(),
         "load_start": loadavg(),
@@ -309,6 +379,8 @@ def main() -> None:
             )
     meta["load_end"] = loadavg()
     saved = {"layout": layout, "runs": runs, "meta": meta}
+    if before is not None:
+        saved["before"] = before
     text = render(saved)
     print()
     print(text)
