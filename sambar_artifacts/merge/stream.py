@@ -275,12 +275,3 @@ class ChunkReader:
         info = tensors.info(name)
         shape = info.shape if rows is None else (len(range(*rows.indices(info.shape[0]))), *info.shape[1:])
         return self.read_into(tensors, name, rows, torch.empty(shape, dtype=dtype or info.torch_dtype))
-
-
-def _read(tensors: TensorSet, name: str, rows: slice | None, dtype: torch.dtype | None = torch.float32) -> torch.Tensor:
-    """A copy of ``tensors[name][rows]`` (as ``dtype``; ``None`` keeps it), through a reader of its own."""
-    reader = ChunkReader()
-    try:
-        return reader.read(tensors, name, rows, dtype)
-    finally:
-        reader.close()
