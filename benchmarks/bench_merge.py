@@ -27,6 +27,8 @@ recorded at the start, after every round and at the end.
     python benchmarks/bench_merge.py                       # 1 GB bundles, all methods, 5 rounds
     python benchmarks/bench_merge.py --quick               # 256 MB bundles, 3 rounds
     python benchmarks/bench_merge.py --write-docs          # also write docs/benchmarks-merge.md
+    python benchmarks/bench_merge.py --json new.json --before old.json   # compare with a run of older code
+    python benchmarks/bench_merge.py --from-results docs/benchmarks-merge.json   # re-render the committed figures
 """
 
 from __future__ import annotations
@@ -312,6 +314,12 @@ the merged Ω̄'s values (one `aminmax` per tensor). On a machine with a free co
 thread the merge's own thread and the hash overlap; on a loaded one they queue for the cores, and
 the copy, which mostly waits for the disk, is hardly slowed. So the ratios measured under load
 are upper bounds of what an idle machine gives.
+
+On this machine (a VM) memory the guest has not used for a while is slow to touch the first time:
+writing 256 MB into a new file took 2.4 s of CPU in `write` once and 0.09 s on the next tries
+(the freed page-cache pages were reused), and `perf` puts 40 % of a merge's samples in that copy
+into the page cache (`copy_folio_from_iter_atomic`). Which run pays it depends on what the rest of
+the machine freed just before, one more reason the ratios vary so much from round to round.
 """
 
 
