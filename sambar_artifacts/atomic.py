@@ -476,21 +476,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     Raises:
         SambarError: The file cannot be written (permissions, full disk, a parent that is a file).
     """
-    path = Path(path)
-    tmp = _tmp_sibling(path, "tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        fsync_dir(path.parent)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        if isinstance(exc, OSError):
-            raise _os_error(exc, path, "write the file") from None
-        raise
+    with atomic_file(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 @contextlib.contextmanager
