@@ -4,12 +4,15 @@
     tune      train candidate settings through sequence A; evaluate on the validation seeds
     report    train methods through sequences B and C for the report runs; evaluate on report seeds
     table     the per-sequence tables and paired differences (markdown + JSON)
+    regime    issue 16 point 4 (amendment 4): pretrain on MT10 + K more MT50 tasks and/or a wider MLP,
+              then train methods through one report sequence; ``regime-table`` tabulates and plots it
 
 Everything is cached under ROOT (default ``out/protocol``): a stage whose bundle exists is not
 retrained and an evaluation whose record exists is not rerun, so an interrupted step resumes.
 Small outputs (sequences.json, tune.jsonl, report.jsonl, tables) are copied to ``--docs``.
 
 Usage: python benchmarks/retention_protocol.py STEP [--root out/protocol] [--only LABELS] [--sequences B,C] [--runs 0,1,2]
+       python benchmarks/retention_protocol.py regime --pretrain-extra K --hidden W [--sequences B] [--only sambar,sft,cotrain]
 """
 
 from __future__ import annotations
@@ -31,9 +34,10 @@ from sambar_artifacts.evaluate import mean_ci
 from sambar_artifacts.finetune import TrainConfig, finetune, pretrain
 from sambar_artifacts.retention import evaluate_bundle
 from sambar_artifacts.sim import cached_demos, demo_generation, get_suite
+from sambar_artifacts.sim.metaworld.catalogue import MT10, TASKS as MT50
 
 SUITE = get_suite("metaworld")
-PRETRAIN_TASKS = list(SUITE.MT10)
+PRETRAIN_TASKS = list(MT10)
 # Tasks earlier sessions tuned on (docs/results.md): never drawn again.
 PREVIOUSLY_TUNED = {"faucet-open-v3", "handle-press-v3", "door-unlock-v3", "plate-slide-v3", "lever-pull-v3", "dial-turn-v3"}
 DRAW_SEED = 16
@@ -44,6 +48,9 @@ SOLVED_MAX, SCREEN_SEED, SCREEN_EPISODES = 0.3, 100, 10
 EXPERT_MIN = 0.95
 VALIDATION_SEEDS, VALIDATION_EPISODES = [100, 101], 5
 REPORT_RUNS, REPORT_EPISODES = [0, 1, 2], 5
+# Amendment 4 (point 4): pretraining steps per pretraining task (PRE_CFG's 6000 over MT10's 10),
+# so every arm takes the same number of passes over each task's demos.
+REGIME_STEPS_PER_TASK = 600
 
 # label -> (method, method params, TrainConfig overrides). The estimator follows the method
 # (sambar-xf: expected); everything else is FT_CFG.
@@ -87,41 +94,59 @@ class Protocol:
             log(f"pretrained ({estimator}) in {time.perf_counter() - t0:.0f} s")
         return Bundle.load(path)
 
-    def evaluate(self, bundle: Bundle, where: Path, tasks: list[str], seeds: list[int], episodes: int, finetune_tasks: list[str]) -> dict[str, Any]:
+    def evaluate(self, bundle: Bundle, where: Path, tasks: list[str], seeds: list[int], episodes: int, finetune_tasks: list[str],
+                 progress: Any = None) -> dict[str, Any]:
         where.mkdir(parents=True, exist_ok=True)
         path = where / f"eval-{'-'.join(map(str, seeds))}x{episodes}-{len(tasks)}tasks.json"
         if path.exists():
             return json.loads(path.read_text())
         t0 = time.perf_counter()
-        rec = evaluate_bundle(bundle, tasks=tasks, episodes=episodes, seeds=seeds, record=False, finetune_tasks=finetune_tasks)
+        rec = evaluate_bundle(bundle, tasks=tasks, episodes=episodes, seeds=seeds, record=False, finetune_tasks=finetune_tasks, progress=progress)
         rec["seconds"] = round(time.perf_counter() - t0, 1)
         path.write_text(json.dumps(rec))
         return rec
 
-    def sequences(self) -> dict[str, list[str]]:
-        return json.loads((self.root / "sequences.json").read_text())["sequences"]
+    def draw_record(self) -> dict[str, Any]:
+        """sequences.json of the draw: the cache's, else the committed copy (the draw is deterministic)."""
+        path = self.root / "sequences.json"
+        if not path.exists() and (self.docs / "sequences.json").exists():
+            shutil.copyfile(self.docs / "sequences.json", path)
+        return json.loads(path.read_text())
 
-    def train(self, label: str, seq_name: str, sequence: list[str], seed: int) -> list[Path]:
-        """Train a setting through a sequence (stages cached); the stage bundle paths."""
+    def sequences(self) -> dict[str, list[str]]:
+        return self.draw_record()["sequences"]
+
+    def train(self, label: str, seq_name: str, sequence: list[str], seed: int, *, pretrained: Bundle | None = None,
+              pretrain_tasks: list[str] | None = None, root: Path | None = None, bar: Any = None) -> list[Path]:
+        """Train a setting through a sequence (stages cached); the stage bundle paths.
+
+        ``pretrained`` / ``pretrain_tasks`` / ``root`` replace the MT10 pretrained bundle, its tasks (what
+        co-training replays) and the cache root (the regime arms); ``bar`` is a tqdm bar advanced per stage.
+        """
         method, params, overrides = SETTINGS[label]
         from sambar_artifacts.methods import METHODS
 
         estimator = getattr(METHODS[method], "estimator", None) or "empirical"
-        parent = self.pretrained(estimator)
+        if pretrained is not None and estimator != "empirical":
+            raise SystemExit(f"{label}: the regime arms are pretrained with the empirical estimator only")
+        parent = pretrained if pretrained is not None else self.pretrained(estimator)
+        pre_tasks = pretrain_tasks or PRETRAIN_TASKS
         cfg = dataclasses.replace(FT_CFG, seed=seed, estimator=estimator, **overrides)
-        base = self.root / "runs" / seq_name / label.replace(" ", "_").replace("=", "") / f"seed{seed}"
+        base = (root or self.root) / "runs" / seq_name / label.replace(" ", "_").replace("=", "") / f"seed{seed}"
         paths = []
         for i, task in enumerate(sequence):
             out = base / f"{i + 1}-{task}"
             if not out.exists():
                 replay = None
                 if METHODS[method].needs_replay:
-                    replay = concat_demos([self.demos(t) for t in [*PRETRAIN_TASKS, *sequence[:i]]])
+                    replay = concat_demos([self.demos(t) for t in [*pre_tasks, *sequence[:i]]])
                 t0 = time.perf_counter()
                 finetune(parent, self.demos(task), task=task, out=out, method=method, method_params=params, config=cfg, replay=replay)
                 log(f"{seq_name} {label} seed {seed} stage {i + 1} ({task}) trained in {time.perf_counter() - t0:.0f} s")
             parent = Bundle.load(out)
             paths.append(out)
+            if bar is not None:
+                bar.update(1)
         return paths
 
     def copy(self, name: str) -> None:
@@ -133,7 +158,7 @@ class Protocol:
     def draw(self) -> None:
         """Walk the shuffled pool (docs/protocol.md §2) until 9 tasks qualify."""
         pre = self.pretrained("empirical")
-        pool = sorted(set(SUITE.TASKS) - set(PRETRAIN_TASKS) - PREVIOUSLY_TUNED)
+        pool = sorted(set(MT50) - set(PRETRAIN_TASKS) - PREVIOUSLY_TUNED)
         order = list(pool)
         random.Random(DRAW_SEED).shuffle(order)
         screened, qualified = [], []
@@ -214,6 +239,75 @@ class Protocol:
                     self._append("report.jsonl", row)
                     log(f"report {seq_name} {label} run {run}: pre {row['pretrain_sr']:.2f} new {row['new']} wavg {row['weighted_avg_sr']:.3f}")
 
+    # ------------------------------------------------------------------ regime (amendment 4)
+    def regime_tasks(self, extra: int) -> list[str]:
+        """MT10 + the first ``extra`` tasks (``extra`` < 0: all) of the draw's shuffled pool, minus the nine drawn
+        tasks, whose scripted expert keeps ≥ 95 % of its demos (the §2 criterion; PREVIOUSLY_TUNED are not in the pool)."""
+        draw = self.draw_record()
+        drawn = {t for seq in draw["sequences"].values() for t in seq}
+        walk, kept = [], []
+        for task in draw["order"]:
+            if len(kept) == extra:
+                break
+            if task in drawn:
+                continue
+            self.demos(task)
+            gen = demo_generation(self.root / "demos" / task) or {}
+            ok = (gen.get("success_rate") or 0.0) >= EXPERT_MIN
+            walk.append({"task": task, "expert_success": gen.get("success_rate"), "expert_attempted": gen.get("attempted"),
+                         "verdict": "pretraining task" if ok else f"passed over: scripted expert {gen.get('success_rate', 0):.0%} < {EXPERT_MIN:.0%}"})
+            if ok:
+                kept.append(task)
+            log(f"regime pool {task}: {walk[-1]['verdict']}")
+        if 0 <= extra and len(kept) < extra:
+            raise SystemExit(f"--pretrain-extra {extra}: only {len(kept)} tasks of the pool qualify")
+        (self.root / "regime-tasks.json").write_text(json.dumps({"rule": "docs/protocol.md amendment 4", "extra": extra, "walk": walk,
+                                                                 "pretrain_tasks": [*PRETRAIN_TASKS, *kept]}, indent=2))
+        self.copy("regime-tasks.json")
+        return [*PRETRAIN_TASKS, *kept]
+
+    def regime(self, extra: int, hidden: int, labels: list[str], seq_name: str, runs: list[int]) -> None:
+        """Pretrain one arm (MT10 + ``extra`` tasks, MLP width ``hidden``), then train ``labels`` through ``seq_name``."""
+        from tqdm import tqdm
+
+        pre_tasks = self.regime_tasks(extra)
+        extra = len(pre_tasks) - len(PRETRAIN_TASKS)
+        arm = f"k{extra}-h{hidden}"
+        root = self.root / "regime" / arm
+        seq = self.sequences()[seq_name]
+        tasks = [*pre_tasks, *seq]
+        done = {(r["arm"], r["label"], r["run"]) for r in self._rows("regime.jsonl")}
+        todo = [(run, lab) for run in runs for lab in ["pretrained", *labels] if (arm, lab, run) not in done]
+        bar = tqdm(total=1 + len(todo) * 2, desc=f"regime {arm}", unit="unit", mininterval=10, file=sys.stderr)
+        path = root / "pretrained-empirical"
+        t0 = time.perf_counter()
+        if not path.exists():
+            for t in seq:
+                self.demos(t)
+            cfg = dataclasses.replace(PRE_CFG, steps=REGIME_STEPS_PER_TASK * len(pre_tasks))
+            pretrain(concat_demos([self.demos(t) for t in pre_tasks]), out=path, policy_config={"hidden": [hidden, hidden]}, config=cfg)
+            log(f"regime {arm}: pretrained on {len(pre_tasks)} tasks, {cfg.steps} steps, in {time.perf_counter() - t0:.0f} s")
+        pre = Bundle.load(path)
+        bar.update(1)
+        for run, label in todo:
+            t0 = time.perf_counter()
+            if label == "pretrained":
+                bundle, where = pre, root / "runs" / seq_name / "pretrained" / f"seed{run}"
+                bar.update(1)
+            else:
+                paths = self.train(label, seq_name, seq, run, pretrained=pre, pretrain_tasks=pre_tasks, root=root)
+                bundle, where = Bundle.load(paths[-1]), paths[-1].parent / "report"
+                bar.update(1)
+            rec = self.evaluate(bundle, where, tasks, [run], REPORT_EPISODES, seq)
+            bar.update(1)
+            row = self._report_row(seq_name, label, run, seq, rec, time.perf_counter() - t0)
+            row.update(arm=arm, pretrain_extra=extra, hidden=hidden, pretrain_tasks=pre_tasks, eval_seconds=rec.get("seconds"),
+                       mt10_sr=sum(row["per_task"][t] for t in PRETRAIN_TASKS) / len(PRETRAIN_TASKS))
+            self._append("regime.jsonl", row)
+            log(f"regime {arm} {seq_name} {label} run {run}: pre {row['pretrain_sr']:.2f} mt10 {row['mt10_sr']:.2f} new {row['new']} "
+                f"wavg {row['weighted_avg_sr']:.3f} ({row['seconds']:.0f} s, eval {rec.get('seconds')} s)")
+        bar.close()
+
     def _report_row(self, seq_name, label, run, seq, rec, seconds) -> dict[str, Any]:
         return {"sequence_name": seq_name, "sequence": seq, "label": label, "setting": SETTINGS.get(label), "run": run,
                 "eval_seed": run, "episodes": REPORT_EPISODES, "pretrain_sr": rec["metrics"]["pretrain_sr"]["mean"],
@@ -260,6 +354,58 @@ class Protocol:
         (self.docs / f"{name}.json").write_text(json.dumps(out_json, indent=2))
         print("\n".join(out_md))
 
+    def regime_table(self, seq_name: str, runs: list[int], name: str = "regime") -> None:
+        """Per-arm tables (round 3's MT10 / width-256 rows of ``seq_name`` as the reference arm), paired
+        differences against ``sambar`` on both Weighted Avg SRs, markdown + JSON + PNG."""
+        base = [dict(r, arm="k0-h256 (round 3)", mt10_sr=sum(r["per_task"][t] for t in PRETRAIN_TASKS) / len(PRETRAIN_TASKS))
+                for r in self._rows("report.jsonl") or [json.loads(x) for x in (self.docs / "report.jsonl").read_text().splitlines()]
+                if r["sequence_name"] == seq_name and r["run"] in runs and r["label"] in ("pretrained", "sambar", "sft", "cotrain")]
+        rows = base + [r for r in self._rows("regime.jsonl") if r["sequence_name"] == seq_name and r["run"] in runs]
+        out_md, out_json = [], {}
+        for arm in dict.fromkeys(r["arm"] for r in rows):
+            rs = [r for r in rows if r["arm"] == arm]
+            seq = rs[0]["sequence"]
+            all_tasks = list(rs[0]["per_task"])
+            pre_tasks = [t for t in all_tasks if t not in seq]
+            table: dict[str, Any] = {}
+            for label in dict.fromkeys(r["label"] for r in rs):
+                by_run = {r["run"]: r for r in rs if r["label"] == label}
+                ks = sorted(by_run)
+                w13 = [(10 * by_run[k]["mt10_sr"] + sum(by_run[k]["new"].values())) / 13 for k in ks]
+                table[label] = {"runs": ks,
+                                "pretrain_sr": mean_ci([by_run[k]["pretrain_sr"] for k in ks]).as_dict(),
+                                "mt10_sr": mean_ci([by_run[k]["mt10_sr"] for k in ks]).as_dict(),
+                                "tasks": {t: mean_ci([by_run[k]["new"][t] for k in ks]).as_dict() for t in seq},
+                                "weighted_avg_sr": mean_ci([by_run[k]["weighted_avg_sr"] for k in ks]).as_dict(),
+                                "weighted_avg_sr_13": mean_ci(w13).as_dict(),
+                                "per_seed": {t: {str(k): by_run[k]["per_task"][t] for k in ks} for t in all_tasks},
+                                "seconds": [by_run[k].get("seconds") for k in ks]}
+            ref_runs = table.get("sambar", {}).get("runs")
+            complete = {m: v for m, v in table.items() if m != "pretrained" and v["runs"] == ref_runs}
+            paired = paired_differences(complete, all_tasks, reference="sambar") if ref_runs and len(complete) > 1 else None
+            paired13 = paired_differences(complete, [*PRETRAIN_TASKS] * 1 + seq, reference="sambar") if paired else None
+            out_json[arm] = {"sequence": seq, "pretrain_tasks": pre_tasks, "table": table, "paired": paired, "paired_13": paired13}
+            m = len(pre_tasks)
+            out_md += [f"#### Arm {arm}: {m} pretraining tasks, sequence {seq_name} ({' → '.join(seq)})", "",
+                       "| Method | runs | Pretrain SR (all {m}) | MT10 SR | ".format(m=m) + " | ".join(seq) + f" | Weighted Avg SR ({m + 3} tasks) | Weighted Avg SR (MT10 + 3) |",
+                       "| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in seq) + " | ---: | ---: |"]
+            for label, v in table.items():
+                cells = [label, str(len(v["runs"])), _fmt(v["pretrain_sr"]), _fmt(v["mt10_sr"]), *[_fmt(v["tasks"][t]) for t in seq],
+                         _fmt(v["weighted_avg_sr"]), _fmt(v["weighted_avg_sr_13"])]
+                out_md.append("| " + " | ".join(cells) + " |")
+            if paired:
+                out_md += ["", f"`sambar` minus each method, paired by run (points, mean ± 95% CI; per run):", "",
+                           f"| sambar − … | Weighted Avg SR ({m + 3} tasks) | per run | Weighted Avg SR (MT10 + 3) | per run |", "| --- | ---: | --- | ---: | --- |"]
+                for meth, d in paired["differences"].items():
+                    d13 = paired13["differences"][meth]
+                    out_md.append(f"| {meth} | {100 * d['mean']:+.1f} ± {100 * d['ci']:.1f} | {', '.join(f'{100 * x:+.1f}' for x in d['per_run'])} | "
+                                  f"{100 * d13['mean']:+.1f} ± {100 * d13['ci']:.1f} | {', '.join(f'{100 * x:+.1f}' for x in d13['per_run'])} |")
+            out_md.append("")
+        (self.docs / f"{name}.md").write_text("\n".join(out_md))
+        (self.docs / f"{name}.json").write_text(json.dumps(out_json, indent=2))
+        _plot_regime(out_json, self.docs / f"{name}.png")
+        print("\n".join(out_md))
+
     # ------------------------------------------------------------------ jsonl
     def _rows(self, name: str) -> list[dict[str, Any]]:
         p = self.root / name
@@ -279,15 +425,48 @@ def _fmt(m: dict[str, Any]) -> str:
     return f"{100 * m['mean']:.1f}{ci}"
 
 
+def _plot_regime(res: dict[str, Any], out: Path) -> None:
+    """Pretrain SR and Weighted Avg SR per method, one group per arm, 95% CI as error bars."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    arms = list(res)
+    methods = list(dict.fromkeys(m for a in arms for m in res[a]["table"]))
+    fig = Figure(figsize=(11, 3.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+    width = 0.8 / max(1, len(methods))
+    for ax, key, title in zip(axes, ("pretrain_sr", "weighted_avg_sr", "weighted_avg_sr_13"),
+                              ("Pretrain SR (all pretraining tasks)", "Weighted Avg SR (all tasks)", "Weighted Avg SR (MT10 + 3 new)")):
+        for j, meth in enumerate(methods):
+            xs, ys, es = [], [], []
+            for i, a in enumerate(arms):
+                v = res[a]["table"].get(meth)
+                if v:
+                    xs.append(i + (j - (len(methods) - 1) / 2) * width)
+                    ys.append(100 * v[key]["mean"])
+                    es.append(100 * (v[key].get("ci") or 0.0))
+            ax.bar(xs, ys, width, yerr=es, capsize=2, label=meth)
+        ax.set_xticks(range(len(arms)), [a.replace(" ", "\n") for a in arms], fontsize=7)
+        ax.set_ylim(0, 105)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylabel("%")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("step", choices=["draw", "tune", "select", "report", "table"])
+    ap.add_argument("step", choices=["draw", "tune", "select", "report", "table", "regime", "regime-table"])
     ap.add_argument("--root", type=Path, default=Path("out/protocol"))
     ap.add_argument("--docs", type=Path, default=Path("docs/results/protocol"))
     ap.add_argument("--only", default="", help="comma-separated setting labels")
     ap.add_argument("--sequences", default="B,C")
     ap.add_argument("--runs", default=",".join(map(str, REPORT_RUNS)))
-    ap.add_argument("--name", default="report", help="table: output name (report.md / .json)")
+    ap.add_argument("--name", default=None, help="table / regime-table: output name (default report / regime)")
+    ap.add_argument("--pretrain-extra", type=int, default=-1, help="regime: MT50 tasks added to MT10 for pretraining (amendment 4 rule; -1: all that qualify)")
+    ap.add_argument("--hidden", type=int, default=256, help="regime: width of both hidden layers of the mlp-gaussian policy")
     args = ap.parse_args(argv)
     args.runs_given = "--runs" in (argv if argv is not None else sys.argv)
     p = Protocol(args.root, args.docs)
@@ -301,11 +480,18 @@ def main(argv: list[str] | None = None) -> None:
         p.tune(labels)
     elif args.step == "select":
         print(p.select())
+    elif args.step == "regime":
+        if args.only.strip() == "":
+            labels = ["sambar", "sft", "cotrain"]
+        (seq_name,) = [x.strip() for x in args.sequences.split(",")][:1]
+        p.regime(args.pretrain_extra, args.hidden, labels, seq_name, [int(r) for r in args.runs.split(",")])
+    elif args.step == "regime-table":
+        p.regime_table([x.strip() for x in args.sequences.split(",")][0], [int(r) for r in args.runs.split(",")], args.name or "regime")
     elif args.step == "report":
         p.report(labels, [s.strip() for s in args.sequences.split(",")], [int(r) for r in args.runs.split(",")])
     else:
         runs = [int(r) for r in args.runs.split(",")] if args.runs_given else None
-        p.table(runs, args.name)
+        p.table(runs, args.name or "report")
 
 
 if __name__ == "__main__":
