@@ -358,7 +358,7 @@ class Protocol:
         """Per-arm tables (round 3's MT10 / width-256 rows of ``seq_name`` as the reference arm), paired
         differences against ``sambar`` on both Weighted Avg SRs, markdown + JSON + PNG."""
         base = [dict(r, arm="k0-h256 (round 3)", mt10_sr=sum(r["per_task"][t] for t in PRETRAIN_TASKS) / len(PRETRAIN_TASKS))
-                for r in self._rows("report.jsonl") or [json.loads(x) for x in (self.docs / "report.jsonl").read_text().splitlines()]
+                for r in self._committed_rows("report.jsonl")
                 if r["sequence_name"] == seq_name and r["run"] in runs and r["label"] in ("pretrained", "sambar", "sft", "cotrain")]
         rows = base + [r for r in self._rows("regime.jsonl") if r["sequence_name"] == seq_name and r["run"] in runs]
         out_md, out_json = [], {}
@@ -379,6 +379,8 @@ class Protocol:
                                 "weighted_avg_sr": mean_ci([by_run[k]["weighted_avg_sr"] for k in ks]).as_dict(),
                                 "weighted_avg_sr_13": mean_ci(w13).as_dict(),
                                 "per_seed": {t: {str(k): by_run[k]["per_task"][t] for k in ks} for t in all_tasks},
+                                "per_run": {"pretrain_sr": [by_run[k]["pretrain_sr"] for k in ks],
+                                            "weighted_avg_sr": [by_run[k]["weighted_avg_sr"] for k in ks], "weighted_avg_sr_13": w13},
                                 "seconds": [by_run[k].get("seconds") for k in ks]}
             ref_runs = table.get("sambar", {}).get("runs")
             complete = {m: v for m, v in table.items() if m != "pretrained" and v["runs"] == ref_runs}
@@ -411,6 +413,11 @@ class Protocol:
         p = self.root / name
         return [json.loads(line) for line in p.read_text().splitlines()] if p.exists() else []
 
+    def _committed_rows(self, name: str) -> list[dict[str, Any]]:
+        """The rows of the copy under ``docs`` (the committed record), else of the cache's."""
+        p = self.docs / name
+        return [json.loads(line) for line in p.read_text().splitlines()] if p.exists() else self._rows(name)
+
     def _done(self, name: str) -> set[str]:
         return {r["label"] for r in self._rows(name)}
 
@@ -426,7 +433,7 @@ def _fmt(m: dict[str, Any]) -> str:
 
 
 def _plot_regime(res: dict[str, Any], out: Path) -> None:
-    """Pretrain SR and Weighted Avg SR per method, one group per arm, 95% CI as error bars."""
+    """Pretrain SR and Weighted Avg SR per method, one group per arm: mean, 95% CI as error bars, runs as dots."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -446,7 +453,11 @@ def _plot_regime(res: dict[str, Any], out: Path) -> None:
                     xs.append(i + (j - (len(methods) - 1) / 2) * width)
                     ys.append(100 * v[key]["mean"])
                     es.append(100 * (v[key].get("ci") or 0.0))
-            ax.bar(xs, ys, width, yerr=es, capsize=2, label=meth)
+            bars = ax.bar(xs, ys, width, yerr=es, capsize=2, label=meth, alpha=0.8)
+            for x, a in zip(xs, [a for a in arms if meth in res[a]["table"]]):
+                pts = res[a]["table"][meth]["per_run"][key]
+                ax.scatter([x] * len(pts), [100 * p for p in pts], s=8, color="black", zorder=3)
+            del bars
         ax.set_xticks(range(len(arms)), [a.replace(" ", "\n") for a in arms], fontsize=7)
         ax.set_ylim(0, 105)
         ax.set_title(title, fontsize=9)
