@@ -408,6 +408,48 @@ class Protocol:
         _plot_regime(out_json, self.docs / f"{name}.png")
         print("\n".join(out_md))
 
+    def regime_mass(self, seq_name: str, runs: list[int], label: str = "sambar") -> None:
+        """Per arm and stage of ``label``'s runs: the new task's Fisher mass over the mean pretraining task's,
+        the pretraining tasks' share of Ω̄ after the stage, and the fraction of entries with w > 0.5
+        (w = Ω̄ᵢ₋₁ / (Ω̄ᵢ₋₁ + Ωᵢ + ε), Algorithm 1's anchor weight). Ωᵢ is recovered from the running mean:
+        Ωᵢ = (m + i) Ω̄ᵢ − (m + i − 1) Ω̄ᵢ₋₁ (in float64)."""
+        import torch
+
+        def omega(b: Bundle) -> torch.Tensor:
+            imp = b.importance
+            return torch.cat([imp[k].flatten().double() for k in sorted(imp.keys())])
+
+        seq = self.sequences()[seq_name]
+        arms = {"k0-h256 (round 3)": self.root}
+        arms.update({d.name: d for d in sorted((self.root / "regime").glob("k*-h*")) if d.is_dir()})
+        out: dict[str, Any] = {}
+        for arm, root in arms.items():
+            pre_path = root / "pretrained-empirical"
+            if not pre_path.exists():
+                continue
+            pre = Bundle.load(pre_path)
+            m = pre.task_count.pretrain
+            bar0 = omega(pre)
+            rows = []
+            for run in runs:
+                base = root / "runs" / seq_name / label / f"seed{run}"
+                prev, stages = bar0, []
+                for i, task in enumerate(seq):
+                    path = base / f"{i + 1}-{task}"
+                    if not path.exists():
+                        break
+                    cur = omega(Bundle.load(path))
+                    new = (m + i + 1) * cur - (m + i) * prev
+                    w = prev / (prev + new.clamp_min(0) + 1e-8)  # ε = 1e-8, §3
+                    stages.append({"stage": i + 1, "task": task, "new_over_mean_pretrain_mass": float(new.sum() / bar0.sum()),
+                                   "pretrain_share_of_omega_bar": float(m * bar0.sum() / ((m + i + 1) * cur.sum())),
+                                   "fraction_w_above_0.5": float((w > 0.5).double().mean())})
+                    prev = cur
+                rows.append({"run": run, "stages": stages})
+            out[arm] = {"m": m, "params": int(bar0.numel()), "runs": rows}
+            log(f"mass {arm}: " + "; ".join(f"run {r['run']}: " + ", ".join(f"{s['new_over_mean_pretrain_mass']:.3g}x/{100 * s['pretrain_share_of_omega_bar']:.2f}%/{100 * s['fraction_w_above_0.5']:.0f}%" for s in r["stages"]) for r in rows))
+        (self.docs / "regime-mass.json").write_text(json.dumps(out, indent=2))
+
     # ------------------------------------------------------------------ jsonl
     def _rows(self, name: str) -> list[dict[str, Any]]:
         p = self.root / name
@@ -469,7 +511,7 @@ def _plot_regime(res: dict[str, Any], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("step", choices=["draw", "tune", "select", "report", "table", "regime", "regime-table"])
+    ap.add_argument("step", choices=["draw", "tune", "select", "report", "table", "regime", "regime-table", "regime-mass"])
     ap.add_argument("--root", type=Path, default=Path("out/protocol"))
     ap.add_argument("--docs", type=Path, default=Path("docs/results/protocol"))
     ap.add_argument("--only", default="", help="comma-separated setting labels")
@@ -496,6 +538,8 @@ def main(argv: list[str] | None = None) -> None:
             labels = ["sambar", "sft", "cotrain"]
         (seq_name,) = [x.strip() for x in args.sequences.split(",")][:1]
         p.regime(args.pretrain_extra, args.hidden, labels, seq_name, [int(r) for r in args.runs.split(",")])
+    elif args.step == "regime-mass":
+        p.regime_mass([x.strip() for x in args.sequences.split(",")][0], [int(r) for r in args.runs.split(",")])
     elif args.step == "regime-table":
         p.regime_table([x.strip() for x in args.sequences.split(",")][0], [int(r) for r in args.runs.split(",")], args.name or "regime")
     elif args.step == "report":
