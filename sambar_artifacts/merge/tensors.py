@@ -5,37 +5,36 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import torch
 
 from ..tensorio import TensorInfo, TensorSet
+from . import stream
 from .config import MergeConfig
 from .methods import METHODS
 from .methods.base import TensorJob
 from .statistics import NEG_TOLERANCE, StatTerm
-from . import stream
-from .stream import ChunkReader, OutputBuffers, _chunks, _release_freed_memory, torch_threads
+from .stream import (
+    ChunkReader,
+    OutputBuffers,
+    _chunks,
+    _release_freed_memory,
+    torch_threads,
+)
 
-class MergedWeights(TensorSet):
-    """The merged weights, computed one tensor at a time when :meth:`Bundle.save` asks for them."""
 
-    def __init__(
-        self,
-        config: MergeConfig,
-        inputs: Sequence[TensorSet],
-        base: TensorSet | None,
-        importances: Sequence[TensorSet | None],
-        infos: Mapping[str, TensorInfo],
-    ):
-        self._config = config
-        self._method = METHODS[config.method]()
-        self._inputs = list(inputs)
-        self._base = base
-        self._imps = list(importances)
-        self._imp_names = [None if i is None else frozenset(i) for i in self._imps]
-        self._infos = dict(sorted(infos.items()))
-        self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
-        self._done: set[str] = set()
+class _Computed(TensorSet):
+    """A tensor set computed one tensor at a time: one reader and one output pool for the whole set.
+
+    Subclasses set ``self._infos`` (name → info, in the order to serve) and compute a tensor in
+    :meth:`_compute`; serving counts the tensors and lets go of the files and output memory once
+    every tensor was served (a later read opens the files again).
+    """
+
+    def __init__(self, infos: Mapping[str, TensorInfo]):
+        self._infos = dict(infos)
+        self._served: set[str] = set()
         self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
         self._outputs = OutputBuffers()  # output memory, reused once the writer is done with it
 
@@ -48,16 +47,46 @@ class MergedWeights(TensorSet):
     def info(self, name: str) -> TensorInfo:
         return self._infos[name]
 
+    def _serve(self, name: str, compute: Callable[[str], Any]) -> Any:
+        with torch_threads(stream.THREADS):
+            result = compute(name)
+        self._reader.trim()
+        _release_freed_memory()
+        self._served.add(name)
+        if len(self._served) == len(self._infos):
+            self._reader.close()
+            self._outputs.clear()
+        return result
+
+
+class MergedWeights(_Computed):
+    """The merged weights, computed one tensor at a time when :meth:`Bundle.save` asks for them."""
+
+    def __init__(
+        self,
+        config: MergeConfig,
+        inputs: Sequence[TensorSet],
+        base: TensorSet | None,
+        importances: Sequence[TensorSet | None],
+        infos: Mapping[str, TensorInfo],
+    ):
+        super().__init__(dict(sorted(infos.items())))
+        self._config = config
+        self._method = METHODS[config.method]()
+        self._inputs = list(inputs)
+        self._base = base
+        self._imps = list(importances)
+        self._imp_names = [None if i is None else frozenset(i) for i in self._imps]
+        self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
+
     def passthrough(self, name: str) -> bool:
         """Whether ``name`` is copied rather than merged (outside ``include``, or not floating point)."""
         return not self._config.includes(name) or not self._infos[name].torch_dtype.is_floating_point
 
     def __getitem__(self, name: str) -> torch.Tensor:
-        with torch_threads(stream.THREADS):
-            out = self._merge(name)
-        self._reader.trim()
-        _release_freed_memory()
-        self._tick(name)
+        out = self._serve(name, self._merge)
+        if self.progress is not None:
+            self.progress(len(self._served), len(self._infos))
         return out
 
     def _merge(self, name: str) -> torch.Tensor:
@@ -83,49 +112,21 @@ class MergedWeights(TensorSet):
                 dst.copy_(job.buffer(-1, rows))
         return out
 
-    def _tick(self, name: str) -> None:
-        self._done.add(name)
-        if len(self._done) == len(self._infos):
-            self._reader.close()  # every tensor served (a later read opens the files again)
-            self._outputs.clear()
-        if self.progress is not None:
-            self.progress(len(self._done), len(self._infos))
 
 
-
-class MergedImportance(TensorSet):
+class MergedImportance(_Computed):
     """Ω̄ of the union of the inputs' tasks: ``Σ sign·c·Ω̄ / Σ sign·c``, clamped at 0, float32."""
 
     def __init__(self, terms: Sequence[StatTerm], names: Sequence[str], infos: Mapping[str, TensorInfo]):
+        super().__init__({n: TensorInfo("F32", infos[n].shape) for n in sorted(names)})
         self._terms = [t for t in terms if t.task_count.total > 0]
         self._total = sum(t.sign * t.task_count.total for t in terms)
-        self._names = sorted(names)
-        self._infos = {n: TensorInfo("F32", infos[n].shape) for n in self._names}
         self.clamped: dict[str, int] = {}  # tensor -> values below 0 set to 0 (last computation)
         self._warned: set[str] = set()
-        self._served: set[str] = set()
-        self._reader = ChunkReader()  # one descriptor per input file, for the whole merge
-        self._outputs = OutputBuffers()  # output memory, reused once the writer is done with it
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names)
-
-    def __len__(self) -> int:
-        return len(self._names)
-
-    def info(self, name: str) -> TensorInfo:
-        return self._infos[name]
 
     def __getitem__(self, name: str) -> torch.Tensor:
-        with torch_threads(stream.THREADS):
-            out, clamped, worst = self._merge(name)
-        self._reader.trim()
+        out, clamped, worst = self._serve(name, self._merge)
         self.clamped[name] = clamped
-        _release_freed_memory()
-        self._served.add(name)
-        if len(self._served) == len(self._names):
-            self._reader.close()  # every tensor served (a later read opens the files again)
-            self._outputs.clear()
         if worst > 0 and name not in self._warned:
             self._warned.add(name)
             warnings.warn(
