@@ -483,7 +483,7 @@ def train_stage(model: nn.Module, loss_fn: LossFn, sampler: Any, method: Any, cf
     split across the ranks, metrics and progress on rank 0, and DCP checkpoints.
     """
     from .finetune import StageResult, threads_for
-    from .training.loop import open_metrics
+    from .training.loop import open_metrics, optimizer_step
 
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -509,11 +509,7 @@ def train_stage(model: nn.Module, loss_fn: LossFn, sampler: Any, method: Any, cf
                     raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr){where}")
                 opt.zero_grad(set_to_none=True)
                 (loss * scale if scale != 1 else loss).backward()
-                method.augment_gradients()
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                opt.step()
-                method.after_step()
+                optimizer_step(method, opt, params, cfg.grad_clip)
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     elapsed = time.perf_counter() - t0
                     info = {"loss": loss_val, **global_norms(method.metrics(), env), "steps_per_s": (step - start) / max(elapsed, 1e-9)}

@@ -61,6 +61,19 @@ def train_stage(
         return _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress)
 
 
+def optimizer_step(method: Method, opt: torch.optim.Optimizer, params: Any, grad_clip: float | None) -> None:
+    """One update once the gradients are in: the method's two hooks around clipping and the optimizer step.
+
+    The order is the method's contract (Algorithm 1's gradient term before clipping and the step,
+    the dual update after it), shared by the single-process and the torchrun loops.
+    """
+    method.augment_gradients()
+    if grad_clip:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+    method.after_step()
+
+
 def open_metrics(metrics_path: Path | None, resume: bool, lines: int) -> Any:
     """The metrics JSONL opened for appending: emptied for a new run, cut back to the checkpoint's
     ``lines`` on resume (so lines logged after the checkpoint are not repeated); None without a path."""
@@ -108,11 +121,7 @@ def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, chec
                 loss_val /= cfg.grad_accum
                 if not math.isfinite(loss_val):
                     raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr)")
-            method.augment_gradients()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            method.after_step()
+            optimizer_step(method, opt, params, cfg.grad_clip)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 elapsed = time.perf_counter() - t0
                 info = {"loss": loss_val, **method.metrics(), "steps_per_s": (step - start) / max(elapsed, 1e-9)}
