@@ -151,9 +151,8 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
 
 def _resident(tensors: TensorSet) -> bool:
     """Whether ``tensors`` stay alive while a save runs (in memory, or mapped from files), so
-    the hashers may hold on to them instead of reading written bytes back. Only these saves
-    write with direct I/O: a computed source (a merge) keeps its memory bound, which the
-    staging buffers (32 MB) would add to."""
+    the hashers may hold on to them without a limit. A computed source (a merge) is held
+    only up to the hashers' lag budget."""
     return isinstance(tensors, (MemoryTensors, LazyTensors))
 
 
@@ -634,7 +633,7 @@ class Bundle:
                 w = self.weights
                 entries, index = write_sharded(
                     tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending,
-                    hold_source=_resident(w), direct=None if _resident(w) else False,
+                    hold_source=_resident(w),
                 )
                 for e in entries:
                     e["role"] = "weights-index" if e["path"] == index else "weights"
@@ -646,7 +645,7 @@ class Bundle:
                 meta = {"sambar_task_count": str(data["importance"]["provenance"]["task_count"])}
                 entries, index = write_sharded(
                     tmp, "importance", imp.infos(), lambda k: _checked_importance(k, imp[k]), max_shard_bytes, meta,
-                    pending=pending, hold_source=_resident(imp), direct=None if _resident(imp) else False,
+                    pending=pending, hold_source=_resident(imp),
                 )
                 for e in entries:
                     e["role"] = "importance-index" if e["path"] == index else "importance"

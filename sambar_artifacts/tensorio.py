@@ -392,35 +392,63 @@ class _LagBudget:
     def __init__(self, limit: int):
         self.limit = limit
         self._held = 0
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
 
-    def take(self, n: int) -> bool:
+    def take(self, n: int, wait: bool = False) -> bool:
+        """Count ``n`` more bytes as held; past the limit refuse, or with ``wait`` wait until
+        the hashers have let go of enough (always granted when nothing is held)."""
         with self._lock:
-            if self._held + n > self.limit and self._held > 0:
-                return False
+            while self._held + n > self.limit and self._held > 0:
+                if not wait:
+                    return False
+                self._lock.wait()
             self._held += n
             return True
 
     def give(self, n: int) -> None:
         with self._lock:
             self._held -= n
+            self._lock.notify_all()
 
 
 _lag = _LagBudget(_HASH_LAG_BYTES)
 
 
-class _Staging:
-    """Page-aligned staging buffers for direct writes, and the thread that writes them.
+_STAGE_QUEUE_BYTES = 64 << 20  # source bytes handed to a copier thread and not yet copied
+_stage_pool: list[mmap.mmap] = []  # staging buffers of finished files, reused: first touch is slow
+_stage_pool_lock = threading.Lock()
+_STAGE_POOL_MAX = 4
 
-    The writer copies the source into one buffer (``ctypes.memmove``, without the GIL, so the
-    hashers run meanwhile) while this thread writes the previous one with ``pwrite``: copying
-    and the disk overlap, and the disk always has the next write waiting.
+
+def _stage_buffer() -> mmap.mmap:
+    with _stage_pool_lock:
+        if _stage_pool:
+            return _stage_pool.pop()
+    return mmap.mmap(-1, _STAGE_BYTES)  # page-aligned
+
+
+def _release_stage_buffer(m: mmap.mmap) -> None:
+    with _stage_pool_lock:
+        if len(_stage_pool) < _STAGE_POOL_MAX:
+            _stage_pool.append(m)
+            return
+    m.close()
+
+
+class _Staging:
+    """Page-aligned staging buffers for direct writes, and the two threads that fill and write them.
+
+    The writer hands over references to the source bytes and goes on (to compute the next
+    tensor of a merge, say); a copier thread copies them into one buffer (``ctypes.memmove``,
+    without the GIL) while a writing thread writes the previous one with ``pwrite``: copying and
+    the disk overlap, and the disk always has the next write waiting. The writer waits only
+    while more than ``_STAGE_QUEUE_BYTES`` are queued for copying.
     """
 
     def __init__(self, fd: int, path: Path, count: int = 2):
         self._fd = fd
         self._path = path
-        self._maps = [mmap.mmap(-1, _STAGE_BYTES) for _ in range(count)]  # page-aligned
+        self._maps = [_stage_buffer() for _ in range(count)]
         self._addrs = []
         for m in self._maps:
             ref = ctypes.c_char.from_buffer(m)
@@ -430,14 +458,20 @@ class _Staging:
         for i in range(count):
             self._free.put(i)
         self._todo: queue.SimpleQueue = queue.SimpleQueue()
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()  # source views to copy; None: the end
+        self._queued = 0  # bytes in the inbox
+        self._queued_cv = threading.Condition()
         self.error: BaseException | None = None
         self.written = 0  # bytes of the file on disk, a prefix (one thread writes, in order)
-        self.cur = self._free.get()
+        self.cur = -1
         self.fill = 0  # bytes in the current buffer
         self.offset = 0  # file offset of the current buffer
+        self.pad = 0
         self.direct = True
         self._thread = threading.Thread(target=self._run, name=f"write {path.name}", daemon=True)
         self._thread.start()
+        self._copier = threading.Thread(target=self._copy_all, name=f"stage {path.name}", daemon=True)
+        self._copier.start()
 
     def _run(self) -> None:
         while True:
@@ -479,13 +513,46 @@ class _Staging:
         return True
 
     def copy_in(self, data: memoryview) -> None:
-        """Append ``data`` to the staged bytes, handing each full buffer to the writing thread."""
+        """Queue ``data`` to be appended to the staged bytes (it must stay unchanged until written)."""
+        self._raise()
         if not len(data):
             return
+        with self._queued_cv:
+            while self._queued > _STAGE_QUEUE_BYTES and self.error is None:
+                self._queued_cv.wait()
+            self._queued += len(data)
+        self._inbox.put(data)
+
+    def _copy_all(self) -> None:
         import numpy as np
 
-        src = np.frombuffer(data, dtype=np.uint8).ctypes.data  # read-only buffers too
-        pos, n = 0, len(data)
+        try:
+            self.cur = self._free.get()
+            while (data := self._inbox.get()) is not None:
+                n = len(data)
+                try:
+                    if self.error is None:
+                        self._copy(np.frombuffer(data, dtype=np.uint8).ctypes.data, n)  # read-only buffers too
+                except BaseException as exc:  # noqa: BLE001 -- reported to the writer
+                    self.error = self.error or exc
+                finally:
+                    del data  # the source may be reused once it is copied
+                    with self._queued_cv:
+                        self._queued -= n
+                        self._queued_cv.notify_all()
+            if self.fill and self.error is None:
+                real = self.fill
+                padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
+                ctypes.memset(self._addrs[self.cur] + real, 0, padded - real)
+                self.pad = padded - real
+                self._submit(padded, real)
+        except BaseException as exc:  # noqa: BLE001
+            self.error = self.error or exc
+        finally:
+            self._todo.put(None)
+
+    def _copy(self, src: int, n: int) -> None:
+        pos = 0
         while pos < n:
             k = min(n - pos, _STAGE_BYTES - self.fill)
             ctypes.memmove(self._addrs[self.cur] + self.fill, src + pos, k)  # releases the GIL
@@ -494,7 +561,8 @@ class _Staging:
             if self.fill == _STAGE_BYTES:
                 self._submit(_STAGE_BYTES, _STAGE_BYTES)
                 self.cur = self._free.get()  # waits only while both buffers are on their way to disk
-                self._raise()
+                if self.error is not None:
+                    raise self.error
 
     def _submit(self, length: int, real: int) -> None:
         self._todo.put((self.cur, self.offset, length, real))
@@ -506,25 +574,24 @@ class _Staging:
             raise self.error
 
     def close(self) -> int:
-        """Write the rest (padded to a block), wait for every write; the padding's size in bytes."""
-        pad = 0
-        if self.fill:
-            real = self.fill
-            padded = -(-real // _DIRECT_ALIGN) * _DIRECT_ALIGN
-            ctypes.memset(self._addrs[self.cur] + real, 0, padded - real)
-            pad = padded - real
-            self._submit(padded, real)
+        """Copy and write the rest (padded to a block), wait for every write; the padding's size in bytes."""
         self.stop()
         self._raise()
-        return pad
+        return self.pad
+
+    def abort(self) -> None:
+        """Drop what is still queued, wait for both threads, give back the buffers."""
+        self.error = self.error or RuntimeError("write aborted")
+        self.stop()
 
     def stop(self) -> None:
-        """Wait for the writing thread and free the buffers (also after an error)."""
-        if self._thread.is_alive():
-            self._todo.put(None)
-            self._thread.join()
+        """Wait for both threads and give back the buffers (also after an error)."""
+        if self._copier.is_alive():
+            self._inbox.put(None)
+            self._copier.join()
+        self._thread.join()
         for m in self._maps:
-            m.close()
+            _release_stage_buffer(m)
         self._maps = []
 
 
@@ -654,7 +721,10 @@ class _HashingSink:
         n = len(data)
         if self._hold:
             self._outbox.append(("mem", data, False))
-        elif _lag.take(n):
+        elif _lag.take(n, wait=self._stage is not None):
+            # Direct writes leave nothing in the page cache to read back (it would come from
+            # the disk): the writer waits for the hashers instead, which only a source computed
+            # faster than sha256 runs makes it do.
             self._outbox.append(("mem", data, True))
         else:  # read back once written
             self._outbox.append(("file", self.size, n))
@@ -718,7 +788,7 @@ class _HashingSink:
 
     def _stop_stage(self) -> None:
         if self._stage is not None:
-            self._stage.stop()
+            self._stage.abort()
             self._stage = None
 
     def abort(self) -> None:

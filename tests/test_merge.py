@@ -171,18 +171,22 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
     base = {"w": torch.randn(37, 11, generator=g), "v": torch.randn(101, generator=g)}
     b0 = Bundle.create(base, policy=POLICY, tasks=[task_entry("t0", "t0", "pretrain")])
     b0.save(tmp_path / "P")
-    sd = {k: v + torch.randn(v.shape, generator=g) for k, v in base.items()}
-    sd["w"][3, 4] = sd["w"][5, 6] = 100.0  # duplicated top values
-    b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry("a", "a")]).save(tmp_path / "A")
+    sds = []
+    for name in ("A", "B", "C"):
+        sd = {k: v + torch.randn(v.shape, generator=g) * (1 + len(sds)) for k, v in base.items()}
+        sd["w"][3, 4] = sd["w"][5, 6] = 100.0  # duplicated top values
+        b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry(name, name)]).save(tmp_path / name)
+        sds.append(sd)
     monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 40)
-    cfg = MergeConfig("ties", (str(tmp_path / "A"),), base=str(tmp_path / "P"))
-    plan = plan_merge(cfg)
-    for name in ("w", "v"):
-        tau = (sd[name] - base[name]).abs().reshape(-1)
-        job = merge_mod.TensorJob(name, plan.weights.info(name), cfg, plan.weights._inputs, plan.weights._base, None)
-        assert len(job.chunks()) > 1
-        for k in (1, 2, 7, tau.numel()):
-            assert _kth_largest(job, k) == [float(tau.topk(k).values[-1])]
+    for n in (1, 3):  # one input; several, each counted on a thread of its own
+        cfg = MergeConfig("ties", tuple(str(tmp_path / x) for x in "ABC"[:n]), base=str(tmp_path / "P"))
+        plan = plan_merge(cfg)
+        for name in ("w", "v"):
+            taus = [(sd[name] - base[name]).abs().reshape(-1) for sd in sds[:n]]
+            job = merge_mod.TensorJob(name, plan.weights.info(name), cfg, plan.weights._inputs, plan.weights._base, None)
+            assert len(job.chunks()) > 1
+            for k in (1, 2, 7, taus[0].numel()):
+                assert _kth_largest(job, k) == [float(t.topk(k).values[-1]) for t in taus]
 
 
 @pytest.mark.parametrize("method", list(METHODS))

@@ -17,8 +17,10 @@ import mmap
 import os
 import struct
 import sys
+import threading
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -40,10 +42,17 @@ CHUNK_ELEMS = 1 << 18
 # takes the core that hashes the output while it is written (docs/benchmarks-merge.md).
 THREADS: int | None = 1
 
-# Output tensors at least this large are backed by transparent huge pages where the kernel has
-# them (``madvise`` mode): first-touch page faults on 4 KiB pages cost about as much as the
-# merge's arithmetic.
-_HUGE_BYTES = 4 << 20
+# Threads that compute a tensor's row chunks side by side (contiguous runs of chunks each, own
+# scratch buffers): one thread for the arithmetic left the second core to the output's hashing
+# and copying only part of the time (docs/benchmarks-merge.md). Python threads, not torch's
+# OpenMP threads, which spin waiting for a core on a busy machine.
+WORKERS = min(2, os.cpu_count() or 1)
+_MIN_CHUNKS_PER_WORKER = 4
+
+# Output tensors at least this large come from reused anonymous mappings (OutputBuffers). Plain
+# pages: asking for transparent huge pages (``MADV_HUGEPAGE``) made first touch 20× slower here,
+# the kernel compacting memory for every 2 MiB page (docs/benchmarks-merge.md).
+_POOLED_BYTES = 4 << 20
 
 _preadv = getattr(os, "preadv", None)
 
@@ -60,6 +69,27 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def for_chunks(chunks: list[slice | None], fn: Callable[[slice | None], Any], parallel: bool = True) -> list[Any]:
+    """``[fn(rows) for rows in chunks]``, split into up to ``WORKERS`` contiguous runs computed on
+    threads side by side when there are enough chunks (``parallel``: ``fn`` may run concurrently)."""
+    workers = min(WORKERS, len(chunks) // _MIN_CHUNKS_PER_WORKER) if parallel else 1
+    if workers <= 1:
+        return [fn(rows) for rows in chunks]
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool._max_workers < workers:  # noqa: SLF001 -- grown when WORKERS is raised
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sambar-merge")
+        pool = _pool
+    size = -(-len(chunks) // workers)
+    runs = [chunks[i : i + size] for i in range(0, len(chunks), size)]
+    results = pool.map(lambda run: [fn(rows) for rows in run], runs)
+    return [r for run in results for r in run]
 
 
 def _load_malloc_trim() -> Any:
@@ -112,8 +142,7 @@ class OutputBuffers:
     ``Bundle.save`` writes (and hashes) one tensor while it asks for the next, so two output
     tensors are alive at a time; a fresh allocation for each tensor would have the kernel zero
     every page of the output once more (a fifth of a merge's CPU time). Large tensors are carved
-    from anonymous mappings kept here, on transparent huge pages where the kernel has them
-    (``madvise`` mode), and a mapping is handed out again only when nothing references it any
+    from anonymous mappings kept here, and a mapping is handed out again only when nothing references it any
     more: each tensor made from it holds a reference to the mapping (``torch.frombuffer``) until
     the tensor, its views and the writer's memoryviews of it are all gone.
     """
@@ -124,19 +153,13 @@ class OutputBuffers:
     def empty(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         """An uninitialized tensor of ``shape`` and ``dtype``."""
         nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        if nbytes < _HUGE_BYTES:
+        if nbytes < _POOLED_BYTES:
             return torch.empty(shape, dtype=dtype)
         free = [(len(e[0]), i) for i, e in enumerate(self._maps) if len(e[0]) >= nbytes and _refs(e) == _IDLE_REFS]
         if free:
             m = self._maps[min(free)[1]][0]
         else:
             m = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-            advice = getattr(mmap, "MADV_HUGEPAGE", None)
-            if advice is not None:
-                try:
-                    m.madvise(advice)
-                except OSError:
-                    pass  # THP off: plain pages
             self._maps.append([m])
         return torch.frombuffer(m, dtype=dtype, count=math.prod(shape)).view(shape)
 
@@ -218,12 +241,14 @@ class ChunkReader:
     """Reads row chunks of tensors into caller-given buffers, one descriptor per file.
 
     Files are opened on first use and stay open until :meth:`close` (or until the reader is
-    garbage collected), so a merge opens each input file once.
+    garbage collected), so a merge opens each input file once. Threads may read through one
+    reader at once, each with scratch keys of its own.
     """
 
     def __init__(self) -> None:
         self._files: dict[Path, _File] = {}
         self._buffers: dict[tuple[Any, torch.dtype], torch.Tensor] = {}
+        self._lock = threading.Lock()
         self._finalizer = weakref.finalize(self, _close_all, self._files)
 
     def close(self) -> None:
@@ -235,9 +260,10 @@ class ChunkReader:
         """A flat buffer of at least ``numel`` elements, the same one for the same ``key`` until
         :meth:`trim`: reused from chunk to chunk and tensor to tensor, so that its pages are
         faulted in (zeroed by the kernel) once per merge rather than once per tensor."""
-        buf = self._buffers.get((key, dtype))
-        if buf is None or buf.numel() < numel:
-            buf = self._buffers[(key, dtype)] = torch.empty(max(numel, CHUNK_ELEMS), dtype=dtype)
+        with self._lock:
+            buf = self._buffers.get((key, dtype))
+            if buf is None or buf.numel() < numel:
+                buf = self._buffers[(key, dtype)] = torch.empty(max(numel, CHUNK_ELEMS), dtype=dtype)
         return buf[:numel]
 
     def trim(self) -> None:
@@ -246,9 +272,10 @@ class ChunkReader:
             del self._buffers[k]
 
     def _file(self, path: Path) -> _File:
-        f = self._files.get(path)
-        if f is None:
-            f = self._files[path] = _File(path)
+        with self._lock:
+            f = self._files.get(path)
+            if f is None:
+                f = self._files[path] = _File(path)
         return f
 
     def read_into(self, tensors: TensorSet, name: str, rows: slice | None, out: torch.Tensor) -> torch.Tensor:
@@ -266,7 +293,7 @@ class ChunkReader:
         if _torch_dtype(src_dtype) == out.dtype:
             f.read_into(name, first * row_bytes, out)
             return out
-        raw = self.scratch("staging", out.numel(), _torch_dtype(src_dtype))
+        raw = self.scratch(("staging", threading.get_ident()), out.numel(), _torch_dtype(src_dtype))
         f.read_into(name, first * row_bytes, raw)
         return out.copy_(raw.view(out.shape))
 

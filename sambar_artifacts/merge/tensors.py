@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -20,6 +21,7 @@ from .stream import (
     OutputBuffers,
     _chunks,
     _release_freed_memory,
+    for_chunks,
     torch_threads,
 )
 
@@ -104,12 +106,15 @@ class MergedWeights(_Computed):
         job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader)  # type: ignore[arg-type]
         state = self._method.prepare(job)
         direct = out.dtype == torch.float32
-        for rows in job.chunks():
+
+        def chunk(rows: slice | None) -> None:
             dst = out if rows is None else out[rows]
             # Computed in the output's memory; other dtypes through a float32 chunk, cast once.
             self._method.combine_into(job, rows, state, dst if direct else job.buffer(-1, rows))
             if not direct:
                 dst.copy_(job.buffer(-1, rows))
+
+        for_chunks(job.chunks(), chunk, parallel=self._method.parallel_chunks)
         return out
 
 
@@ -143,13 +148,15 @@ class MergedImportance(_Computed):
         chunks = _chunks(info.shape)
 
         def buffer(key: str, shape: tuple[int, ...]) -> torch.Tensor:
-            return self._reader.scratch(key, math.prod(shape)).view(shape)
+            return self._reader.scratch((key, threading.get_ident()), math.prod(shape)).view(shape)
 
         subtracted = any(t.sign < 0 for t in self._terms)
         assert any(t.sign > 0 for t in self._terms)
-        clamped = 0
-        worst = 0.0
-        for rows in chunks:
+
+        def chunk(rows: slice | None) -> tuple[int, float]:
+            """Chunk ``rows`` into ``out``; how many values were clamped, the worst excess."""
+            clamped = 0
+            worst = 0.0
             shape = _chunk_shape(info.shape, rows)
             dst = out if rows is None else out[rows]
             # Positive and subtracted terms are summed apart: their difference is the result and
@@ -173,7 +180,7 @@ class MergedImportance(_Computed):
                         neg.add_(self._reader.read_into(imp, name, rows, buffer("x", shape)), alpha=coef)
                     seen_neg = True
             if not subtracted:
-                continue
+                return clamped, worst
             torch.sub(pos, neg, out=dst)
             if dst.numel() and float(dst.min()) < 0:
                 below = dst < 0
@@ -184,7 +191,10 @@ class MergedImportance(_Computed):
                     rel = (neg[beyond] - pos[beyond]) / (neg[beyond] + pos[beyond])
                     worst = max(worst, float(rel.max()))
                 dst.clamp_min_(0.0)
-        return out, clamped, worst
+            return clamped, worst
+
+        counts = for_chunks(chunks, chunk)
+        return out, sum(c for c, _ in counts), max((w for _, w in counts), default=0.0)
 
 
 def _chunk_shape(shape: tuple[int, ...], rows: slice | None) -> tuple[int, ...]:

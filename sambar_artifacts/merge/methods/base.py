@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -52,7 +53,8 @@ class TensorJob:
         """Scratch buffer number ``slot``, shaped like chunk ``rows`` (the same memory for the
         next chunk and, through the reader, the next tensor)."""
         shape = self.shape_of(rows)
-        return self.reader.scratch(("job", slot), math.prod(shape), dtype).view(shape)
+        # Per thread: chunks of a tensor may be computed side by side (stream.for_chunks).
+        return self.reader.scratch(("job", slot, threading.get_ident()), math.prod(shape), dtype).view(shape)
 
     def read_inputs(self, rows: slice | None) -> list[torch.Tensor]:
         return [self.reader.read(t, self.name, rows) for t in self.inputs]
@@ -91,6 +93,9 @@ class MergeMethod:
     min_inputs: ClassVar[int] = 2
     max_inputs: ClassVar[int | None] = None
     uses_importance: ClassVar[bool] = False
+    # combine_into may run for several chunks of a tensor at once, on threads (it keeps nothing
+    # between chunks but the read-only state of prepare); the built-in methods do.
+    parallel_chunks: ClassVar[bool] = False
     params: ClassVar[dict[str, Param]] = {}
     formula: ClassVar[str] = ""
 

@@ -43,6 +43,7 @@ class Fisher(MergeMethod):
     """
 
     name = "fisher"
+    parallel_chunks = True
     uses_importance = True
     params = {"epsilon": Param(1e-8, "regularizer, relative to the tensor's largest importance", ge=0.0)}
     formula = "θ = (Σ Ω̄ⱼ θⱼ + ε θ̄) / (Σ Ω̄ⱼ + ε), ε relative to max Ω̄, θ̄ the plain mean"

@@ -17,6 +17,7 @@ class Linear(MergeMethod):
     """Weighted mean of the inputs."""
 
     name = "linear"
+    parallel_chunks = True
     params = {"weights": Param(1.0, "weight of each input (normalized to sum 1)", ge=0.0, per_input=True)}
     formula = "θ = Σ wⱼ θⱼ / Σ wⱼ"
 

@@ -11,6 +11,7 @@ class Retain(MergeMethod):
     """RETAIN: interpolate from the base toward one finetuned input."""
 
     name = "retain"
+    parallel_chunks = True
     needs_base = True
     min_inputs = 1
     max_inputs = 1

@@ -11,6 +11,7 @@ class TaskArithmetic(MergeMethod):
     """Add the inputs' task vectors (θⱼ − θ_base), scaled by λⱼ, to the base."""
 
     name = "task-arithmetic"
+    parallel_chunks = True
     needs_base = True
     min_inputs = 1
     params = {"lambda": Param(1.0, "scale of each task vector", per_input=True)}

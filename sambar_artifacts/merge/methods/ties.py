@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -20,43 +22,52 @@ def _top_bucket(hist: torch.Tensor, k: int) -> tuple[int, int]:
     return h, k - above
 
 
-def _kth_largest(job: TensorJob, k: int) -> list[float]:
-    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, in two counting passes.
+def _abs_tau(job: TensorJob, j: int, rows: slice | None, slot: int) -> torch.Tensor:
+    """|θⱼ − θ_base| of chunk ``rows`` as int32 bit patterns, in buffers ``slot`` and ``slot + 1``."""
+    base = job.read_base_into(rows, job.buffer(slot, rows))
+    return job.read_input_into(j, rows, job.buffer(slot + 1, rows)).sub_(base).abs_().reshape(-1).view(torch.int32)
+
+
+def _two_pass(job: TensorJob, j: int, k: int, slot: int) -> float:
+    """Exact k-th largest |τⱼ| in two counting passes over the tensor.
 
     Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
     finds the bucket holding the k-th value and a second one over the low 16 bits inside that
-    bucket finds the value itself; memory stays at a few chunks whatever the tensor size, and
-    the base is read once per chunk for all inputs.
+    bucket finds the value itself; memory stays at a few chunks whatever the tensor size.
     """
+    high = torch.zeros(1 << 15, dtype=torch.int64)
+    for rows in job.chunks():
+        top = job.buffer(slot + 2, rows, torch.int32).reshape(-1)
+        high += torch.bincount(torch.bitwise_right_shift(_abs_tau(job, j, rows, slot), 16, out=top), minlength=1 << 15)[: 1 << 15]
+    hi, k_in = _top_bucket(high, k)
+    low = torch.zeros(1 << 16, dtype=torch.int64)
+    for rows in job.chunks():
+        top = job.buffer(slot + 2, rows, torch.int32).reshape(-1)
+        # The low 16 bits of the values in bucket hi, as bins 1..65536 of b − (hi << 16) + 1
+        # clamped to [0, 65537] (the ends gather the values below and above the bucket):
+        # no boolean-mask selection, which costs more than the bins it saves.
+        b = _abs_tau(job, j, rows, slot)
+        low += torch.bincount(torch.sub(b, hi << 16, out=top).clamp_(-1, 1 << 16).add_(1), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
+    lo_bucket, _ = _top_bucket(low, k_in)
+    return _float_of((hi << 16) | lo_bucket)
 
+
+def _float_of(bits: int) -> float:
+    return float(torch.tensor([bits], dtype=torch.int32).view(torch.float32))
+
+
+def _kth_largest(job: TensorJob, k: int) -> list[float]:
+    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j.
+
+    Each input is counted on a thread of its own, with its own buffers (torch and ``preadv``
+    release the GIL): on this 2-core machine two inputs took 0.58 of the time one after the
+    other, reading the base once per input instead of once for all.
+    """
     n = len(job.inputs)
-
-    def bits(rows: slice | None) -> list[torch.Tensor]:
-        base = job.read_base_into(rows, job.buffer(0, rows))
-        return [
-            job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base).abs_().reshape(-1).view(torch.int32)
-            for j in range(n)
-        ]
-
-    high = [torch.zeros(1 << 15, dtype=torch.int64) for _ in range(n)]
-    for rows in job.chunks():
-        top = job.buffer(0, rows, torch.int32).reshape(-1)
-        for h, b in zip(high, bits(rows)):
-            h += torch.bincount(torch.bitwise_right_shift(b, 16, out=top), minlength=1 << 15)[: 1 << 15]
-    buckets = [_top_bucket(h, k) for h in high]
-    low = [torch.zeros(1 << 16, dtype=torch.int64) for _ in range(n)]
-    for rows in job.chunks():
-        top = job.buffer(0, rows, torch.int32).reshape(-1)
-        for lo, b, (hi, _) in zip(low, bits(rows), buckets):
-            # The low 16 bits of the values in bucket hi, as bins 1..65536 of b − (hi << 16) + 1
-            # clamped to [0, 65537] (the ends gather the values below and above the bucket):
-            # no boolean-mask selection, which costs more than the bins it saves.
-            lo += torch.bincount(torch.sub(b, hi << 16, out=top).clamp_(-1, 1 << 16).add_(1), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
-    out = []
-    for lo, (hi, k_in) in zip(low, buckets):
-        lo_bucket, _ = _top_bucket(lo, k_in)
-        out.append(float(torch.tensor([(hi << 16) | lo_bucket], dtype=torch.int32).view(torch.float32)))
-    return out
+    if n == 1:
+        return [_two_pass(job, 0, k, 0)]
+    with ThreadPoolExecutor(max_workers=min(n, os.cpu_count() or 1)) as pool:
+        return list(pool.map(lambda j: _two_pass(job, j, k, 3 * j), range(n)))
 
 
 @METHODS.register()
@@ -65,6 +76,7 @@ class Ties(MergeMethod):
     element by the sum, and average the entries that agree with it (disjoint mean)."""
 
     name = "ties"
+    parallel_chunks = True
     needs_base = True
     min_inputs = 1
     params = {
@@ -90,7 +102,7 @@ class Ties(MergeMethod):
         for x, thr in zip(xs, state):
             tau = x.sub_(base)
             if thr > 0:
-                tau.masked_fill_(tau.abs() < thr, 0.0)
+                tau.mul_(tau.abs().ge(thr).to(torch.float32))  # below the threshold → ±0
             taus.append(tau)
         elected = torch.sign(sum(taus))
         num = torch.zeros_like(base)
@@ -107,12 +119,14 @@ class Ties(MergeMethod):
         n = len(job.inputs)
         base = job.read_base_into(rows, out)
         tmp = job.buffer(n + 1, rows)
-        below = job.buffer(0, rows, torch.bool)
         taus = []
         for j, thr in enumerate(state):
             tau = job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base)
             if thr > 0:
-                tau.masked_fill_(torch.lt(torch.abs(tau, out=tmp), thr, out=below), 0.0)
+                # A float 0/1 mask and a multiply: a bool mask and masked_fill_ took 15× as long
+                # on CPU. Trimmed entries become ±0, which only ever meet "τ · sign > 0" (false)
+                # and additions to nonzero or +0 sums, so the merge is bit for bit the same.
+                tau.mul_(torch.ge(torch.abs(tau, out=tmp), thr, out=tmp))
             taus.append(tau)
         # sign(Σ τ̂): the sum's zeros may differ in sign from Python's sum(); sign(±0) only
         # meets "τ · sign > 0" below, which is false for both.
