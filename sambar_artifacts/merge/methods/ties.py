@@ -43,11 +43,12 @@ def _two_pass(job: TensorJob, j: int, k: int, slot: int) -> float:
     low = torch.zeros(1 << 16, dtype=torch.int64)
     for rows in job.chunks():
         top = job.buffer(slot + 2, rows, torch.int32).reshape(-1)
-        # The low 16 bits of the values in bucket hi, as bins 1..65536 of b − (hi << 16) + 1
-        # clamped to [0, 65537] (the ends gather the values below and above the bucket):
-        # no boolean-mask selection, which costs more than the bins it saves.
+        # The low 16 bits of the values in bucket hi, as bins 1..65536 of b clamped to
+        # [lo − 1, lo + 65536] minus lo − 1 (the ends gather the values below and above the
+        # bucket): no boolean-mask selection, which costs more than the bins it saves.
         b = _abs_tau(job, j, rows, slot)
-        low += torch.bincount(torch.sub(b, hi << 16, out=top).clamp_(-1, 1 << 16).add_(1), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
+        edge = (hi << 16) - 1
+        low += torch.bincount(torch.clamp(b, edge, min(edge + (1 << 16) + 1, (1 << 31) - 1), out=top).sub_(edge), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
     lo_bucket, _ = _top_bucket(low, k_in)
     return _float_of((hi << 16) | lo_bucket)
 
@@ -130,8 +131,12 @@ class Ties(MergeMethod):
             taus.append(tau)
         # sign(Σ τ̂): the sum's zeros may differ in sign from Python's sum(); sign(±0) only
         # meets "τ · sign > 0" below, which is false for both.
-        elected = job.buffer(n + 2, rows).copy_(taus[0])
-        for tau in taus[1:]:
+        elected = job.buffer(n + 2, rows)
+        if n == 1:
+            elected.copy_(taus[0])
+        else:  # taus[0] + taus[1] in one kernel: the same sum as a copy and an add
+            torch.add(taus[0], taus[1], out=elected)
+        for tau in taus[2:]:
             elected.add_(tau)
         torch.sign(elected, out=elected)
         num = job.buffer(n + 3, rows).zero_()
