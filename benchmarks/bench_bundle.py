@@ -554,14 +554,15 @@ for {lay['n_importance']} of the large weights; importance is part of the total.
 
 How to read it:
 
-- **save.** `Bundle.save` writes each file of 8 MB or more with `O_DIRECT`: the bytes are
-  copied into a page-aligned 16 MB staging buffer and the disk reads them from there, so the
-  kernel neither copies them into the page cache nor allocates and tracks a page per 4 KiB,
-  which is where the raw write's CPU time goes (CPU rows; the raw write is the plain buffered
-  `write`+`fsync` the goal names). A thread of each file's own hashes the source bytes it is
-  handed by reference (hashlib releases the GIL), and the writer never waits for it; tensors
-  already in memory or mapped from files are held until hashed, computed ones (merges) under a
-  64 MB budget past which the hasher reads the written bytes back. The weights' hasher is still
+- **save.** `Bundle.save` writes each file of 8 MB or more with `O_DIRECT`: a copier thread
+  copies the bytes into pooled page-aligned 16 MB staging buffers and the disk reads them from
+  there (a writer thread), so the kernel neither copies them into the page cache nor allocates
+  and tracks a page per 4 KiB, which is where the raw write's CPU time goes (CPU rows; the raw
+  write is the plain buffered `write`+`fsync` the goal names). A thread of each file's own
+  hashes the source bytes it is handed by reference (hashlib releases the GIL), and the writer
+  never waits for it; tensors already in memory or mapped from files are held until hashed,
+  computed ones (merges) under a 64 MB budget past which the writer waits for the hashers
+  (a direct write leaves nothing in the page cache to read back). The weights' hasher is still
   working while the importance file is written, so the two files hash on two cores; each
   hashing thread then fsyncs its file. The page-cache row is the save as it was before (writes
   through the page cache, a `sync_file_range` writeback hint every 16 MB).

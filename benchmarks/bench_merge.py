@@ -234,9 +234,10 @@ def render(saved: dict) -> str:
         "wall time is divided by that round's copy time (`shutil.copyfile` + `fsync` of A's files). A merge is the "
         "whole `merge()` call: load and check the inputs, compute, write, hash (sha256, on the writer's threads), fsync, "
         "reload. Peak RSS is `VmHWM` reset just before the run, over the RSS at that moment, ÷ the largest tensor "
-        "(worst round). Inputs come from the page cache.",
+        "(worst round). Inputs were written just before the rounds and are read again in every round, so they "
+        "mostly come from the page cache (see the last note).",
         "",
-        f"The machine is shared with other agents: load average (1, 5, 15 min) {meta['load_start']} at the start, "
+        f"Load average (1, 5, 15 min; the machine may be shared with other jobs) {meta['load_start']} at the start, "
         f"{meta['load_end']} at the end; 1-minute load after each round: {', '.join(meta['load_rounds'])}.",
         "",
         "| run | × copy time, min | × copy time, median | wall (s), median | CPU (s), median | MB/s, median | peak RSS (MiB) | peak / largest tensor |",
@@ -258,8 +259,8 @@ def render(saved: dict) -> str:
         b_meta, b_runs = before["meta"], before["runs"]
         lines += [
             "",
-            f"Before ({before['label']}), the same script and sizes, {len(b_runs['copy'])} rounds, run just before on the same "
-            f"machine: load average {b_meta['load_start']} at the start, {b_meta['load_end']} at the end.",
+            f"Before ({before['label']}), the same script and sizes, {len(b_runs['copy'])} rounds: "
+            f"load average {b_meta['load_start']} at the start, {b_meta['load_end']} at the end.",
             "",
             "| method | before: × copy, min / median | after: × copy, min / median | before: peak / largest | after: peak / largest | target |",
             "| --- | ---: | ---: | ---: | ---: | --- |",
@@ -278,48 +279,55 @@ def render(saved: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-NOTES = """How a merge reads and writes (`sambar_artifacts/merge/stream.py`):
+NOTES = """How a merge reads, computes and writes (`sambar_artifacts/merge/stream.py`, `tensorio.py`):
 
 - One file descriptor per input file for the whole merge; row chunks (256 Ki elements, 1 MiB of
   float32) are read with `preadv` at the offsets of the safetensors header straight into scratch
   buffers that are reused from chunk to chunk and tensor to tensor, so their pages are faulted in
-  once. Nothing is memory-mapped: no input page counts in the RSS. (Before, every chunk opened
-  the file with `safe_open` and copied the slice once more.)
+  once. Nothing is memory-mapped: no input page counts in the RSS.
 - The built-in methods compute into the output tensor's memory with in-place operations
-  (`MergeMethod.combine_into`; the same operations in the same order as `combine`, so the results
-  are bit for bit those of before, which `tests/test_merge.py` checks for every method). Plug-in
-  methods that only implement `combine` go through a copy, as before.
-- Output tensors of 4 MiB and more come from anonymous mappings on transparent huge pages that are
-  handed out again once nothing references them (the writer's memoryviews included): a fresh
-  allocation per tensor had the kernel zero every output page again, about a fifth of a merge's
-  CPU time in `perf`.
-- torch runs on one thread during the merge (`stream.THREADS`, restored afterwards). The
-  arithmetic is a few elementwise passes over cache-sized chunks; a second OpenMP thread mostly
-  waits for a core on a loaded machine, and the writer's hashing thread needs that core: see the
-  "default threads" rows.
+  (`MergeMethod.combine_into`; the same operations in the same order as `combine`, which
+  `tests/test_merge.py` checks bit for bit for every method). Plug-in methods that only implement
+  `combine` go through a copy.
+- A tensor's chunks are computed on two Python threads side by side (`stream.WORKERS`, contiguous
+  runs of chunks, each thread with its own scratch buffers; built-in methods declare
+  `parallel_chunks`, plug-ins run on one thread unless they do). torch itself runs on one thread
+  during the merge (`stream.THREADS`): its OpenMP threads would split every 1 MiB kernel once more,
+  which gained nothing on an idle machine (the "default threads" row) and, before the worker
+  threads, doubled a linear merge's CPU time on a loaded one (OpenMP threads spin waiting for a core).
+- Output tensors of 4 MiB and more come from anonymous mappings that are handed out again once
+  nothing references them (the writer's memoryviews included), so their pages are first touched
+  once per merge. They are plain pages: with `MADV_HUGEPAGE` (as before) first touch of 512 MB took
+  5–6 s instead of 0.25 s on this machine, the kernel compacting memory for every 2 MiB page
+  (`defrag` is `madvise`).
+- The output is written with `O_DIRECT`, as `Bundle.save` writes resident tensors: a copier thread
+  copies the bytes into pooled page-aligned staging buffers while a writer thread writes the
+  previous one, and each file's hashing thread hashes the output tensor's memory. Before, a
+  computed source was written through the page cache: allocating fresh page-cache pages took 10 of
+  the 13 s of one linear merge in `write` (profiled). The hashers may hold 64 MB of a merge's output;
+  past that the merge waits for them (there is nothing in the page cache to read back).
+- Reading the inputs through a memory mapping instead of `preadv` (no copy into a buffer) was
+  tried for `ties` and gained nothing: the arithmetic then reads the page cache straight from
+  memory, which costs what the copy did.
 - `fisher` reads every importance once for ε's scale (its largest value) and, in the same pass,
-  checks it (NaN, Inf, negative are refused, as a bundle's first read of an importance does).
-  Before, `name in importance` went through `Mapping.__contains__`, which loaded each importance
-  tensor through `safe_open` (an extra full read, and its mapped pages stayed in the RSS), and then
-  read it again for the scale. The scale needs the whole tensor before the first chunk can be
-  combined, so one more read remains; caching the importances instead would cost as much memory
-  traffic (they no longer fit in the cache) and break the RSS bound for the largest tensor.
-- `ties` makes two counting passes over each task vector for its exact top-k threshold; the
-  second one bins `b − (hi << 16)` clamped instead of selecting the bucket with a boolean mask.
+  checks it (NaN, Inf, negative are refused, as a bundle's first read of an importance does). The
+  scale needs the whole tensor before the first chunk can be combined, so that read remains.
+- `ties` makes two counting passes over each task vector for its exact top-k threshold (a
+  histogram of the top 16 bits, then of the low 16 bits inside the bucket found), each input on a
+  thread of its own. Trimming multiplies by a float 0/1 mask: `masked_fill_` with a bool mask cost
+  3.9 ns per element against 0.26 (bool kernels are not vectorized on this CPU build); the merge is
+  bit for bit the same. A single pass over a band guessed from a sample was tried and was slower
+  (the band's histogram is too wide to add per chunk cheaply).
 
 What a merge costs beyond a copy: it reads 2–3 inputs per output byte (`copyfile` moves bytes
-inside the kernel), computes in float32, writes through the page cache with `write` and hashes
-every byte it writes (sha256, on the writer's threads: `Bundle.save`), and `Bundle.save` checks
-the merged Ω̄'s values (one `aminmax` per tensor). On a machine with a free core for the hashing
-thread the merge's own thread and the hash overlap; on a loaded one they queue for the cores, and
-the copy, which mostly waits for the disk, is hardly slowed. So the ratios measured under load
-are upper bounds of what an idle machine gives.
+inside the kernel), computes in float32, hashes every byte it writes (sha256, about 1 s of a core
+per GB here) and copies it once into the staging buffers. The copy is bound by the disk; the merge
+by CPU time on two cores, which the hashing and the arithmetic share. So the ratios depend on how
+much of the second core is free: on a loaded machine they are upper bounds of what an idle one gives.
 
-On this machine (a VM) memory the guest has not used for a while is slow to touch the first time:
-writing 256 MB into a new file took 2.4 s of CPU in `write` once and 0.09 s on the next tries
-(the freed page-cache pages were reused), and `perf` puts 40 % of a merge's samples in that copy
-into the page cache (`copy_folio_from_iter_atomic`). Which run pays it depends on what the rest of
-the machine freed just before, one more reason the ratios vary so much from round to round.
+This machine is a VM whose kernel pages out file pages nobody touched for about a minute (DAMON,
+`pageout` of unmapped file pages): inputs built long before a run may come from the disk rather
+than the page cache, in the merges and in the copy alike.
 """
 
 
