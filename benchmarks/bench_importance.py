@@ -96,6 +96,10 @@ def bench(name: str, n_batches: int, n_rounds: int, vmap_samples: int) -> dict:
     out = {"model": name, "params": n_params(model), "batches": n_batches, "samples": samples}
     ta, tb, ca, cb = rounds(plain, batch_fisher, n_rounds)
     out["batch_vs_plain"], out["batch_vs_plain_cpu"], out["batch_vs_plain_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
+    # The noise floor: the same plain loop against itself, interleaved the same way. Its minimum
+    # is how far below 1 a ratio of two equal costs falls on this machine by chance.
+    ta, tb, ca, cb = rounds(plain, plain, n_rounds)
+    out["plain_vs_plain"], out["plain_vs_plain_cpu"] = ratio_stats(ta, tb), ratio_stats(ca, cb)
     ta, tb, ca, cb = rounds(batch_fisher, sample_fisher, n_rounds)
     out["sample_vs_batch"], out["sample_vs_batch_cpu"], out["sample_vs_batch_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
     # Exactness on these batches: the hooks against vmap, on the first few samples.
@@ -138,6 +142,16 @@ def render(res: dict) -> str:
         bp, sb = r["batch_vs_plain_cpu"], r["sample_vs_batch_cpu"]
         L.append(f"| {r['model']} | {bp['min']:.2f} / {bp['median']:.2f} | {sb['min']:.2f} / {sb['median']:.2f} |")
     L.append("")
+    if all("plain_vs_plain" in r for r in res["models"]):
+        L.append("The noise floor: the plain loop timed against itself, interleaved the same way (two equal costs; a minimum "
+                 "below 1 is chance):")
+        L.append("")
+        L.append("| model | plain ÷ plain, wall, min / median | plain ÷ plain, CPU time, min / median |")
+        L.append("|---|---:|---:|")
+        for r in res["models"]:
+            pp, pc = r["plain_vs_plain"], r["plain_vs_plain_cpu"]
+            L.append(f"| {r['model']} | {pp['min']:.2f} / {pp['median']:.2f} | {pc['min']:.2f} / {pc['median']:.2f} |")
+        L.append("")
     L.append("| model | per-sample through vmap for every parameter (before the hooks; timed once) | hooks vs vmap, max relative difference |")
     L.append("|---|---:|---:|")
     for r in res["models"]:
@@ -176,9 +190,10 @@ NOTES = [
     "and on the built-in policy the per-batch `_foreach_addcmul_` itself: 8 small tensors, 8 kernel launches, about "
     "80 µs of a 3 ms batch (at the load of this run). Fewer, larger kernels did not help there: concatenating the gradients into one flat "
     "buffer for a single `addcmul_` measured 190-230 µs a batch against 76-104 µs for the foreach call.",
-    "**Reading the minimum.** On this shared 2-core machine (load averages above) a side's own rounds range widely "
-    "(per-round seconds below), so the minimum of the per-round wall-time ratios measures the scheduler as much as the "
-    "code; the CPU-time table is the steadier comparison.",
+    "**Reading the minimum.** A side's own rounds range widely on this 2-core VM even when it is otherwise idle "
+    "(per-round seconds below: the allocator's and the kernel's state, first touch of memory), so the minimum of the "
+    "per-round ratios measures chance as much as the code: the noise-floor table gives the minimum of the same loop "
+    "against itself. A goal of ≥ 0.9 on the minimum can only be read as met when the floor is well above 0.9.",
     "**Per-sample Fisher.** One forward and one backward of the whole batch (`sambar_artifacts/_persample.py`): forward hooks "
     "keep each Linear / Conv1d / Conv2d / Embedding / LayerNorm / GroupNorm call's input and output, and `torch.autograd.grad` "
     "of the loss with respect to those outputs gives each sample's output gradient δᵢ (weight gradients are not computed). "

@@ -175,6 +175,8 @@ def _batch_fisher(
     layerwise = LayerwiseSquares(model, params, _SAMPLE_CHUNK_BYTES, only_linear_over=_BLOCKED_LINEAR_NUMEL)
     names, inputs = list(params), list(params.values())
     fresh = set(names)  # accumulators not written yet (``acc`` comes uninitialised)
+    accs = [acc[k] for k in names]
+    all_fp32 = all(p.dtype == torch.float32 for p in inputs)
     losses = _LossCheck()
     try:
         for i, batch in enumerate(batches):
@@ -187,7 +189,10 @@ def _batch_fisher(
                 loss = loss_fn(model, batch)
                 losses.add(loss)
                 grads = torch.autograd.grad(loss, inputs, allow_unused=True)
-                add_squares(acc, [(k, g if g.dtype == torch.float32 else g.float()) for k, g in zip(names, grads) if g is not None], fresh)
+                if not fresh and all_fp32 and not any(g is None for g in grads):
+                    torch._foreach_addcmul_(accs, grads, grads)  # add_squares' call, without its per-batch lists
+                else:
+                    add_squares(acc, [(k, g if g.dtype == torch.float32 else g.float()) for k, g in zip(names, grads) if g is not None], fresh)
             count += 1
             if progress is not None:
                 progress(i + 1)

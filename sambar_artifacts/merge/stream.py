@@ -75,21 +75,31 @@ _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
 
 
+def map_threads(fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+    """``[fn(x) for x in items]`` on the merge's worker threads (up to ``WORKERS`` at a time).
+
+    The threads live as long as the process, so the scratch buffers they key by thread id are
+    reused from tensor to tensor rather than made anew for every tensor's threads.
+    """
+    if WORKERS <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool._max_workers < WORKERS:  # noqa: SLF001 -- grown when WORKERS is raised
+            _pool = ThreadPoolExecutor(max_workers=WORKERS, thread_name_prefix="sambar-merge")
+        pool = _pool
+    return list(pool.map(fn, items))
+
+
 def for_chunks(chunks: list[slice | None], fn: Callable[[slice | None], Any], parallel: bool = True) -> list[Any]:
     """``[fn(rows) for rows in chunks]``, split into up to ``WORKERS`` contiguous runs computed on
     threads side by side when there are enough chunks (``parallel``: ``fn`` may run concurrently)."""
     workers = min(WORKERS, len(chunks) // _MIN_CHUNKS_PER_WORKER) if parallel else 1
     if workers <= 1:
         return [fn(rows) for rows in chunks]
-    global _pool
-    with _pool_lock:
-        if _pool is None or _pool._max_workers < workers:  # noqa: SLF001 -- grown when WORKERS is raised
-            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sambar-merge")
-        pool = _pool
     size = -(-len(chunks) // workers)
     runs = [chunks[i : i + size] for i in range(0, len(chunks), size)]
-    results = pool.map(lambda run: [fn(rows) for rows in run], runs)
-    return [r for run in results for r in run]
+    return [r for run in map_threads(lambda run: [fn(rows) for rows in run], runs) for r in run]
 
 
 def _load_malloc_trim() -> Any:

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
 
 from ...params import Param
+from ..stream import map_threads
 from .base import MergeMethod, TensorJob
 from .registry import METHODS
 
@@ -64,11 +63,7 @@ def _kth_largest(job: TensorJob, k: int) -> list[float]:
     release the GIL): on this 2-core machine two inputs took 0.58 of the time one after the
     other, reading the base once per input instead of once for all.
     """
-    n = len(job.inputs)
-    if n == 1:
-        return [_two_pass(job, 0, k, 0)]
-    with ThreadPoolExecutor(max_workers=min(n, os.cpu_count() or 1)) as pool:
-        return list(pool.map(lambda j: _two_pass(job, j, k, 3 * j), range(n)))
+    return map_threads(lambda j: _two_pass(job, j, k, 3 * j), list(range(len(job.inputs))))
 
 
 @METHODS.register()
