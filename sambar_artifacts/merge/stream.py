@@ -91,14 +91,20 @@ def map_threads(fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
     return list(pool.map(fn, items))
 
 
+def chunk_runs(chunks: list[slice | None], parallel: bool = True) -> list[list[slice | None]]:
+    """``chunks`` split into up to ``WORKERS`` contiguous runs, one per worker thread (one run
+    when there are too few chunks to share, or not ``parallel``)."""
+    workers = min(WORKERS, len(chunks) // _MIN_CHUNKS_PER_WORKER) if parallel else 1
+    if workers <= 1:
+        return [chunks]
+    size = -(-len(chunks) // workers)
+    return [chunks[i : i + size] for i in range(0, len(chunks), size)]
+
+
 def for_chunks(chunks: list[slice | None], fn: Callable[[slice | None], Any], parallel: bool = True) -> list[Any]:
     """``[fn(rows) for rows in chunks]``, split into up to ``WORKERS`` contiguous runs computed on
     threads side by side when there are enough chunks (``parallel``: ``fn`` may run concurrently)."""
-    workers = min(WORKERS, len(chunks) // _MIN_CHUNKS_PER_WORKER) if parallel else 1
-    if workers <= 1:
-        return [fn(rows) for rows in chunks]
-    size = -(-len(chunks) // workers)
-    runs = [chunks[i : i + size] for i in range(0, len(chunks), size)]
+    runs = chunk_runs(chunks, parallel)
     return [r for run in map_threads(lambda run: [fn(rows) for rows in run], runs) for r in run]
 
 

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 
 from ...params import Param
-from ..stream import map_threads
+from ..stream import chunk_runs, map_threads
 from .base import MergeMethod, TensorJob
 from .registry import METHODS
 
@@ -21,49 +21,57 @@ def _top_bucket(hist: torch.Tensor, k: int) -> tuple[int, int]:
     return h, k - above
 
 
-def _abs_tau(job: TensorJob, j: int, rows: slice | None, slot: int) -> torch.Tensor:
-    """|θⱼ − θ_base| of chunk ``rows`` as int32 bit patterns, in buffers ``slot`` and ``slot + 1``."""
-    base = job.read_base_into(rows, job.buffer(slot, rows))
-    return job.read_input_into(j, rows, job.buffer(slot + 1, rows)).sub_(base).abs_().reshape(-1).view(torch.int32)
+def _abs_taus(job: TensorJob, rows: slice | None) -> list[torch.Tensor]:
+    """|θⱼ − θ_base| of chunk ``rows`` for every input j, as int32 bit patterns (the base read once)."""
+    base = job.read_base_into(rows, job.buffer(0, rows))
+    return [
+        job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base).abs_().reshape(-1).view(torch.int32)
+        for j in range(len(job.inputs))
+    ]
 
 
-def _two_pass(job: TensorJob, j: int, k: int, slot: int) -> float:
-    """Exact k-th largest |τⱼ| in two counting passes over the tensor.
+def _count(job: TensorJob, runs: list[list[slice | None]], bins: int, index: Any) -> list[torch.Tensor]:
+    """Per input j, the histogram over the tensor of ``index(j, bits, scratch)`` into ``bins`` bins;
+    each run of chunks is counted on a worker thread of its own, the runs' counts then summed."""
+    n = len(job.inputs)
 
-    Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
-    finds the bucket holding the k-th value and a second one over the low 16 bits inside that
-    bucket finds the value itself; memory stays at a few chunks whatever the tensor size.
-    """
-    high = torch.zeros(1 << 15, dtype=torch.int64)
-    for rows in job.chunks():
-        top = job.buffer(slot + 2, rows, torch.int32).reshape(-1)
-        high += torch.bincount(torch.bitwise_right_shift(_abs_tau(job, j, rows, slot), 16, out=top), minlength=1 << 15)[: 1 << 15]
-    hi, k_in = _top_bucket(high, k)
-    low = torch.zeros(1 << 16, dtype=torch.int64)
-    for rows in job.chunks():
-        top = job.buffer(slot + 2, rows, torch.int32).reshape(-1)
-        # The low 16 bits of the values in bucket hi, as bins 1..65536 of b clamped to
-        # [lo − 1, lo + 65536] minus lo − 1 (the ends gather the values below and above the
-        # bucket): no boolean-mask selection, which costs more than the bins it saves.
-        b = _abs_tau(job, j, rows, slot)
-        edge = (hi << 16) - 1
-        low += torch.bincount(torch.clamp(b, edge, min(edge + (1 << 16) + 1, (1 << 31) - 1), out=top).sub_(edge), minlength=(1 << 16) + 2)[1 : (1 << 16) + 1]
-    lo_bucket, _ = _top_bucket(low, k_in)
-    return _float_of((hi << 16) | lo_bucket)
+    def run_counts(run: list[slice | None]) -> list[torch.Tensor]:
+        hist = [torch.zeros(bins, dtype=torch.int64) for _ in range(n)]
+        for rows in run:
+            top = job.buffer(n + 1, rows, torch.int32).reshape(-1)
+            for j, b in enumerate(_abs_taus(job, rows)):
+                hist[j] += torch.bincount(index(j, b, top), minlength=bins)[:bins]
+        return hist
 
-
-def _float_of(bits: int) -> float:
-    return float(torch.tensor([bits], dtype=torch.int32).view(torch.float32))
+    parts = map_threads(run_counts, runs)
+    return [sum((p[j] for p in parts[1:]), parts[0][j]) for j in range(n)]
 
 
 def _kth_largest(job: TensorJob, k: int) -> list[float]:
-    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j.
+    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, in two counting passes.
 
-    Each input is counted on a thread of its own, with its own buffers (torch and ``preadv``
-    release the GIL): on this 2-core machine two inputs took 0.58 of the time one after the
-    other, reading the base once per input instead of once for all.
+    Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
+    finds the bucket holding the k-th value and a second one over the low 16 bits inside that
+    bucket finds the value itself; memory stays at a few chunks whatever the tensor size, and
+    the base is read once per chunk for all inputs. The chunks are split into contiguous runs
+    counted side by side on the merge's worker threads (torch and ``preadv`` release the GIL).
     """
-    return map_threads(lambda j: _two_pass(job, j, k, 3 * j), list(range(len(job.inputs))))
+    runs = chunk_runs(job.chunks())
+    high = _count(job, runs, 1 << 15, lambda j, b, top: torch.bitwise_right_shift(b, 16, out=top))
+    buckets = [_top_bucket(h, k) for h in high]
+    edges = [(hi << 16) - 1 for hi, _ in buckets]
+    # The low 16 bits of the values in bucket hi, as bins 1..65536 of b clamped to
+    # [lo − 1, lo + 65536] minus lo − 1 (the ends gather the values below and above the
+    # bucket): no boolean-mask selection, which costs more than the bins it saves.
+    low = _count(
+        job, runs, (1 << 16) + 2,
+        lambda j, b, top: torch.clamp(b, edges[j], min(edges[j] + (1 << 16) + 1, (1 << 31) - 1), out=top).sub_(edges[j]),
+    )
+    out = []
+    for lo, (hi, k_in) in zip(low, buckets):
+        lo_bucket, _ = _top_bucket(lo[1 : (1 << 16) + 1], k_in)
+        out.append(float(torch.tensor([(hi << 16) | lo_bucket], dtype=torch.int32).view(torch.float32)))
+    return out
 
 
 @METHODS.register()
