@@ -189,6 +189,24 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
                 assert _kth_largest(job, k) == [float(t.topk(k).values[-1]) for t in taus]
 
 
+def test_ties_keeping_task_vectors_gives_the_same_bits(lineage, monkeypatch):
+    import sambar_artifacts.merge.methods.ties as ties
+
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 7)  # several chunks, split over the worker threads
+    cfg = MergeConfig("ties", (_path(lineage, "A"), _path(lineage, "B")), base=_path(lineage, "P"), parameters={"density": 0.3})
+    kept = []
+    real = ties._kept_bits
+    monkeypatch.setattr(ties, "_kept_bits", lambda job, rows, keep: kept.append(job.name) or real(job, rows, keep))
+    results = {}
+    for budget in (0, 1 << 30):  # nothing kept; every tensor's task vectors kept by prepare
+        weights = plan_merge(cfg).weights
+        weights._largest = budget
+        results[budget] = {name: weights[name].clone() for name in weights}
+    assert kept  # the second budget kept task vectors and counted from them
+    for name, t in results[0].items():
+        assert torch.equal(t.view(torch.int32), results[1 << 30][name].view(torch.int32)), name
+
+
 @pytest.mark.parametrize("method", list(METHODS))
 def test_chunked_streaming_gives_the_same_result(method, lineage, monkeypatch, tmp_path):
     inputs = (_path(lineage, "A"),) if method == "retain" else (_path(lineage, "A"), _path(lineage, "B"))

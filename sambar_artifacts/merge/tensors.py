@@ -80,6 +80,7 @@ class MergedWeights(_Computed):
         self._imps = list(importances)
         self._imp_names = [None if i is None else frozenset(i) for i in self._imps]
         self.progress: Callable[[int, int], None] | None = None  # called as progress(done, total) per tensor merged
+        self._largest = max((i.nbytes for i in self._infos.values()), default=0)
 
     def passthrough(self, name: str) -> bool:
         """Whether ``name`` is copied rather than merged (outside ``include``, or not floating point)."""
@@ -103,7 +104,10 @@ class MergedWeights(_Computed):
         # Names from the headers: ``name in imp`` would be Mapping's, which loads the tensor.
         if self._method.uses_importance and all(names is not None and name in names for names in self._imp_names):
             imps = self._imps
-        job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader)  # type: ignore[arg-type]
+        # What a method keeps for a tensor stays within half the largest tensor, from the output
+        # pool (reused, so first touched once), so the peak stays within twice the largest.
+        job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader,  # type: ignore[arg-type]
+                        keep_bytes=self._largest // 2, keep=self._outputs.empty)
         state = self._method.prepare(job)
         direct = out.dtype == torch.float32
 

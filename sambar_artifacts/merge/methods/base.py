@@ -36,6 +36,10 @@ class TensorJob:
     base: TensorSet | None
     importances: Sequence[TensorSet] | None  # every input's Ω̄ covers this tensor, or None
     reader: ChunkReader = field(default_factory=ChunkReader)
+    # Memory a method may keep from prepare to the last chunk (e.g. values prepare computed that
+    # combine would otherwise read and compute again), and where to get it: ``keep(shape, dtype)``.
+    keep_bytes: int = 0
+    keep: Any = None
 
     def param(self, name: str) -> ParamValue:
         return self.config.value(name, self.name)
