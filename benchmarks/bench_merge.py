@@ -313,11 +313,14 @@ NOTES = """How a merge reads, computes and writes (`sambar_artifacts/merge/strea
   checks it (NaN, Inf, negative are refused, as a bundle's first read of an importance does). The
   scale needs the whole tensor before the first chunk can be combined, so that read remains.
 - `ties` makes two counting passes over each task vector for its exact top-k threshold (a
-  histogram of the top 16 bits, then of the low 16 bits inside the bucket found), each input on a
-  thread of its own. Trimming multiplies by a float 0/1 mask: `masked_fill_` with a bool mask cost
-  3.9 ns per element against 0.26 (bool kernels are not vectorized on this CPU build); the merge is
-  bit for bit the same. A single pass over a band guessed from a sample was tried and was slower
-  (the band's histogram is too wide to add per chunk cheaply).
+  histogram of the top 16 bits, then of the low 16 bits inside the bucket found), the chunks split
+  over the worker threads and the base read once per chunk for all inputs. Where the task vectors
+  of a tensor fit in half the largest tensor (every tensor here but the largest), the first pass
+  keeps them (memory from the output pool), and the second pass and the combination read no input
+  again. Trimming multiplies by a float 0/1 mask: `masked_fill_` with a bool mask cost 3.9 ns per
+  element against 0.26 (bool kernels are not vectorized on this CPU build); the merge is bit for
+  bit the same. A single pass over a band guessed from a sample was tried and was slower (the
+  band's histogram is too wide to add per chunk cheaply).
 
 What a merge costs beyond a copy: it reads 2–3 inputs per output byte (`copyfile` moves bytes
 inside the kernel), computes in float32, hashes every byte it writes (sha256, about 1 s of a core
