@@ -116,6 +116,16 @@ def bench(name: str, n_batches: int, n_rounds: int, vmap_samples: int) -> dict:
     return out
 
 
+def _ratio_pairs(L: list[str], models: list[dict], label_a: str, key_a: str, label_b: str, key_b: str) -> None:
+    """A table of two ratios per model, each as min / median."""
+    L.append(f"| model | {label_a}, min / median | {label_b}, min / median |")
+    L.append("|---|---:|---:|")
+    for r in models:
+        a, b = r[key_a], r[key_b]
+        L.append(f"| {r['model']} | {a['min']:.2f} / {a['median']:.2f} | {b['min']:.2f} / {b['median']:.2f} |")
+    L.append("")
+
+
 def render(res: dict) -> str:
     L = []
     L.append(f"`{res['cmd']}`, {res['date']}, {res['wall_s']:.0f} s. Machine: {res['nproc']} CPUs ({res['cpu']}), Linux {res['linux']}; "
@@ -136,22 +146,12 @@ def render(res: dict) -> str:
     L.append("The same ratios in CPU time (this process's user + system seconds per round, which leave out the time spent waiting "
              "for a core on this shared machine):")
     L.append("")
-    L.append("| model | batch ÷ plain, CPU time, min / median | per-sample ÷ batch, CPU time, min / median |")
-    L.append("|---|---:|---:|")
-    for r in res["models"]:
-        bp, sb = r["batch_vs_plain_cpu"], r["sample_vs_batch_cpu"]
-        L.append(f"| {r['model']} | {bp['min']:.2f} / {bp['median']:.2f} | {sb['min']:.2f} / {sb['median']:.2f} |")
-    L.append("")
+    _ratio_pairs(L, res["models"], "batch ÷ plain, CPU time", "batch_vs_plain_cpu", "per-sample ÷ batch, CPU time", "sample_vs_batch_cpu")
     if all("plain_vs_plain" in r for r in res["models"]):
         L.append("The noise floor: the plain loop timed against itself, interleaved the same way (two equal costs; a minimum "
                  "below 1 is chance):")
         L.append("")
-        L.append("| model | plain ÷ plain, wall, min / median | plain ÷ plain, CPU time, min / median |")
-        L.append("|---|---:|---:|")
-        for r in res["models"]:
-            pp, pc = r["plain_vs_plain"], r["plain_vs_plain_cpu"]
-            L.append(f"| {r['model']} | {pp['min']:.2f} / {pp['median']:.2f} | {pc['min']:.2f} / {pc['median']:.2f} |")
-        L.append("")
+        _ratio_pairs(L, res["models"], "plain ÷ plain, wall", "plain_vs_plain", "plain ÷ plain, CPU time", "plain_vs_plain_cpu")
     L.append("| model | per-sample through vmap for every parameter (before the hooks; timed once) | hooks vs vmap, max relative difference |")
     L.append("|---|---:|---:|")
     for r in res["models"]:
