@@ -355,10 +355,11 @@ def _tensor_bytes(t: torch.Tensor) -> memoryview:
 _CHUNK = 16 << 20  # bytes per write and per hash update
 _WRITEBACK_BYTES = 16 << 20  # start writeback every this many bytes (page-cache writes)
 _SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, do not wait
-# Source bytes that hashing threads may hold references to, all files together. Past it a
-# hasher reads the bytes back from the file instead: the writer never waits for a hasher,
-# and a slow hasher never pins more than this much of a computed source's memory. Sources
-# already in memory or mapped from files (``hold_source``) are held without this limit.
+# Source bytes that hashing threads may hold references to, all files together, so that a
+# slow hasher never pins more than this much of a computed source's memory. Past it a hasher
+# of a page-cache write reads the bytes back from the file; the writer of a direct write
+# (nothing in the page cache to read back) waits for the hashers. Sources already in memory or
+# mapped from files (``hold_source``) are held without this limit.
 _HASH_LAG_BYTES = 64 << 20
 # Direct I/O (``O_DIRECT``) for files of at least this size: the disk reads the bytes from a
 # staging buffer, so the kernel neither copies them into the page cache nor allocates and
@@ -598,10 +599,11 @@ class _Staging:
 class _HashingSink:
     """Writes a file while a thread of its own hashes the same bytes (hashlib releases the GIL).
 
-    The writer never waits for the hasher: it hands over a reference to each chunk of the
-    source (always when ``hold_source``, else while the hashers together hold less than
-    ``_HASH_LAG_BYTES``), and past that only the chunk's position, which the hasher then reads
-    back from the file once it is written. So writing runs at the disk's pace, hashing at
+    The writer hands over a reference to each chunk of the source (always when
+    ``hold_source``, else while the hashers together hold less than ``_HASH_LAG_BYTES``); past
+    that it hands over only the chunk's position, which the hasher reads back from the file
+    once it is written, or, for a direct write, waits until the hashers have caught up. So a
+    source in memory is written at the disk's pace, hashing at
     sha256's, each file's hash on its own thread, and a hasher may still be working on one file
     while the next is written (see :class:`PendingHashes`).
 
