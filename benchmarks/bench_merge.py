@@ -312,15 +312,24 @@ NOTES = """How a merge reads, computes and writes (`sambar_artifacts/merge/strea
 - `fisher` reads every importance once for ε's scale (its largest value) and, in the same pass,
   checks it (NaN, Inf, negative are refused, as a bundle's first read of an importance does). The
   scale needs the whole tensor before the first chunk can be combined, so that read remains.
-- `ties` makes two counting passes over each task vector for its exact top-k threshold (a
-  histogram of the top 16 bits, then of the low 16 bits inside the bucket found), the chunks split
-  over the worker threads and the base read once per chunk for all inputs. Where the task vectors
-  of a tensor fit in half the largest tensor (every tensor here but the largest), the first pass
-  keeps them (memory from the output pool), and the second pass and the combination read no input
-  again. Trimming multiplies by a float 0/1 mask: `masked_fill_` with a bool mask cost 3.9 ns per
-  element against 0.26 (bool kernels are not vectorized on this CPU build); the merge is bit for
-  bit the same. A single pass over a band guessed from a sample was tried and was slower (the
-  band's histogram is too wide to add per chunk cheaply).
+- `ties` finds its exact top-k threshold by counting bit patterns (non-negative floats sort like
+  them). A sample of 1/16 of a tensor's rows (at most 256 Ki values, 16 evenly spaced blocks)
+  places a window of 2^17 patterns around the k-th largest |τ|, and one histogram of that window
+  over the tensor finds it; where the sample misled (the value outside the window), two more
+  passes count the top 16 bits and then the low 16 bits inside the bucket found. Tensors under
+  1 Mi elements get the two passes straight away. Before, every tensor got the two passes; the
+  first attempt at one pass (last session) was slower, because adding a 2^17-bin int64 histogram
+  per 1 MiB chunk cost two thirds of the counting: one `bincount` now counts four chunks' indices
+  at once, and the sample's quantile comes from one histogram of its top 16 bits (placed within
+  its bucket by rank) rather than two counts. The chunks are split over the worker threads and
+  the base is read once per chunk for all inputs, into the output's memory, where the
+  combination finds it. Where the task vectors of a tensor fit in half the largest tensor (every
+  tensor here but the largest), the counting pass keeps them (memory from the output pool), and
+  the combination reads no input again. Trimming is one `hardshrink` at the float32 just below
+  the threshold (|x| > λ is |x| ≥ threshold): 0.23 ns per element against 0.88 for a 0/1 mask
+  and a multiply, and 3.9 for `masked_fill_` with a bool mask (bool kernels are not vectorized on
+  this CPU build). Trimmed entries are +0 where the mask made them ±0; the sign of a zero only
+  ever meets "τ · sign > 0" (false either way) or a base of −0.
 
 What a merge costs beyond a copy: it reads 2–3 inputs per output byte (`copyfile` moves bytes
 inside the kernel), computes in float32, hashes every byte it writes (sha256, about 1 s of a core

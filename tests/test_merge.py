@@ -189,6 +189,67 @@ def test_kth_largest_is_exact_across_chunks(monkeypatch, tmp_path):
                 assert _kth_largest(job, k) == [float(t.topk(k).values[-1]) for t in taus]
 
 
+@pytest.mark.parametrize("window", ["hit", "miss"])
+def test_kth_largest_from_a_sampled_window_is_exact(window, monkeypatch, tmp_path):
+    import sambar_artifacts.merge.methods.ties as ties
+
+    g = torch.Generator().manual_seed(5)
+    rows, cols = 640, 11
+    base = {"w": torch.randn(rows, cols, generator=g)}
+    b0 = Bundle.create(base, policy=POLICY, tasks=[task_entry("t0", "t0", "pretrain")])
+    b0.save(tmp_path / "P")
+    row = torch.randn(cols, generator=g)
+    taus = []
+    for i, name in enumerate("AB"):
+        if window == "hit":  # every row holds the same |τ| values, so any rows sample them exactly
+            tau = torch.stack([row[torch.randperm(cols, generator=g)] for _ in range(rows)]) * (i + 1)
+        else:
+            tau = torch.randn(rows, cols, generator=g)
+        b0.derive(operation={"kind": "finetune"}, weights={"w": base["w"] + tau}, new_tasks=[task_entry(name, name)]).save(tmp_path / name)
+        taus.append(((base["w"] + tau) - base["w"]).abs().reshape(-1))
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 64)
+    monkeypatch.setattr(ties, "_SAMPLED_MIN", 1000)
+    if window == "miss":
+        monkeypatch.setattr(ties, "_WINDOW_BINS", 1)  # one bit pattern: the sample's guess is all but never it
+    passes = []
+    real = ties._two_pass
+    monkeypatch.setattr(ties, "_two_pass", lambda *a: passes.append(1) or real(*a))
+    cfg = MergeConfig("ties", (str(tmp_path / "A"), str(tmp_path / "B")), base=str(tmp_path / "P"))
+    plan = plan_merge(cfg)
+    job = merge_mod.TensorJob("w", plan.weights.info("w"), cfg, plan.weights._inputs, plan.weights._base, None)
+    assert ties._sample_windows(job, 100) is not None
+    for k in (1, 2, 100, 1000, rows * cols):
+        assert _kth_largest(job, k) == [float(t.topk(k).values[-1]) for t in taus], k
+    # a hit counts once; a miss counts twice more
+    assert (not passes) if window == "hit" else len(passes) >= 4
+
+
+@pytest.mark.parametrize("window_bins", [1 << 17, 1])
+def test_ties_merge_with_sampled_windows_gives_the_same_bits(window_bins, monkeypatch, tmp_path):
+    import sambar_artifacts.merge.methods.ties as ties
+
+    g = torch.Generator().manual_seed(6)
+    base = {"w": torch.randn(640, 11, generator=g), "v": torch.randn(101, generator=g)}
+    b0 = Bundle.create(base, policy=POLICY, tasks=[task_entry("t0", "t0", "pretrain")])
+    b0.save(tmp_path / "P")
+    for name in "AB":
+        sd = {k: v + torch.randn(v.shape, generator=g) for k, v in base.items()}
+        b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry(name, name)]).save(tmp_path / name)
+    monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 64)
+    monkeypatch.setattr(ties, "_WINDOW_BINS", window_bins)  # 1: the window all but always misses
+    cfg = MergeConfig("ties", (str(tmp_path / "A"), str(tmp_path / "B")), base=str(tmp_path / "P"), parameters={"density": 0.3})
+    results = {}
+    for sampled_min, budget in ((1 << 40, 0), (1000, 0), (1000, 1 << 30)):  # two passes; sampled; sampled, task vectors kept
+        monkeypatch.setattr(ties, "_SAMPLED_MIN", sampled_min)
+        weights = plan_merge(cfg).weights
+        weights._largest = budget
+        results[sampled_min, budget] = {name: weights[name].clone() for name in weights}
+    assert set(results[1 << 40, 0]) == {"w", "v"}
+    for key in ((1000, 0), (1000, 1 << 30)):
+        for name, t in results[1 << 40, 0].items():
+            assert torch.equal(t.view(torch.int32), results[key][name].view(torch.int32)), (key, name)
+
+
 def test_ties_keeping_task_vectors_gives_the_same_bits(lineage, monkeypatch):
     import sambar_artifacts.merge.methods.ties as ties
 

@@ -106,10 +106,10 @@ class MergedWeights(_Computed):
             imps = self._imps
         # What a method keeps for a tensor stays within half the largest tensor, from the output
         # pool (reused, so first touched once), so the peak stays within twice the largest.
-        job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader,  # type: ignore[arg-type]
-                        keep_bytes=self._largest // 2, keep=self._outputs.empty)
-        state = self._method.prepare(job)
         direct = out.dtype == torch.float32
+        job = TensorJob(name, info, self._config, self._inputs, self._base, imps, reader=self._reader,  # type: ignore[arg-type]
+                        keep_bytes=self._largest // 2, keep=self._outputs.empty, output=out if direct else None)
+        state = self._method.prepare(job)
 
         def chunk(rows: slice | None) -> None:
             dst = out if rows is None else out[rows]

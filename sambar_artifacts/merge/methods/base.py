@@ -40,6 +40,10 @@ class TensorJob:
     # combine would otherwise read and compute again), and where to get it: ``keep(shape, dtype)``.
     keep_bytes: int = 0
     keep: Any = None
+    # The output tensor's memory when the merge computes straight into it (float32 outputs), or
+    # None: prepare may leave values there (e.g. the base) that combine_into then finds in its
+    # ``out``, which is ``output[rows]``.
+    output: torch.Tensor | None = None
 
     def param(self, name: str) -> ParamValue:
         return self.config.value(name, self.name)

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from ...params import Param
@@ -24,8 +26,10 @@ def _top_bucket(hist: torch.Tensor, k: int) -> tuple[int, int]:
 
 def _taus_and_bits(job: TensorJob, rows: slice | None, keep: list[torch.Tensor] | None) -> list[torch.Tensor]:
     """|θⱼ − θ_base| of chunk ``rows`` for every input j, as int32 bit patterns (the base read
-    once); with ``keep``, θⱼ − θ_base is also left in ``keep[j][rows]``."""
-    base = job.read_base_into(rows, job.buffer(0, rows))
+    once, into the output's memory where there is one, for combine_into to find there); with
+    ``keep``, θⱼ − θ_base is also left in ``keep[j][rows]``."""
+    out = None if job.output is None else job.output if rows is None else job.output[rows]
+    base = job.read_base_into(rows, job.buffer(0, rows) if out is None else out)
     n = len(job.inputs)
     if keep is None:
         return [job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base).abs_().reshape(-1).view(torch.int32) for j in range(n)]
@@ -40,59 +44,158 @@ def _kept_bits(job: TensorJob, rows: slice | None, keep: list[torch.Tensor]) -> 
     return [torch.abs(t if rows is None else t[rows], out=job.buffer(1 + j, rows)).reshape(-1).view(torch.int32) for j, t in enumerate(keep)]
 
 
-def _count(job: TensorJob, runs: list[list[slice | None]], bins: int, bits: Any, index: Any) -> list[torch.Tensor]:
-    """Per input j, the histogram over the tensor of ``index(j, bits_j, scratch)`` into ``bins``
+# Chunks whose indices one bincount call counts together, for tensors of at least 8 such groups:
+# a call allocates, zeroes and (added into the tensor's counts) reads a histogram of up to
+# 2^17 int64 bins, which for one 1 MiB chunk cost two thirds of the counting itself.
+_COUNT_GROUP = 4
+
+
+def _count(job: TensorJob, runs: list[list[slice | None]], bins: list[int], bits: Any, index: Any) -> list[torch.Tensor]:
+    """Per input j, the histogram over the tensor of ``index(j, bits_j, out)`` into ``bins[j]``
     bins, ``bits(rows)`` giving every input's bit patterns of a chunk; each run of chunks is
     counted on a worker thread of its own, the runs' counts then summed."""
     n = len(job.inputs)
+    group = _COUNT_GROUP if sum(map(len, runs)) >= 8 * _COUNT_GROUP else 1
 
     def run_counts(run: list[slice | None]) -> list[torch.Tensor]:
-        hist = [torch.zeros(bins, dtype=torch.int64) for _ in range(n)]
-        for rows in run:
-            top = job.buffer(n + 1, rows, torch.int32).reshape(-1)
-            for j, b in enumerate(bits(rows)):
-                hist[j] += torch.bincount(index(j, b, top), minlength=bins)[:bins]
+        hist = [torch.zeros(b, dtype=torch.int64) for b in bins]
+        for g in range(0, len(run), group):
+            chunks = run[g : g + group]
+            sizes = [math.prod(job.shape_of(rows)) for rows in chunks]
+            tops = [job.reader.scratch(("ties-count", j, threading.get_ident()), sum(sizes), torch.int32) for j in range(n)]
+            at = 0
+            for rows, size in zip(chunks, sizes):
+                for j, b in enumerate(bits(rows)):
+                    index(j, b, tops[j][at : at + size])
+                at += size
+            for j, top in enumerate(tops):
+                hist[j] += torch.bincount(top, minlength=bins[j])[: bins[j]]
         return hist
 
     parts = map_threads(run_counts, runs)
     return [sum((p[j] for p in parts[1:]), parts[0][j]) for j in range(n)]
 
 
-def _kth_largest(job: TensorJob, k: int, keep: list[torch.Tensor] | None = None) -> list[float]:
-    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, in two counting passes.
+def _window_index(lo: int, hi: int) -> tuple[int, Any]:
+    """Bins, and the index into them, of a histogram of the bit patterns ``lo..hi`` one per bin
+    (bins 1 to hi − lo + 1), bin 0 counting the values below ``lo`` and the last those above
+    ``hi``: ``b`` clamped to [lo − 1, hi + 1] minus lo − 1, without a boolean-mask selection,
+    which costs more than the bins it saves."""
+    top_edge = min(hi + 1, (1 << 31) - 1)  # hi + 1 past int32 only for the last NaN pattern
+    return hi - lo + 3, lambda b, top: torch.clamp(b, lo - 1, top_edge, out=top).sub_(lo - 1)
 
-    Non-negative float32 values sort like their bit patterns, so a histogram of the top 16 bits
-    finds the bucket holding the k-th value and a second one over the low 16 bits inside that
-    bucket finds the value itself; memory stays at a few chunks whatever the tensor size, and
-    the base is read once per chunk for all inputs. The chunks are split into contiguous runs
-    counted side by side on the merge's worker threads (torch and ``preadv`` release the GIL).
-    With ``keep`` (one float32 tensor per input, shaped like the tensor) the first pass leaves
-    the task vectors there and the second counts them without reading the inputs again.
+
+def _in_window(hist: torch.Tensor, lo: int, k: int) -> int | None:
+    """The bit pattern of the k-th largest value from a window histogram (:func:`_window_index`
+    from ``lo``), or None when it lies outside the window."""
+    above = int(hist[-1])
+    inside = hist[1:-1]
+    if above >= k or above + int(inside.sum()) < k:
+        return None
+    return lo + _top_bucket(inside, k - above)[0]
+
+
+# One counting pass over the tensor where possible: a sample of its rows (1/16 of the elements,
+# at most _SAMPLE_ELEMS) places a window of _WINDOW_BINS bit patterns around the k-th largest
+# value, and a single histogram of that window finds it exactly; when the value falls outside the
+# window (the sample misled), the two-pass count runs as well. 256 Ki sampled values place the
+# k-th value's rank to ±0.08 % of the elements (one standard error at density 0.2); 2^17
+# patterns span 0.8–1.6 % of the value (an ulp is 2^-23 to 2^-24 of it), ±0.18–0.35 % of the
+# elements of a Gaussian task vector: 2.2–4.5 standard errors, a miss in at most ~3 % of tensors.
+# Tensors under _SAMPLED_MIN elements are counted in two passes straight away.
+_SAMPLED_MIN = 1 << 20
+_SAMPLE_ELEMS = 1 << 18
+_WINDOW_BINS = 1 << 17
+
+
+def _sample_windows(job: TensorJob, k: int) -> list[tuple[int, int]] | None:
+    """Per input, a window ``(lo, hi)`` of _WINDOW_BINS bit patterns centred on the k-th
+    largest |τ| of a sample (evenly spaced blocks of rows); None for a tensor too small to
+    sample."""
+    shape = job.info.shape
+    n = job.info.numel
+    if n < _SAMPLED_MIN or len(shape) == 0:
+        return None
+    row = n // shape[0]
+    rows = min(_SAMPLE_ELEMS, n // 16) // row
+    if rows < 16:  # too few rows to spread a sample over
+        return None
+    per = rows // 16
+    step = (shape[0] - per) // 15
+    size = per * row
+    samples = [job.reader.scratch(("ties-sample", j), 16 * size) for j in range(len(job.inputs))]
+    for i in range(16):  # on this thread: the blocks are too small to gain from the workers
+        picked = slice(i * step, i * step + per)
+        base = job.read_base_into(picked, job.buffer(0, picked))
+        for j, sample in enumerate(samples):
+            job.read_input_into(j, picked, sample[i * size : (i + 1) * size].view(base.shape)).sub_(base).abs_()
+    rank = max(1, round(k / n * 16 * size))  # the k-th largest's rank in the sample
+
+    def window(sample: torch.Tensor) -> tuple[int, int]:
+        high = torch.bincount(torch.bitwise_right_shift(sample.view(torch.int32), 16), minlength=1 << 15)
+        h, r_in = _top_bucket(high, rank)
+        # Within its bucket the value is placed by its rank there, as if the bucket's values
+        # were spread evenly (a bucket spans 1/128 of an octave): no second count of the sample.
+        mid = (h << 16) + int((1 << 16) * (1 - (r_in - 0.5) / int(high[h])))
+        lo = max(0, mid - _WINDOW_BINS // 2)
+        return lo, min(lo + _WINDOW_BINS - 1, (1 << 31) - 1)
+
+    return [window(sample) for sample in samples]
+
+
+def _two_pass(job: TensorJob, runs: list[list[slice | None]], k: int, first: Any, second: Any) -> list[int]:
+    """Bit patterns of the exact k-th largest per input in two counting passes: a histogram of
+    the top 16 bits finds the bucket holding the k-th value and one of the low 16 bits inside
+    that bucket the value itself (``first`` / ``second`` give each chunk's bit patterns)."""
+    n = len(job.inputs)
+    high = _count(job, runs, [1 << 15] * n, first, lambda j, b, top: torch.bitwise_right_shift(b, 16, out=top))
+    edges = [_top_bucket(h, k)[0] << 16 for h in high]
+    windows = [_window_index(e, e + 0xFFFF) for e in edges]
+    low = _count(job, runs, [w[0] for w in windows], second, lambda j, b, top: windows[j][1](b, top))
+    return [_in_window(h, e, k) for h, e in zip(low, edges)]  # type: ignore[misc]
+
+
+def _kth_largest(job: TensorJob, k: int, keep: list[torch.Tensor] | None = None) -> list[float]:
+    """Exact k-th largest |θⱼ − θ_base| of a tensor for every input j, by counting.
+
+    Non-negative float32 values sort like their bit patterns, so histograms of the patterns
+    find the k-th value; memory stays at a few chunks whatever the tensor size, and the base
+    is read once per chunk for all inputs. The chunks are split into contiguous runs counted
+    side by side on the merge's worker threads (torch and ``preadv`` release the GIL). With
+    ``keep`` (one float32 tensor per input, shaped like the tensor) the first pass leaves the
+    task vectors there and later passes count them without reading the inputs again.
     """
     runs = chunk_runs(job.chunks())
-    high = _count(job, runs, 1 << 15, lambda rows: _taus_and_bits(job, rows, keep),
-                  lambda j, b, top: torch.bitwise_right_shift(b, 16, out=top))
-    buckets = [_top_bucket(h, k) for h in high]
-    edges = [(hi << 16) - 1 for hi, _ in buckets]
-    # The low 16 bits of the values in bucket hi, as bins 1..65536 of b clamped to
-    # [lo − 1, lo + 65536] minus lo − 1 (the ends gather the values below and above the
-    # bucket): no boolean-mask selection, which costs more than the bins it saves.
-    low = _count(
-        job, runs, (1 << 16) + 2,
-        (lambda rows: _taus_and_bits(job, rows, None)) if keep is None else (lambda rows: _kept_bits(job, rows, keep)),
-        lambda j, b, top: torch.clamp(b, edges[j], min(edges[j] + (1 << 16) + 1, (1 << 31) - 1), out=top).sub_(edges[j]),
-    )
-    out = []
-    for lo, (hi, k_in) in zip(low, buckets):
-        lo_bucket, _ = _top_bucket(lo[1 : (1 << 16) + 1], k_in)
-        out.append(float(torch.tensor([(hi << 16) | lo_bucket], dtype=torch.int32).view(torch.float32)))
-    return out
+    read = lambda rows: _taus_and_bits(job, rows, keep)  # noqa: E731
+    again = (lambda rows: _taus_and_bits(job, rows, None)) if keep is None else (lambda rows: _kept_bits(job, rows, keep))
+    windows = _sample_windows(job, k)
+    found: list[int | None]
+    if windows is None:
+        found = _two_pass(job, runs, k, read, again)  # type: ignore[assignment]
+    else:
+        index = [_window_index(lo, hi) for lo, hi in windows]
+        hist = _count(job, runs, [i[0] for i in index], read, lambda j, b, top: index[j][1](b, top))
+        found = [_in_window(h, lo, k) for h, (lo, _) in zip(hist, windows)]
+        if any(f is None for f in found):
+            exact = _two_pass(job, runs, k, again, again)
+            found = [e if f is None else f for f, e in zip(found, exact)]
+    return [float(torch.tensor([b], dtype=torch.int32).view(torch.float32)) for b in found]
 
 
 @dataclass
 class _State:
     thresholds: list[float]  # keep |τⱼ| >= thresholds[j]
     taus: list[torch.Tensor] | None = None  # θⱼ − θ_base of the whole tensor, when prepare kept them
+    base_in_output: bool = False  # prepare left the base in the output's memory
+
+
+def _trim(tau: torch.Tensor, thr: float) -> torch.Tensor:
+    """τ with the entries below ``thr`` in magnitude set to +0, in place: one ``hardshrink``
+    (|x| > λ) at the float32 just below ``thr``, which is |x| ≥ thr; a 0/1 mask and a multiply
+    took 3.8× as long, a bool mask and ``masked_fill_`` 15×."""
+    if thr > 0:
+        torch.hardshrink(tau, float(np.nextafter(np.float32(thr), np.float32(0))), out=tau)
+    return tau
 
 
 @METHODS.register()
@@ -119,63 +222,56 @@ class Ties(MergeMethod):
         if k == 0:
             return _State([math.inf] * len(job.inputs))
         # Keep |τ| >= the k-th largest value (ties at the threshold are all kept). Where the
-        # budget allows, the counting pass keeps the task vectors for the second pass and for
-        # combine_into, which then read no input again.
+        # budget allows, the counting pass keeps the task vectors for any second pass and for
+        # combine_into, which then read no input again; it leaves the base in the output.
         keep = None
         if job.keep is not None and len(job.inputs) * 4 * n <= job.keep_bytes:
             keep = [job.keep(job.info.shape, torch.float32) for _ in job.inputs]
-        return _State(_kth_largest(job, k, keep), keep)
+        return _State(_kth_largest(job, k, keep), keep, base_in_output=job.output is not None)
 
     def combine(self, job, rows, xs, base, state):
         lam = float(job.param("lambda"))  # type: ignore[arg-type]
-        taus = []
-        for x, thr in zip(xs, state.thresholds):
-            tau = x.sub_(base)
-            if thr > 0:
-                tau.mul_(tau.abs().ge(thr).to(torch.float32))  # below the threshold → ±0
-            taus.append(tau)
+        taus = [_trim(x.sub_(base), thr) for x, thr in zip(xs, state.thresholds)]
         elected = torch.sign(sum(taus))
-        num = torch.zeros_like(base)
-        cnt = torch.zeros_like(base)
+        num = cnt = None
         for tau in taus:
             agree = (tau * elected > 0).to(torch.float32)  # nonzero and of the elected sign
-            num.addcmul_(tau, agree)
-            cnt.add_(agree)
+            num = tau * agree if num is None else num.addcmul_(tau, agree)
+            cnt = agree if cnt is None else cnt.add_(agree)
         return base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
 
     def combine_into(self, job, rows, state, out):
         # combine's operations in combine's order, on reused buffers and the output's memory.
         lam = float(job.param("lambda"))  # type: ignore[arg-type]
         n = len(job.inputs)
-        base = job.read_base_into(rows, out)
-        tmp = job.buffer(n + 1, rows)
+        base = out if state.base_in_output else job.read_base_into(rows, out)
         taus = []
         for j, thr in enumerate(state.thresholds):
             if state.taus is not None:  # kept by prepare: the same values, nothing read
                 tau = state.taus[j] if rows is None else state.taus[j][rows]
             else:
                 tau = job.read_input_into(j, rows, job.buffer(1 + j, rows)).sub_(base)
-            if thr > 0:
-                # A float 0/1 mask and a multiply: a bool mask and masked_fill_ took 15× as long
-                # on CPU. Trimmed entries become ±0, which only ever meet "τ · sign > 0" (false)
-                # and additions to nonzero or +0 sums, so the merge is bit for bit the same.
-                tau.mul_(torch.ge(torch.abs(tau, out=tmp), thr, out=tmp))
-            taus.append(tau)
+            taus.append(_trim(tau, thr))
         # sign(Σ τ̂): the sum's zeros may differ in sign from Python's sum(); sign(±0) only
         # meets "τ · sign > 0" below, which is false for both.
         elected = job.buffer(n + 2, rows)
         if n == 1:
-            elected.copy_(taus[0])
+            torch.sign(taus[0], out=elected)
         else:  # taus[0] + taus[1] in one kernel: the same sum as a copy and an add
             torch.add(taus[0], taus[1], out=elected)
-        for tau in taus[2:]:
-            elected.add_(tau)
-        torch.sign(elected, out=elected)
-        num = job.buffer(n + 3, rows).zero_()
-        cnt = job.buffer(n + 4, rows).zero_()
+            for tau in taus[2:]:
+                elected.add_(tau)
+            torch.sign(elected, out=elected)
+        tmp = job.buffer(n + 1, rows)
+        num = job.buffer(n + 3, rows)
+        cnt = job.buffer(n + 4, rows)
         agree = job.buffer(n + 5, rows)
-        for tau in taus:
-            torch.gt(torch.mul(tau, elected, out=tmp), 0, out=agree)  # nonzero and of the elected sign, as 1.0 / 0.0
-            num.addcmul_(tau, agree)
-            cnt.add_(agree)
+        for j, tau in enumerate(taus):
+            # nonzero and of the elected sign, as 1.0 / 0.0; the first input's straight into cnt
+            torch.gt(torch.mul(tau, elected, out=tmp), 0, out=cnt if j == 0 else agree)
+            if j == 0:
+                torch.mul(tau, cnt, out=num)
+            else:
+                num.addcmul_(tau, agree)
+                cnt.add_(agree)
         base.add_(num.div_(cnt.clamp_min_(1.0)), alpha=lam)
