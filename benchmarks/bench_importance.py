@@ -1,8 +1,9 @@
 """Importance throughput: batch Fisher vs plain forward + backward, per-sample Fisher vs batch Fisher.
 
 Two ratios per model, each of two sides timed back to back in this one process, interleaved
-(A B, then B A, ...), ``--rounds`` rounds; a ratio is reported as the minimum and the median of
-the per-round ratios (the goal is judged on the minimum), with each side's median time:
+(A B, then B A, ...), ``--rounds`` rounds of about a second each (as many calls of each side,
+alternating, as fill it: ``ROUND_SECONDS``); a ratio is reported as the minimum and the median
+of the per-round ratios (the goal is judged on the minimum), with each side's median time per call:
 
 1. batch Fisher ÷ plain: ``estimate_importance(granularity="batch")`` samples/s over a plain
    ``model.zero_grad()`` + ``loss_fn(model, b).backward()`` loop on the same batches. Goal ≥ 0.9.
@@ -48,23 +49,39 @@ DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
 SECTION = "## Importance throughput"
 
 
-def rounds(fa, fb, n: int) -> tuple[list[float], list[float], list[float], list[float]]:
-    """Wall and CPU seconds of fa and fb per round, interleaved A B / B A; one warm-up call of each first.
+# A round is as many back-to-back calls of each side, alternating A B B A ..., as last about this
+# long: the machine's speed drifts by 10 % and more over a few seconds, and a round of one call
+# each (70 ms on the built-in policy) measured that drift as much as the code.
+ROUND_SECONDS = 1.0
 
-    CPU time (this process, all threads) is the steadier figure on a shared machine: it does not
-    count the time the process waits for a core, only (mostly) what the work itself costs.
+
+def rounds(fa, fb, n: int) -> tuple[list[float], list[float], list[float], list[float], int]:
+    """Wall and CPU seconds per call of fa and fb in each of ``n`` rounds; a warm-up call of each first.
+
+    Each round makes ``calls`` calls of each side, alternating (A B, B A, ...), with ``calls``
+    chosen from the warm-up so that a round lasts about ROUND_SECONDS; a round's figure for a
+    side is its calls' mean. CPU time (this process, all threads) is the steadier figure on a
+    shared machine: it does not count the time the process waits for a core, only (mostly)
+    what the work itself costs. Also returns ``calls``.
     """
+    t0 = time.perf_counter()
     fa()
     fb()
+    calls = max(1, round(ROUND_SECONDS / max(1e-6, time.perf_counter() - t0)))
     ta, tb, ca, cb = [], [], [], []
     for r in range(n):
-        for f, out, cpu in ((fa, ta, ca), (fb, tb, cb)) if r % 2 == 0 else ((fb, tb, cb), (fa, ta, ca)):
-            c0 = time.process_time()
-            t0 = time.perf_counter()
-            f()
-            out.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-    return ta, tb, ca, cb
+        sums = {"a": [0.0, 0.0], "b": [0.0, 0.0]}
+        for i in range(calls):
+            for side in ("a", "b") if (r + i) % 2 == 0 else ("b", "a"):
+                c0 = time.process_time()
+                t0 = time.perf_counter()
+                (fa if side == "a" else fb)()
+                sums[side][0] += time.perf_counter() - t0
+                sums[side][1] += time.process_time() - c0
+        for side, wall, cpu in (("a", ta, ca), ("b", tb, cb)):
+            wall.append(sums[side][0] / calls)
+            cpu.append(sums[side][1] / calls)
+    return ta, tb, ca, cb, calls
 
 
 def ratio_stats(t_base: list[float], t_ours: list[float]) -> dict:
@@ -94,13 +111,13 @@ def bench(name: str, n_batches: int, n_rounds: int, vmap_samples: int) -> dict:
         estimate_importance(model, loss_fn, batches, granularity="sample")
 
     out = {"model": name, "params": n_params(model), "batches": n_batches, "samples": samples}
-    ta, tb, ca, cb = rounds(plain, batch_fisher, n_rounds)
+    ta, tb, ca, cb, out["calls_per_round"] = rounds(plain, batch_fisher, n_rounds)
     out["batch_vs_plain"], out["batch_vs_plain_cpu"], out["batch_vs_plain_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
     # The noise floor: the same plain loop against itself, interleaved the same way. Its minimum
     # is how far below 1 a ratio of two equal costs falls on this machine by chance.
-    ta, tb, ca, cb = rounds(plain, plain, n_rounds)
+    ta, tb, ca, cb, _ = rounds(plain, plain, n_rounds)
     out["plain_vs_plain"], out["plain_vs_plain_cpu"] = ratio_stats(ta, tb), ratio_stats(ca, cb)
-    ta, tb, ca, cb = rounds(batch_fisher, sample_fisher, n_rounds)
+    ta, tb, ca, cb, _ = rounds(batch_fisher, sample_fisher, n_rounds)
     out["sample_vs_batch"], out["sample_vs_batch_cpu"], out["sample_vs_batch_rounds"] = ratio_stats(ta, tb), ratio_stats(ca, cb), [ta, tb]
     # Exactness on these batches: the hooks against vmap, on the first few samples.
     few = [{k: v[:vmap_samples] for k, v in batches[0].items()}] if isinstance(batches[0], dict) else [batches[0][:vmap_samples]]
@@ -131,8 +148,11 @@ def render(res: dict) -> str:
     L.append(f"`{res['cmd']}`, {res['date']}, {res['wall_s']:.0f} s. Machine: {res['nproc']} CPUs ({res['cpu']}), Linux {res['linux']}; "
              f"Python {res['python']}, torch {res['torch']}, {res['threads']} intra-op thread(s). Load average {res['load_start']} at the start "
              f"and {res['load_end']} at the end (the machine is shared by other jobs). Each ratio's two sides were timed back to back in one "
-             f"process, interleaved (A B, then B A), {res['rounds']} rounds after a warm-up call of each; a ratio is the minimum / the median "
-             "of the per-round throughput ratios (the goal is judged on the minimum); times are the medians of the rounds.")
+             f"process, interleaved, {res['rounds']} rounds after a warm-up call of each; a round is as many calls of each side, alternating "
+             f"(A B, B A, ...), as last about {res.get('round_seconds', 1.0):g} s ("
+             + ", ".join(f"{r['model']}: {r.get('calls_per_round', 1)} calls of each side" for r in res["models"])
+             + " for batch ÷ plain), and a side's figure for the round is its calls' mean; a ratio is the minimum / the median "
+             "of the per-round throughput ratios (the goal is judged on the minimum); times are the medians of the rounds, per call.")
     L.append("")
     L.append("| model | params | batches of 64 | plain fwd+bwd | batch Fisher | batch ÷ plain, min / median | goal ≥ 0.9 | per-sample Fisher (hooks) | per-sample ÷ batch, min / median | goal ≥ 0.3 (21M) |")
     L.append("|---|---:|---:|---:|---:|---:|---|---:|---:|---|")
@@ -221,7 +241,7 @@ def main() -> None:
     t0 = time.perf_counter()
     res = {"date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "load_start": loadavg(), "cpu": cpu_model(),
            "nproc": os.cpu_count(), "linux": platform.release(), "python": platform.python_version(), "torch": torch.__version__,
-           "threads": args.threads, "rounds": args.rounds,
+           "threads": args.threads, "rounds": args.rounds, "round_seconds": ROUND_SECONDS,
            "cmd": "python benchmarks/bench_importance.py" + (" --quick" if args.quick else "") + (f" --rounds {args.rounds}" if args.rounds != 7 else "")
            + (f" --threads {args.threads}" if args.threads != 1 else "") + (f" --batches {args.batches}" if args.batches != 50 else ""), "models": []}
     nb = args.batches

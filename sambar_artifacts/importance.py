@@ -193,6 +193,8 @@ def _batch_fisher(
                     torch._foreach_addcmul_(accs, grads, grads)  # add_squares' call, without its per-batch lists
                 else:
                     add_squares(acc, [(k, g if g.dtype == torch.float32 else g.float()) for k, g in zip(names, grads) if g is not None], fresh)
+                # Freed before the next batch's backward, which then gets the same (cached) memory.
+                del grads
             count += 1
             if progress is not None:
                 progress(i + 1)
