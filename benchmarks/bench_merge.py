@@ -329,7 +329,9 @@ NOTES = """How a merge reads, computes and writes (`sambar_artifacts/merge/strea
   the threshold (|x| > λ is |x| ≥ threshold): 0.23 ns per element against 0.88 for a 0/1 mask
   and a multiply, and 3.9 for `masked_fill_` with a bool mask (bool kernels are not vectorized on
   this CPU build). Trimmed entries are +0 where the mask made them ±0; the sign of a zero only
-  ever meets "τ · sign > 0" (false either way) or a base of −0.
+  ever meets "τ · sign > 0" (false either way) or a base of −0. Against 210a81f (every tensor
+  counted twice, mask trimming), in separate processes run alternately, each timing a copy and
+  then `ties` twice: `ties` ÷ copy 3.12–3.28 against 3.46–4.08, CPU 6.2–6.4 s against 7.3–8.0 s.
 
 What a merge costs beyond a copy: it reads 2–3 inputs per output byte (`copyfile` moves bytes
 inside the kernel), computes in float32, hashes every byte it writes (sha256, about 1 s of a core
