@@ -211,9 +211,14 @@ NOTES = [
     "80 µs of a 3 ms batch (at the load of this run). Fewer, larger kernels did not help there: concatenating the gradients into one flat "
     "buffer for a single `addcmul_` measured 190-230 µs a batch against 76-104 µs for the foreach call.",
     "**Reading the minimum.** A side's own rounds range widely on this 2-core VM even when it is otherwise idle "
-    "(per-round seconds below: the allocator's and the kernel's state, first touch of memory), so the minimum of the "
-    "per-round ratios measures chance as much as the code: the noise-floor table gives the minimum of the same loop "
-    "against itself. A goal of ≥ 0.9 on the minimum can only be read as met when the floor is well above 0.9.",
+    "(per-round seconds below), so the minimum of the per-round ratios measures chance as much as the code: the "
+    "noise-floor table gives the minimum of the same loop against itself. Rounds of one call each (70 ms on the built-in "
+    "policy, as before this run's script) gave a floor of 0.73-0.77 there; rounds of about a second, alternating calls, "
+    "0.93-0.97. The 21M model's calls take 5-6 s each, one per side per round, and its floor stays near 0.9. A goal of "
+    "≥ 0.9 on the minimum can only be read as met when the floor is well above 0.9. What the batch Fisher costs beyond "
+    "the plain loop on the built-in policy, in one process over 40 alternations of each (sums): "
+    "`torch.autograd.grad` alone is 3.5-5 % faster than `zero_grad` + `.backward()`, the squares (`_foreach_addcmul_`, "
+    "50 µs a batch) cost about as much, and `estimate_importance` as a whole measured 0.96-0.97 of the plain loop.",
     "**Per-sample Fisher.** One forward and one backward of the whole batch (`sambar_artifacts/_persample.py`): forward hooks "
     "keep each Linear / Conv1d / Conv2d / Embedding / LayerNorm / GroupNorm call's input and output, and `torch.autograd.grad` "
     "of the loss with respect to those outputs gives each sample's output gradient δᵢ (weight gradients are not computed). "
