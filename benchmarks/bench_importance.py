@@ -20,6 +20,7 @@ pre-LayerNorm residual blocks, GELU, 101M parameters); batches of 64. Threads: `
 
     python benchmarks/bench_importance.py --quick                # built-in policy and the 21M MLP
     python benchmarks/bench_importance.py --quick --write-docs   # also write docs/benchmarks-sambar.md's section
+    python benchmarks/bench_importance.py --from-results docs/bench_importance_batch.json --write-docs   # re-render
 """
 
 from __future__ import annotations
@@ -167,6 +168,16 @@ def render(res: dict) -> str:
              "for a core on this shared machine):")
     L.append("")
     _ratio_pairs(L, res["models"], "batch ÷ plain, CPU time", "batch_vs_plain_cpu", "per-sample ÷ batch, CPU time", "sample_vs_batch_cpu")
+    if all("batch_vs_plain_rounds" in r and "sample_vs_batch_rounds" in r for r in res["models"]):
+        L.append("Each side's fastest round against the other's (the least disturbed estimate of what each costs, as `timeit` "
+                 "reports; for information, the goal is judged on the minimum of the per-round ratios above):")
+        L.append("")
+        L.append("| model | batch ÷ plain, fastest rounds | per-sample ÷ batch, fastest rounds |")
+        L.append("|---|---:|---:|")
+        for r in res["models"]:
+            (pa, pb), (sa, sb) = r["batch_vs_plain_rounds"], r["sample_vs_batch_rounds"]
+            L.append(f"| {r['model']} | {min(pa) / min(pb):.2f} | {min(sa) / min(sb):.2f} |")
+        L.append("")
     if all("plain_vs_plain" in r for r in res["models"]):
         L.append("The noise floor: the plain loop timed against itself, interleaved the same way (two equal costs; a minimum "
                  "below 1 is chance):")
@@ -241,7 +252,14 @@ def main() -> None:
                     help="N_B, batches per importance estimate (default 50, the CLI's --fisher-batches default; the 100M model gets a tenth)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--write-docs", action="store_true")
+    ap.add_argument("--from-results", type=Path, help="render a --json file of an earlier run instead of measuring")
     args = ap.parse_args()
+    if args.from_results:
+        text = render(json.loads(args.from_results.read_text()))
+        print(SECTION + "\n\n" + text)
+        if args.write_docs:
+            write_section(DOC_PATH, SECTION, text)
+        return
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     res = {"date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "load_start": loadavg(), "cpu": cpu_model(),
