@@ -219,8 +219,9 @@ NOTES = [
     "per-batch check is a sync per batch). What remains beyond plain fwd+bwd: fixed costs per call (the accumulators' "
     "first-touch page faults and the final pass), which N_B batches share (measured at N_B = 50, the CLI's default), "
     "and on the built-in policy the per-batch `_foreach_addcmul_` itself: 8 small tensors, 8 kernel launches, about "
-    "80 µs of a 3 ms batch (at the load of this run). Fewer, larger kernels did not help there: concatenating the gradients into one flat "
-    "buffer for a single `addcmul_` measured 190-230 µs a batch against 76-104 µs for the foreach call.",
+    "50 µs of a 1.15 ms batch (quiet machine; 76-104 µs of 3 ms under load). Fewer, larger kernels did not help there: "
+    "concatenating the gradients into one flat buffer for a single `addcmul_` measured 92 µs a batch against 55 µs for the "
+    "foreach call (190-230 against 76-104 under load), and squaring in per-parameter backward hooks cost more than the foreach.",
     "**Reading the minimum.** A side's own rounds range widely on this 2-core VM even when it is otherwise idle "
     "(per-round seconds below), so the minimum of the per-round ratios measures chance as much as the code: the "
     "noise-floor table gives the minimum of the same loop against itself. Rounds of one call each (70 ms on the built-in "
