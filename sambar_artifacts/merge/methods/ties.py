@@ -124,7 +124,9 @@ def _sample_windows(job: TensorJob, k: int) -> list[tuple[int, int]] | None:
     step = (shape[0] - per) // 15
     size = per * row
     samples = [job.reader.scratch(("ties-sample", j), 16 * size) for j in range(len(job.inputs))]
-    for i in range(16):  # on this thread: the blocks are too small to gain from the workers
+    # |τ| of each block straight into the sample, not through _taus_and_bits' buffers and a copy
+    # (a third more time); on this thread: the blocks are too small to gain from the workers.
+    for i in range(16):
         picked = slice(i * step, i * step + per)
         base = job.read_base_into(picked, job.buffer(0, picked))
         for j, sample in enumerate(samples):
