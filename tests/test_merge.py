@@ -224,20 +224,28 @@ def test_kth_largest_from_a_sampled_window_is_exact(window, monkeypatch, tmp_pat
     assert (not passes) if window == "hit" else len(passes) >= 4
 
 
-@pytest.mark.parametrize("window_bins", [1 << 17, 1])
-def test_ties_merge_with_sampled_windows_gives_the_same_bits(window_bins, monkeypatch, tmp_path):
+@pytest.mark.parametrize("window", ["hit", "miss"])
+def test_ties_merge_with_sampled_windows_gives_the_same_bits(window, monkeypatch, tmp_path):
     import sambar_artifacts.merge.methods.ties as ties
 
     g = torch.Generator().manual_seed(6)
     base = {"w": torch.randn(640, 11, generator=g), "v": torch.randn(101, generator=g)}
     b0 = Bundle.create(base, policy=POLICY, tasks=[task_entry("t0", "t0", "pretrain")])
     b0.save(tmp_path / "P")
-    for name in "AB":
+    row = torch.randn(11, generator=g)
+    for i, name in enumerate("AB"):
         sd = {k: v + torch.randn(v.shape, generator=g) for k, v in base.items()}
+        if window == "hit":  # every row of w's task vector holds the same values: the sample is exact
+            sd["w"] = base["w"] + torch.stack([row[torch.randperm(11, generator=g)] for _ in range(640)]) * (i + 1)
         b0.derive(operation={"kind": "finetune"}, weights=sd, new_tasks=[task_entry(name, name)]).save(tmp_path / name)
     monkeypatch.setattr(merge_stream, "CHUNK_ELEMS", 64)
-    monkeypatch.setattr(ties, "_WINDOW_BINS", window_bins)  # 1: the window all but always misses
+    if window == "miss":
+        monkeypatch.setattr(ties, "_WINDOW_BINS", 1)  # one bit pattern: the sample's guess is all but never it
     cfg = MergeConfig("ties", (str(tmp_path / "A"), str(tmp_path / "B")), base=str(tmp_path / "P"), parameters={"density": 0.3})
+    sampled, passes = [], []
+    real_sample, real_two = ties._sample_windows, ties._two_pass
+    monkeypatch.setattr(ties, "_sample_windows", lambda job, k: (lambda w: (w is not None and sampled.append(job.name)) or w)(real_sample(job, k)))
+    monkeypatch.setattr(ties, "_two_pass", lambda job, *a: passes.append(job.name) or real_two(job, *a))
     results = {}
     for sampled_min, budget in ((1 << 40, 0), (1000, 0), (1000, 1 << 30)):  # two passes; sampled; sampled, task vectors kept
         monkeypatch.setattr(ties, "_SAMPLED_MIN", sampled_min)
@@ -245,6 +253,9 @@ def test_ties_merge_with_sampled_windows_gives_the_same_bits(window_bins, monkey
         weights._largest = budget
         results[sampled_min, budget] = {name: weights[name].clone() for name in weights}
     assert set(results[1 << 40, 0]) == {"w", "v"}
+    assert sampled == ["w", "w"]  # the sampled runs' large tensor; "v" is under _SAMPLED_MIN
+    # two passes: both tensors without sampling, "v" in each sampled run, and "w" again on a miss
+    assert passes.count("v") == 3 and passes.count("w") == (1 if window == "hit" else 3)
     for key in ((1000, 0), (1000, 1 << 30)):
         for name, t in results[1 << 40, 0].items():
             assert torch.equal(t.view(torch.int32), results[key][name].view(torch.int32)), (key, name)
