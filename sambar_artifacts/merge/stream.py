@@ -258,12 +258,12 @@ class ChunkReader:
 
     Files are opened on first use and stay open until :meth:`close` (or until the reader is
     garbage collected), so a merge opens each input file once. Threads may read through one
-    reader at once, each with scratch keys of its own.
+    reader at once; each gets scratch buffers of its own.
     """
 
     def __init__(self) -> None:
         self._files: dict[Path, _File] = {}
-        self._buffers: dict[tuple[Any, torch.dtype], torch.Tensor] = {}
+        self._buffers: dict[tuple[Any, torch.dtype, int], torch.Tensor] = {}
         self._lock = threading.Lock()
         self._finalizer = weakref.finalize(self, _close_all, self._files)
 
@@ -273,13 +273,15 @@ class ChunkReader:
         self._buffers.clear()
 
     def scratch(self, key: Any, numel: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """A flat buffer of at least ``numel`` elements, the same one for the same ``key`` until
-        :meth:`trim`: reused from chunk to chunk and tensor to tensor, so that its pages are
-        faulted in (zeroed by the kernel) once per merge rather than once per tensor."""
+        """A flat buffer of at least ``numel`` elements, the same one for the same ``key`` and
+        thread until :meth:`trim`: reused from chunk to chunk and tensor to tensor, so that its
+        pages are faulted in (zeroed by the kernel) once per merge rather than once per tensor.
+        Per thread, because a tensor's chunks may be computed side by side (:func:`for_chunks`)."""
+        k = (key, dtype, threading.get_ident())
         with self._lock:
-            buf = self._buffers.get((key, dtype))
+            buf = self._buffers.get(k)
             if buf is None or buf.numel() < numel:
-                buf = self._buffers[(key, dtype)] = torch.empty(max(numel, CHUNK_ELEMS), dtype=dtype)
+                buf = self._buffers[k] = torch.empty(max(numel, CHUNK_ELEMS), dtype=dtype)
         return buf[:numel]
 
     def trim(self) -> None:
@@ -309,7 +311,7 @@ class ChunkReader:
         if _torch_dtype(src_dtype) == out.dtype:
             f.read_into(name, first * row_bytes, out)
             return out
-        raw = self.scratch(("staging", threading.get_ident()), out.numel(), _torch_dtype(src_dtype))
+        raw = self.scratch("staging", out.numel(), _torch_dtype(src_dtype))
         f.read_into(name, first * row_bytes, raw)
         return out.copy_(raw.view(out.shape))
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -152,7 +151,7 @@ class MergedImportance(_Computed):
         chunks = _chunks(info.shape)
 
         def buffer(key: str, shape: tuple[int, ...]) -> torch.Tensor:
-            return self._reader.scratch((key, threading.get_ident()), math.prod(shape)).view(shape)
+            return self._reader.scratch(key, math.prod(shape)).view(shape)
 
         subtracted = any(t.sign < 0 for t in self._terms)
         assert any(t.sign > 0 for t in self._terms)

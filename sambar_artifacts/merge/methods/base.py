@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -61,8 +60,7 @@ class TensorJob:
         """Scratch buffer number ``slot``, shaped like chunk ``rows`` (the same memory for the
         next chunk and, through the reader, the next tensor)."""
         shape = self.shape_of(rows)
-        # Per thread: chunks of a tensor may be computed side by side (stream.for_chunks).
-        return self.reader.scratch(("job", slot, threading.get_ident()), math.prod(shape), dtype).view(shape)
+        return self.reader.scratch(("job", slot), math.prod(shape), dtype).view(shape)
 
     def read_inputs(self, rows: slice | None) -> list[torch.Tensor]:
         return [self.reader.read(t, self.name, rows) for t in self.inputs]

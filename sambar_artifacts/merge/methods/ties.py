@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,7 +61,7 @@ def _count(job: TensorJob, runs: list[list[slice | None]], bins: list[int], bits
         for g in range(0, len(run), group):
             chunks = run[g : g + group]
             sizes = [math.prod(job.shape_of(rows)) for rows in chunks]
-            tops = [job.reader.scratch(("ties-count", j, threading.get_ident()), sum(sizes), torch.int32) for j in range(n)]
+            tops = [job.reader.scratch(("ties-count", j), sum(sizes), torch.int32) for j in range(n)]
             at = 0
             for rows, size in zip(chunks, sizes):
                 for j, b in enumerate(bits(rows)):
