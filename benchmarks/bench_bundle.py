@@ -559,10 +559,10 @@ How to read it:
   there (a writer thread), so the kernel neither copies them into the page cache nor allocates
   and tracks a page per 4 KiB, which is where the raw write's CPU time goes (CPU rows; the raw
   write is the plain buffered `write`+`fsync` the goal names). A thread of each file's own
-  hashes the source bytes it is handed by reference (hashlib releases the GIL), and the writer
-  never waits for it; tensors already in memory or mapped from files are held until hashed,
-  computed ones (merges) under a 64 MB budget past which the writer waits for the hashers
-  (a direct write leaves nothing in the page cache to read back). The weights' hasher is still
+  hashes the source bytes it is handed by reference (hashlib releases the GIL). Tensors already
+  in memory or mapped from files (this bundle) are held until hashed, and the writer never waits
+  for the hasher; computed ones (merges) are held up to a 64 MB budget, past which the writer
+  waits for the hashers (a direct write leaves nothing in the page cache to read back). The weights' hasher is still
   working while the importance file is written, so the two files hash on two cores; each
   hashing thread then fsyncs its file. The page-cache row is the save as it was before (writes
   through the page cache, a `sync_file_range` writeback hint every 16 MB).
