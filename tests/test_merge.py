@@ -220,7 +220,7 @@ def test_kth_largest_from_a_sampled_window_is_exact(window, monkeypatch, tmp_pat
     assert ties._sample_windows(job, 100) is not None
     for k in (1, 2, 100, 1000, rows * cols):
         assert _kth_largest(job, k) == [float(t.topk(k).values[-1]) for t in taus], k
-    # a hit counts once; a miss counts twice more
+    # a hit needs no two-pass count; a miss (all but every k here) runs one after the window's
     assert (not passes) if window == "hit" else len(passes) >= 4
 
 
