@@ -48,9 +48,9 @@ def import_checkpoint(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
 ) -> None:
     """Turn the checkpoint of `lerobot-train --optimizer.type=sambar` into the child bundle (Ω̄ by eq. 11)."""
-    from sambar_artifacts.policies.lerobot import import_training_checkpoint
+    from sambar_artifacts.stage import import_lerobot_checkpoint
 
-    child, notes = import_training_checkpoint(
+    child, notes = import_lerobot_checkpoint(
         checkpoint, parent, importance, task=task, out=out, instruction=instruction, allow_repeat=allow_repeat, overwrite=overwrite
     )
     for note in notes:

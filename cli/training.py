@@ -113,9 +113,11 @@ def finetune(
     method_params: dict | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
-    from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step, finetune as run_finetune, plan_finetune
+    from sambar_artifacts.atomic import output_lock
+    from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step
     from sambar_artifacts.methods import get_method_class
     from sambar_artifacts.params import split_known
+    from sambar_artifacts.stage import StageRequest, prepare_stage, run_stage
 
     # Every argument is checked before anything is drawn or trained.
     check_log_to(log_to)
@@ -126,29 +128,33 @@ def finetune(
         fisher_batches=fisher_batches, granularity=granularity, estimator=estimator, checkpoint_every=checkpoint_every,
         device=device, precision=precision, grad_accum=grad_accum, num_workers=num_workers,
     )
-    kwargs = dict(task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
-                  allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
-                  trust_remote_code=trust_remote_code)
+    request = StageRequest(bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
+                           allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
+                           trust_remote_code=trust_remote_code, strategy=strategy)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
-    if strategy == "none" or dry_run:  # a torchrun job runs the same checks on every rank itself
-        plan = plan_finetune(bundle, data, **kwargs)
-        if dry_run:
-            import yaml
+    if dry_run:
+        import yaml
 
-            if main:
-                console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
-                typer.echo(yaml.safe_dump(plan if strategy == "none" else {**plan, "strategy": strategy}, sort_keys=False, allow_unicode=True).rstrip())
-            return
-    logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
+        plan = prepare_stage(request).plan()
+        if main:
+            console.print("[bold]dry run[/]: every check passed; nothing trained or written", highlight=False)
+            typer.echo(yaml.safe_dump(plan if strategy == "none" else {**plan, "strategy": strategy}, sort_keys=False, allow_unicode=True).rstrip())
+        return
     ckpt = checkpoint_path(out)
-
-    def report(step: int, total: int, metrics: dict) -> None:
-        bar(step, total, metrics)
-        logger(step, total, metrics)
-
     try:
-        with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
-            child = run_finetune(bundle, data, **kwargs, progress=report, strategy=strategy)
+        with output_lock(out):  # before any work: a second writer to OUT is refused at once
+            prepared = prepare_stage(request)  # loads the parent and hashes the demos, once
+            logger = MetricsLogger(log_to, out, {**ctx.params, "method_params": params}, every=cfg.log_every)
+
+            def report(step: int, total: int, metrics: dict) -> None:
+                bar(step, total, metrics)
+                logger(step, total, metrics)
+
+            try:
+                with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
+                    child = run_stage(prepared, progress=report)
+            finally:
+                logger.close()
     except KeyboardInterrupt:
         at = checkpoint_step(ckpt)
         if at is None:
@@ -156,8 +162,6 @@ def finetune(
         else:
             hint = f"checkpoint {ckpt} is at step {at} of {steps}; resume with:\n  {_resume_command()}"
         raise fail(f"interrupted; {hint}", 130) from None
-    finally:
-        logger.close()
     if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
         return
     saved = save_resolved_config(out.parent / f"{out.name}.config.yaml", {**ctx.params, "method_params": params})

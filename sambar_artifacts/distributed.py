@@ -40,13 +40,10 @@ gloo on CPU. The results equal one process's to float32 rounding (tests/test_dis
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import datetime
 import json
 import math
 import os
-import shutil
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,11 +54,20 @@ import torch.distributed as dist
 from torch import nn
 
 from .atomic import atomic_dir
+from .bundle import Bundle
+from .data import DemoSet, load_demos
 from .errors import TrainingError
 from .importance import _batch_fisher, _sample_fisher
+from .methods import Method
+from .policies import FrameBatches, PolicyFamily, check_demos_fit, load_policy, threads_for
+from .training.checkpoint import fingerprint_differences, fingerprint_fields
+from .training.config import TrainConfig
+from .training.importance import importance_losses, provenance
+from .training.layout import PRECISIONS, STRATEGIES, Layout, check_strategy
+from .training.sampler import Sampler, importance_batches
 
-STRATEGIES = ("none", "ddp", "fsdp")
-PRECISIONS = ("fp32", "bf16")
+__all__ = ["PRECISIONS", "STRATEGIES", "DistEnv", "DistLayout", "check_strategy", "fisher_distributed", "full_state_on_main", "gather_to_main",
+           "importance_replicated", "importance_sharded", "init", "inner", "rank_batches", "rank_slice", "shard_like", "shutdown", "split_batch", "wrap"]
 _CKPT_FORMAT = "sambar-dcp-1"
 _CKPT_JSON = "state.json"
 _CKPT_SHARDS = "shards"
@@ -106,14 +112,6 @@ class DistEnv:
     def record(self) -> dict[str, Any]:
         """What the bundle's provenance records about the run."""
         return {"strategy": self.strategy, "world_size": self.world_size, "nnodes": self.nnodes, "backend": self.backend, "precision": self.precision}
-
-
-def check_strategy(strategy: str, precision: str = "fp32") -> None:
-    """Refuse an unknown strategy or precision with a one-line error."""
-    if strategy not in STRATEGIES:
-        raise TrainingError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-    if precision not in PRECISIONS:
-        raise TrainingError(f"precision must be one of {PRECISIONS}, got {precision!r}")
 
 
 def init(strategy: str, precision: str = "fp32", timeout_s: float = 600.0) -> DistEnv:
@@ -390,14 +388,26 @@ def _global_loss(scaled_loss: torch.Tensor, env: DistEnv) -> float:
     return float(t) / env.world_size
 
 
-def task_importance(family: Any, model: nn.Module, data: Mapping[str, torch.Tensor], cfg: Any, env: DistEnv) -> dict[str, torch.Tensor]:
+def task_importance(family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig, env: DistEnv) -> dict[str, torch.Tensor]:
     """Ωᵢ on a whole replica (any strategy; the FSDP batch path is :func:`importance_sharded`)."""
-    from .finetune import importance_batches, importance_losses, threads_for
-
     model.to(env.device).train()
     with threads_for(model, cfg.threads):
         loss, per_sample, sample_method = importance_losses(family, cfg, seed_offset=env.rank)
         return importance_replicated(model, loss, importance_batches(data, cfg), env, cfg.granularity, sample_method=sample_method, per_sample_loss_fn=per_sample)
+
+
+def _is_fsdp(model: nn.Module) -> bool:
+    from torch.distributed.fsdp import FSDPModule
+
+    return isinstance(model, FSDPModule)
+
+
+def _fisher_on_wrapped(family: PolicyFamily, wrapped: nn.Module, data: FrameBatches, cfg: TrainConfig, env: DistEnv) -> dict[str, torch.Tensor]:
+    """Ω on the FSDP2-sharded model, sharded like its parameters (each minibatch split across the ranks)."""
+    wrapped.train()
+    loss, _, _ = importance_losses(family, cfg, seed_offset=env.rank)
+    with threads_for(wrapped, cfg.threads):
+        return importance_sharded(wrapped, loss, importance_batches(data, cfg), env)
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -420,7 +430,7 @@ def _tensor_state(model: nn.Module, opt: torch.optim.Optimizer, method: Any) -> 
     return state, osd["param_groups"]
 
 
-def save_checkpoint(path: Path, step: int, fingerprint: str, model: nn.Module, opt: torch.optim.Optimizer, method: Any, generator: torch.Generator, metrics_lines: int, env: DistEnv) -> None:
+def save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Any, generator: torch.Generator, metrics_lines: int, env: DistEnv) -> None:
     """A sharded DCP checkpoint of {model, optimizer, method state} plus scalars, replacing ``path`` atomically.
 
     Every rank writes its shards into a hidden sibling directory; rank 0 renames it into place
@@ -429,13 +439,14 @@ def save_checkpoint(path: Path, step: int, fingerprint: str, model: nn.Module, o
     import torch.distributed.checkpoint as dcp
 
     state, groups = _tensor_state(model, opt, method)
+    fields, digest = fingerprint_fields(fingerprint)
     ctx = atomic_dir(path, overwrite=True, what="checkpoint") if env.is_main else contextlib.nullcontext(None)
     with ctx as tmp:
         where = Path(_broadcast_str(str(tmp) if tmp is not None else None, env))
         dcp.save(state, storage_writer=dcp.HuggingFaceStorageWriter(str(where / _CKPT_SHARDS), save_distributed=True))
         if env.is_main:
             meta = {
-                "format": _CKPT_FORMAT, "step": step, "fingerprint": fingerprint, "param_groups": groups,
+                "format": _CKPT_FORMAT, "step": step, "fingerprint": digest, "fields": fields, "param_groups": groups,
                 "generator": generator.get_state().tolist(), "torch_rng": torch.get_rng_state().tolist(),
                 "method": method.state_scalars(), "metrics_lines": metrics_lines, "distributed": env.record(),
             }
@@ -444,7 +455,7 @@ def save_checkpoint(path: Path, step: int, fingerprint: str, model: nn.Module, o
     dist.barrier()
 
 
-def load_checkpoint(path: Path, fingerprint: str, model: nn.Module, opt: torch.optim.Optimizer, method: Any, generator: torch.Generator, env: DistEnv) -> tuple[int, int]:
+def load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Any, generator: torch.Generator, env: DistEnv) -> tuple[int, int]:
     """Restore :func:`save_checkpoint` output, resharding to this world size; returns (step, metrics lines)."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import set_model_state_dict, set_optimizer_state_dict
@@ -455,8 +466,11 @@ def load_checkpoint(path: Path, fingerprint: str, model: nn.Module, opt: torch.o
         raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
     if meta.get("format") != _CKPT_FORMAT:
         raise TrainingError(f"{path}: not a distributed checkpoint (written by a single-process run?); rerun without --resume or with strategy 'none'")
-    if meta["fingerprint"] != fingerprint:
-        raise TrainingError(f"{path}: checkpoint is from a run with other inputs or hyperparameters; remove it or rerun without --resume")
+    fields, digest = fingerprint_fields(fingerprint)
+    if meta["fingerprint"] != digest:
+        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
+        what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
+        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
     # DTensor templates first: a fresh optimizer has no state for DCP to load into.
     _opt_templates(model, opt)
     state, _ = _tensor_state(model, opt, method)
@@ -473,254 +487,112 @@ def load_checkpoint(path: Path, fingerprint: str, model: nn.Module, opt: torch.o
     return int(meta["step"]), int(meta["metrics_lines"])
 
 
-# --------------------------------------------------------------------------- the loop
+# --------------------------------------------------------------------------- the layout
 
 
-def train_stage(model: nn.Module, loss_fn: LossFn, sampler: Any, method: Any, cfg: Any, env: DistEnv, *, fingerprint: str = "", checkpoint_dir: Path | None = None, resume: bool = False, metrics_path: Path | None = None, progress: Callable[[int, int, dict[str, float]], None] | None = None) -> Any:
-    """K optimizer steps of ``method`` on the wrapped ``model`` (its hooks already ``start``-ed).
+class DistLayout(Layout):
+    """This rank of a torchrun job as the stage's process layout (DDP or FSDP2; see the module docstring)."""
 
-    The single-process loop of :func:`sambar_artifacts.finetune.train_stage`, with each minibatch
-    split across the ranks, metrics and progress on rank 0, and DCP checkpoints.
-    """
-    from .finetune import StageResult, threads_for
-    from .training.loop import open_metrics, optimizer_step
+    def __init__(self, env: DistEnv) -> None:
+        super().__init__(env.device, env.precision)
+        self.env = env
+        self.strategy = env.strategy
+        self.is_main = env.is_main
+        self.world_size = env.world_size
 
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start, lines = 0, 0
-    if resume:
-        if checkpoint_dir is None or not (checkpoint_dir / _CKPT_JSON).is_file():
-            raise TrainingError(f"--resume: no checkpoint at {checkpoint_dir}")
-        start, lines = load_checkpoint(checkpoint_dir, fingerprint, model, opt, method, sampler.generator, env)
-    mfile = open_metrics(metrics_path if env.is_main else None, resume, lines)  # rank 0 alone logs
-    model.train()
-    t0 = time.perf_counter()
-    loss_val = float("nan")
-    info: dict[str, float] = {}
-    try:
-        with threads_for(inner(model), cfg.threads):
-            for step in range(start + 1, cfg.steps + 1):
-                local, scale = split_batch(next(sampler), env)
-                with _autocast(env):
-                    loss = loss_fn(model, local)
-                loss_val = _global_loss(loss.detach() * scale, env)
-                if not math.isfinite(loss_val):
-                    where = f"; the last good checkpoint is {checkpoint_dir}" if checkpoint_dir and (checkpoint_dir / _CKPT_JSON).exists() else ""
-                    raise TrainingError(f"loss is {loss_val} at step {step}; stopping (try a lower --lr){where}")
-                opt.zero_grad(set_to_none=True)
-                (loss * scale if scale != 1 else loss).backward()
-                optimizer_step(method, opt, params, cfg.grad_clip)
-                if step % cfg.log_every == 0 or step == cfg.steps:
-                    elapsed = time.perf_counter() - t0
-                    info = {"loss": loss_val, **global_norms(method.metrics(), env), "steps_per_s": (step - start) / max(elapsed, 1e-9)}
-                    if mfile:
-                        mfile.write(json.dumps({"step": step, **info}) + "\n")
-                        mfile.flush()
-                    lines += 1
-                if progress and env.is_main:
-                    progress(step, cfg.steps, info or {"loss": loss_val})
-                if checkpoint_dir is not None and cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                    save_checkpoint(checkpoint_dir, step, fingerprint, model, opt, method, sampler.generator, lines, env)
-    finally:
-        if mfile:
-            mfile.close()
-    return StageResult(cfg.steps, loss_val, time.perf_counter() - t0, info)
+    def check(self, method: Method, cfg: TrainConfig) -> None:
+        env = self.env
+        if type(method).prepare is not Method.prepare or type(method).finish is not Method.finish:
+            raise TrainingError(f"method {method.name!r} swaps or transforms the trained module; it is not supported with strategy {env.strategy!r} (use strategy 'none')")
+        refits = type(method).update_statistics is not Method.update_statistics
+        if env.strategy == "fsdp" and refits and cfg.granularity == "sample":
+            raise TrainingError(f"method {method.name!r} with granularity 'sample' recomputes a per-sample Fisher on the finetuned weights, which strategy 'fsdp' does not hold whole; use granularity 'batch' or strategy 'ddp'")
+        if cfg.batch_size < env.world_size:
+            raise TrainingError(f"batch_size ({cfg.batch_size}) must be >= the world size ({env.world_size}): every rank needs a slice of each minibatch")
 
+    def data_device(self) -> torch.device:
+        return torch.device("cpu")  # each rank moves its slice (split_batch)
 
-# --------------------------------------------------------------------------- commands
+    def place(self, tensors: Mapping[str, torch.Tensor] | None, model: nn.Module) -> dict[str, torch.Tensor] | None:
+        return shard_like(tensors, model, self.env) if tensors is not None else None
 
+    def wrap(self, model: nn.Module) -> nn.Module:
+        return wrap(model, self.env)
 
-def _check_method(m: Any, env: DistEnv) -> None:
-    from .methods import Method
+    def inner(self, model: nn.Module) -> nn.Module:
+        return inner(model)
 
-    if type(m).prepare is not Method.prepare or type(m).finish is not Method.finish:
-        raise TrainingError(f"method {m.name!r} swaps or transforms the trained module; it is not supported with strategy {env.strategy!r} (use strategy 'none')")
+    def importance_before_wrap(self, cfg: TrainConfig) -> bool:
+        # FSDP2's batch Fisher runs on the shards; everything else on a whole replica, before sharding.
+        return not (self.env.strategy == "fsdp" and cfg.granularity == "batch")
 
+    def importance(self, family: PolicyFamily, model: nn.Module, data: FrameBatches, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+        if _is_fsdp(model):
+            return _fisher_on_wrapped(family, model, data, cfg, self.env)
+        return task_importance(family, inner(model), data, cfg, self.env)
 
-@dataclass
-class DistStage:
-    """One finetuning stage set up on this rank (:func:`prepare_finetune`), ready for :func:`train_stage`.
+    def split(self, batch: Any) -> tuple[Any, float]:
+        return split_batch(batch, self.env)
 
-    Attributes:
-        model: The wrapped model (DDP, or the FSDP2 root).
-        method: The method, ``start``-ed with state laid out like the parameters.
-        sampler: The single-process minibatch stream (every rank draws it, keeps its slice).
-        prior: Ω̄ᵢ₋₁ laid out like the parameters (``None`` without importance).
-        omega: Ωᵢ laid out like the parameters (``None`` without importance).
-        config: The TrainConfig in force (a method may fix the estimator, as sambar-xf does).
-    """
+    def global_loss(self, loss: torch.Tensor, scale: float) -> float:
+        return _global_loss(loss.detach() * scale, self.env)
 
-    parent: Any
-    demo_set: Any
-    family: Any
-    model: nn.Module
-    method: Any
-    sampler: Any
-    data: Mapping[str, torch.Tensor]
-    prior: dict[str, torch.Tensor] | None
-    omega: dict[str, torch.Tensor] | None
-    instruction: str
-    fingerprint: str
-    config: Any
+    def autocast(self) -> contextlib.AbstractContextManager[Any]:
+        return _autocast(self.env)
 
+    def no_sync(self, model: nn.Module, last: bool) -> contextlib.AbstractContextManager[Any]:
+        # DDP all-reduces once, on the last micro-batch; FSDP2 reduce-scatters each one into the sharded grads.
+        if self.env.strategy == "ddp" and not last:
+            return model.no_sync()  # type: ignore[operator]
+        return contextlib.nullcontext()
 
-def prepare_finetune(parent: Any, demo_set: Any, *, task: str, instruction: str | None, method: str, method_params: Mapping[str, Any] | None, config: Any, env: DistEnv, replay: Any = None, allow_repeat: bool = False, allow_task_mismatch: bool = False, trust_remote_code: bool = False) -> DistStage:
-    """Checks, Ωᵢ (exact, see the module docstring), the wrapped model and the ``start``-ed method on this rank.
+    def metrics(self, values: Mapping[str, float]) -> dict[str, float]:
+        return global_norms(values, self.env)
 
-    The input checks are :func:`sambar_artifacts.finetune.finetune`'s own (every rank runs them and
-    fails alike); the checks below them are the ones a torchrun job adds.
-    """
-    from . import finetune as ft
-    from .methods import Method, get_method
+    def save_checkpoint(self, path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
+        save_checkpoint(path, step, fingerprint, model, opt, method, sampler.generator, metrics_lines, self.env)
 
-    m = get_method(method, **dict(method_params or {}))
-    p = ft._check_inputs(parent, demo_set, m, Path(), Path(), task=task, instruction=instruction, method=method, config=config, replay=replay,
-                         allow_repeat=allow_repeat, allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
-    parent, demo_set, replay_set, instruction, cfg = p.parent, p.demo_set, p.replay_set, p.instruction, p.config
-    _check_method(m, env)
-    refits = type(m).update_statistics is not Method.update_statistics
-    if env.strategy == "fsdp" and refits and cfg.granularity == "sample":
-        raise TrainingError(f"method {method!r} with granularity 'sample' recomputes a per-sample Fisher on the finetuned weights, which strategy 'fsdp' does not hold whole; use granularity 'batch' or strategy 'ddp'")
-    if cfg.batch_size < env.world_size:
-        raise TrainingError(f"batch_size ({cfg.batch_size}) must be >= the world size ({env.world_size}): every rank needs a slice of each minibatch")
-    family, model = ft.load_policy(parent, trust_remote_code=trust_remote_code)
-    torch.manual_seed(cfg.seed)
-    data = family.batches(model, demo_set)
-    replay_data = family.batches(model, replay_set) if replay_set is not None else None
-    prior_full = parent.importance.to_dict() if parent.importance is not None else None
-    sharded_fisher = env.strategy == "fsdp" and cfg.granularity == "batch"
-    omega = None
-    if prior_full is not None and not sharded_fisher:
-        omega = task_importance(family, model, data, cfg, env)  # whole, on the replica
-    wrapped = wrap(model, env)
-    if prior_full is not None and sharded_fisher:
-        omega = _fisher_on_wrapped(family, wrapped, data, cfg, env)
-    prior = shard_like(prior_full, wrapped, env) if prior_full is not None else None
-    del prior_full
-    if omega is not None and not sharded_fisher:
-        omega = shard_like(omega, wrapped, env)
-    module = inner(wrapped)
-    anchor = {k: p.detach().clone() for k, p in module.named_parameters() if p.requires_grad}
-    m.start(module, anchor, prior, omega)
-    del anchor
-    fingerprint = ft._fingerprint(parent.content_id, demo_set.sha256, task, instruction, method, m.hyperparameters(), dataclasses.asdict(cfg), replay_set.sha256 if replay_set else None, "distributed", env.strategy, env.precision)
-    sampler = ft.Sampler(data, cfg.batch_size, cfg.seed, replay_data)
-    return DistStage(parent, demo_set, family, wrapped, m, sampler, data, prior, omega, instruction, fingerprint, cfg)
+    def load_checkpoint(self, path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+        return load_checkpoint(path, fingerprint, model, opt, method, sampler.generator, self.env)
 
+    def gather(self, tensors: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return gather_to_main(tensors, self.env)
 
-def finetune_distributed(
-    bundle: Any,
-    demos: Any,
-    *,
-    task: str,
-    out: str | Path,
-    instruction: str | None = None,
-    method: str = "sambar",
-    method_params: Mapping[str, Any] | None = None,
-    config: Any = None,
-    replay: Any = None,
-    allow_repeat: bool = False,
-    overwrite: bool = False,
-    resume: bool = False,
-    restart: bool = False,
-    allow_task_mismatch: bool = False,
-    progress: Callable[[int, int, dict[str, float]], None] | None = None,
-    strategy: str = "ddp",
-    precision: str = "fp32",
-    trust_remote_code: bool = False,
-) -> Any:
-    """:func:`sambar_artifacts.finetune.finetune` on every rank of a torchrun job.
+    def full_state(self, model: nn.Module) -> dict[str, torch.Tensor]:
+        return full_state_on_main(model, self.env)
 
-    Returns:
-        The saved bundle on rank 0, ``None`` on the other ranks (rank 0 alone writes it).
-    """
-    from . import finetune as ft
-    from .bundle import TaskCount, task_entry
+    def record(self) -> dict[str, Any]:
+        return {"distributed": self.env.record()}
 
-    cfg = config or ft.TrainConfig()
-    # finetune's own checks, before a process group exists (every rank fails alike, at once).
-    p = ft._prepare(bundle, demos, task=task, out=out, instruction=instruction, method=method, method_params=method_params, config=cfg,
-                    replay=replay, allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart,
-                    allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
-    env = init(strategy, precision)
-    try:
-        parent, demo_set, out, ckpt = p.parent, p.demo_set, p.out, p.ckpt
-        if restart and ckpt.exists() and env.is_main:
-            shutil.rmtree(ckpt)
-        st = prepare_finetune(parent, demo_set, task=task, instruction=p.instruction, method=method, method_params=method_params, config=cfg, env=env,
-                              replay=p.replay_set, allow_repeat=allow_repeat, allow_task_mismatch=allow_task_mismatch, trust_remote_code=trust_remote_code)
-        cfg = st.config
-        m, family = st.method, st.family
-        if env.is_main:
-            out.parent.mkdir(parents=True, exist_ok=True)
+    def barrier(self) -> None:
         dist.barrier()
-        result = train_stage(
-            st.model, family.loss, st.sampler, m, cfg, env,
-            fingerprint=st.fingerprint, checkpoint_dir=ckpt if (cfg.checkpoint_every or resume) else None, resume=resume,
-            metrics_path=out.parent / f"{out.name}.metrics.jsonl", progress=progress,
-        )
-        tc = parent.task_count
-        new_importance = None
-        if st.prior is not None:
-            updated = m.update_statistics(st.prior, tc.total, st.omega, lambda: _fisher_on_wrapped(family, st.model, st.data, cfg, env))
-            new_importance = gather_to_main(updated, env)
-            st.prior = st.omega = updated = None
-        weights = full_state_on_main(st.model, env)
-        child = None
-        if env.is_main:
-            hyper = {"method": m.hyperparameters(), **dataclasses.asdict(cfg), "final_loss": result.final_loss, "seconds": round(result.seconds, 3), "distributed": env.record()}
-            entry = task_entry(task, st.instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)
-            prov = {**ft.provenance(family, cfg), "update_rule": m.statistics_rule, "distributed": env.record()} if new_importance is not None else None
-            child = parent.derive(
-                operation={"kind": "finetune", "method": method, "params": hyper},
-                weights=weights, importance=new_importance, provenance=prov, new_tasks=[entry],
-                task_count=TaskCount(tc.pretrain, tc.finetune + 1),
-            )
-            child.save(out, overwrite=overwrite)
-            if ckpt.exists():
-                shutil.rmtree(ckpt, ignore_errors=True)
-        dist.barrier()
-        return child
-    finally:
-        shutdown(env)
+
+    def close(self) -> None:
+        shutdown(self.env)
 
 
-def _fisher_on_wrapped(family: Any, wrapped: nn.Module, data: Mapping[str, torch.Tensor], cfg: Any, env: DistEnv) -> dict[str, torch.Tensor]:
-    """Ω on the wrapped model, laid out like its parameters (FSDP: sharded; DDP: on the module)."""
-    from .finetune import importance_batches, importance_losses, threads_for
-
-    batches = importance_batches(data, cfg)
-    wrapped.train()
-    loss, per_sample, sample_method = importance_losses(family, cfg, seed_offset=env.rank)
-    with threads_for(inner(wrapped), cfg.threads):
-        if env.strategy == "fsdp":
-            return importance_sharded(wrapped, loss, batches, env)
-        return importance_replicated(inner(wrapped), loss, batches, env, cfg.granularity, sample_method=sample_method, per_sample_loss_fn=per_sample)
+# --------------------------------------------------------------------------- sambar fisher
 
 
-def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy: str = "ddp", precision: str = "fp32", trust_remote_code: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def fisher_distributed(bundle: Bundle | str | Path, demos: DemoSet | str | Path, config: TrainConfig | None = None, *, strategy: str = "ddp", precision: str = "fp32", trust_remote_code: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """:func:`sambar_artifacts.finetune.fisher` on every rank of a torchrun job.
 
     Returns:
         (Ω, provenance) with whole CPU tensors on rank 0; ``({}, provenance)`` on the other ranks.
     """
-    from . import finetune as ft
-    from .bundle import Bundle
-    from .demos import DemoSet, load_demos
-
     env = init(strategy, precision)
     try:
-        cfg = config or ft.TrainConfig()
+        cfg = config or TrainConfig()
         b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
         demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-        family, model = ft.load_policy(b, trust_remote_code=trust_remote_code)
-        ft.check_demos_fit(family, b.policy["config"], demo_set)
+        family, model = load_policy(b, trust_remote_code=trust_remote_code)
+        check_demos_fit(family, b.policy["config"], demo_set)
         data = family.batches(model, demo_set)
         if env.strategy == "fsdp" and cfg.granularity == "batch":
             omega = _fisher_on_wrapped(family, wrap(model, env), data, cfg, env)
         else:
             omega = task_importance(family, model, data, cfg, env)
-        prov = {**ft.provenance(family, cfg), "task_count": 1, "demos": demo_set.reference(), "distributed": env.record()}
+        prov = {**provenance(family, cfg), "task_count": 1, "demos": demo_set.reference(), "distributed": env.record()}
         return gather_to_main(omega, env), prov
     finally:
         shutdown(env)

@@ -436,97 +436,6 @@ def export_checkpoint(bundle: Any, out: str | Path, *, overwrite: bool = False, 
     return out
 
 
-def import_training_checkpoint(
-    checkpoint: str | Path,
-    parent: Any,
-    importance: str | Path,
-    *,
-    task: str,
-    out: str | Path,
-    instruction: str | None = None,
-    allow_repeat: bool = False,
-    overwrite: bool = False,
-) -> tuple[Any, list[str]]:
-    """The child bundle of a ``lerobot-train --optimizer.type=sambar`` run: θ*ᵢ, Ω̄ᵢ by eq. (11), task appended.
-
-    Args:
-        checkpoint: ``…/checkpoints/STEP`` (or its ``pretrained_model``).
-        parent: The parent bundle (or its path) the run was anchored at.
-        importance: Ωᵢ, the file the optimizer read.
-        task, instruction: The new ledger entry.
-        out: Where to save the child bundle.
-
-    Returns:
-        (the saved child bundle, notes for the user).
-
-    Raises:
-        SambarError: A checkpoint not trained by the sambar optimizer from this parent, a policy
-            type or weights that do not fit, or an importance file that does not match Ω̄.
-    """
-    from safetensors.torch import load_file
-
-    from ..bundle import Bundle, TaskCount, task_entry
-    from ..importance import accumulate_importance
-    from ..tensorio import open_checkpoint
-
-    folder = Path(checkpoint)
-    if (folder / "pretrained_model").is_dir():
-        folder = folder / "pretrained_model"
-    p = parent if isinstance(parent, Bundle) else Bundle.load(parent)
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
-    if p.policy.get("family") != FAMILY or p.importance is None:
-        raise SambarError(f"{p.path}: the parent must be a {FAMILY!r} bundle with importance Ω̄")
-    if task in {t["name"] for t in p.tasks} and not allow_repeat:
-        raise SambarError(f"task: {task!r} is already in the task ledger of {p.path} (pass allow_repeat=True to learn it again)")
-    weights = open_checkpoint(folder)
-    blob = checkpoint_policy_config(folder, weights)
-    if blob["config"]["type"] != p.policy["config"]["config"]["type"]:
-        raise SambarError(f"{folder}: a {blob['config']['type']} policy, the parent is {p.policy['config']['config']['type']}")
-    opt = (blob.get("train_config") or {}).get("optimizer") or {}
-    if opt.get("type") != "sambar":
-        raise SambarError(f"{folder}: trained with optimizer {opt.get('type')!r}, not 'sambar' (lerobot-train --optimizer.type=sambar); its bundle would claim SAMBAR")
-    if opt.get("bundle") and Path(opt["bundle"]).resolve() != Path(p.path).resolve():
-        raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, not {p.path}")
-    try:
-        omega = load_file(str(importance))
-    except (OSError, RuntimeError) as exc:
-        raise SambarError(f"{importance}: cannot read importance ({exc})") from None
-    if set(omega) != set(p.importance):
-        raise SambarError(f"{importance}: covers {len(omega)} tensors, the parent's Ω̄ {len(p.importance)}; use the Ω `sambar fisher` wrote for this bundle")
-    if opt.get("importance") and Path(opt["importance"]).resolve() != Path(importance).resolve():
-        raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, not {importance}")
-    notes = []
-    if blob["processor_state"] != p.policy["config"].get("processor_state"):
-        notes.append(
-            "the checkpoint's processor statistics differ from the parent's (lerobot-train recomputes normalization "
-            "from the new dataset): the earlier tasks now see other normalized inputs; the child keeps the checkpoint's"
-        )
-    tc = p.task_count
-    new = accumulate_importance(p.importance.to_dict(), tc.total, omega)
-    tcfg = blob.get("train_config") or {}
-    hyper = {"trainer": "lerobot-train", "optimizer": opt, "steps": tcfg.get("steps"), "batch_size": tcfg.get("batch_size"), "seed": tcfg.get("seed")}
-    ds = tcfg.get("dataset") or {}
-    hyper["dataset"] = {"repo_id": ds.get("repo_id"), "root": ds.get("root"), "revision": ds.get("revision")}
-    demos = None
-    if ds.get("root") and Path(ds["root"]).is_dir():
-        from ..data import load_demos
-
-        demos = load_demos(ds["root"]).reference()  # the ledger pins the frames by their hash
-    entry = task_entry(task, instruction or task, "finetune", demos=demos, method="sambar", hyperparameters=hyper)
-    child = p.derive(
-        operation={"kind": "finetune", "method": "sambar", "params": hyper},
-        weights=weights.to_dict(),
-        importance=new,
-        new_tasks=[entry],
-        task_count=TaskCount(tc.pretrain, tc.finetune + 1),
-        policy={"family": FAMILY, "config": blob},
-    )
-    child.save(out, overwrite=overwrite)
-    return child, notes
-
-
 # --------------------------------------------------------------------------- training samples
 
 
@@ -740,6 +649,6 @@ class LeRobotFamily(PolicyFamily):
 
 __all__ = [
     "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
-    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
     "require_lerobot", "write_checkpoint_folder",
 ]

@@ -25,25 +25,27 @@ from .sampler import Sampler
 # --------------------------------------------------------------------------- checkpoints
 
 _CKPT_TENSORS = "state.safetensors"
-_CKPT_JSON = "state.json"
+CHECKPOINT_JSON = "state.json"
 
 
 def _generator_state(g: torch.Generator) -> list[int]:
     return g.get_state().tolist()
 
 
-def _fields_and_hash(fingerprint: str | Mapping[str, Any]) -> tuple[dict[str, Any] | None, str]:
+def fingerprint_fields(fingerprint: str | Mapping[str, Any]) -> tuple[dict[str, Any] | None, str]:
+    """(the JSON-able fields, their sha256) of a run's fingerprint; a string is a digest already."""
     if isinstance(fingerprint, Mapping):
-        fields = {k: _jsonable(v) for k, v in fingerprint.items()}
+        fields = {k: jsonable(v) for k, v in fingerprint.items()}
         return fields, hashlib.sha256(canonical_json(fields)).hexdigest()
     return None, fingerprint
 
 
-def _jsonable(v: Any) -> Any:
+def jsonable(v: Any) -> Any:
+    """``v`` with every value JSON can not hold as its ``str``."""
     if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     return v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
 
 
@@ -66,19 +68,20 @@ def checkpoint_path(out: str | Path) -> Path:
 def checkpoint_step(path: str | Path) -> int | None:
     """The step a checkpoint directory was saved at (``None``: no readable checkpoint there)."""
     try:
-        return int(json.loads((Path(path) / _CKPT_JSON).read_text())["step"])
+        return int(json.loads((Path(path) / CHECKPOINT_JSON).read_text())["step"])
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
 
-def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
+def save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler, metrics_lines: int) -> None:
+    """A one-process checkpoint of {model, optimizer, method state, RNG, step}, replacing ``path`` atomically."""
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
     osd = opt.state_dict()
     for i, st in osd["state"].items():
         for key, val in st.items():
             tensors[f"opt.{i}.{key}"] = val.detach().clone().contiguous() if torch.is_tensor(val) else torch.tensor(val)
     tensors.update({f"method.{k}": v.detach().contiguous() for k, v in method.state_tensors().items()})
-    fields, digest = _fields_and_hash(fingerprint)
+    fields, digest = fingerprint_fields(fingerprint)
     meta = {
         "step": step,
         "fingerprint": digest,
@@ -92,16 +95,17 @@ def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any]
     }
     with atomic_dir(path, overwrite=True, what="checkpoint") as tmp:
         save_file(tensors, str(tmp / _CKPT_TENSORS), metadata={"format": "pt"})
-        (tmp / _CKPT_JSON).write_text(json.dumps(meta))
+        (tmp / CHECKPOINT_JSON).write_text(json.dumps(meta))
 
 
-def _load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+def load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+    """Restore :func:`save_checkpoint` output into the objects; returns (step, metrics lines)."""
     try:
-        meta = json.loads((path / _CKPT_JSON).read_text())
+        meta = json.loads((path / CHECKPOINT_JSON).read_text())
         tensors = load_file(str(path / _CKPT_TENSORS))
     except (OSError, ValueError) as exc:
         raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
-    fields, digest = _fields_and_hash(fingerprint)
+    fields, digest = fingerprint_fields(fingerprint)
     if meta["fingerprint"] != digest:
         diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
         what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
