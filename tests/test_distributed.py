@@ -27,6 +27,8 @@ from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.demos import load_demos, write_demos
 from sambar_artifacts.errors import TrainingError
 from sambar_artifacts.methods import get_method
+from sambar_artifacts.stage import ActiveStage, StageRequest, prepare_stage, setup_stage
+from sambar_artifacts.training.loop import train_stage
 
 from .factories import synthetic_demos
 
@@ -48,7 +50,14 @@ def _rel(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
     return max(float((a[k].double() - b[k].double()).norm() / b[k].double().norm().clamp_min(1e-30)) for k in b)
 
 
-def _stage_state(st: D.DistStage, env: D.DistEnv) -> dict[str, torch.Tensor]:
+def _setup(root: Path, layout: D.DistLayout, cfg: ft.TrainConfig) -> ActiveStage:
+    """The library's stage set-up on this rank: the request, its checks, Ωᵢ, the wrapped model, the started method."""
+    req = StageRequest(Bundle.load(root / "pre"), load_demos(root / "new-demos"), task="c-v3", out=root / "unused", method="sambar",
+                       method_params=SAMBAR, config=cfg, strategy=layout.strategy)
+    return setup_stage(prepare_stage(req), layout)
+
+
+def _stage_state(st: ActiveStage, env: D.DistEnv) -> dict[str, torch.Tensor]:
     """θ and the method's tensors (u, θ*, q), whole, on rank 0."""
     out = {f"w.{k}": v for k, v in D.full_state_on_main(st.model, env).items()}
     out.update({f"m.{k}": v for k, v in D.gather_to_main(st.method.state_tensors(), env).items()})
@@ -77,11 +86,11 @@ def _worker(rank: int, world: int, port: int, root: str) -> None:
         (root_p / "fisher-ddp-expected.json").write_text(json.dumps(prov))
     cfg = ft.TrainConfig(**TRAIN)
     for strategy in ("ddp", "fsdp"):
-        env = D.init(strategy)
+        layout = D.DistLayout(D.init(strategy))
         for resume in (False, True):
-            st = D.prepare_finetune(parent, demos, task="c-v3", instruction=None, method="sambar", method_params=SAMBAR, config=cfg, env=env)
-            D.train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, env, fingerprint=st.fingerprint, checkpoint_dir=root_p / f"ck-{strategy}", resume=resume)
-            state = _stage_state(st, env)
+            st = _setup(root_p, layout, cfg)
+            train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, layout=layout, fingerprint=st.fingerprint, checkpoint_dir=root_p / f"ck-{strategy}", resume=resume)
+            state = _stage_state(st, layout.env)
             if rank == 0:
                 save_file(state, str(root_p / f"{'resumed' if resume else 'final'}-{strategy}.safetensors"))
     dist.destroy_process_group()
@@ -205,16 +214,16 @@ def test_dcp_resume_is_bitwise_and_survives_a_change_of_world_size(world, monkey
     monkeypatch.setenv("MASTER_PORT", str(_free_port()))
     monkeypatch.setenv("RANK", "0")
     monkeypatch.setenv("WORLD_SIZE", "1")
-    env = D.init("fsdp")
+    layout = D.DistLayout(D.init("fsdp"))
     try:
         cfg = ft.TrainConfig(**TRAIN)
-        st = D.prepare_finetune(Bundle.load(world / "pre"), load_demos(world / "new-demos"), task="c-v3", instruction=None, method="sambar", method_params=SAMBAR, config=cfg, env=env)
+        st = _setup(world, layout, cfg)
         ck = world / "ck-fsdp-copy"
         shutil.copytree(world / "ck-fsdp", ck)
-        D.train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, env, fingerprint=st.fingerprint, checkpoint_dir=ck, resume=True)
-        one = _stage_state(st, env)
+        train_stage(st.model, st.family.loss, st.sampler, st.method, cfg, layout=layout, fingerprint=st.fingerprint, checkpoint_dir=ck, resume=True)
+        one = _stage_state(st, layout.env)
     finally:
-        D.shutdown(env)
+        layout.close()
     assert _rel(one, load_file(str(world / "final-fsdp.safetensors"))) <= 1e-5
 
 
@@ -277,3 +286,24 @@ def test_rank_killed_mid_run_keeps_previous_bundle_and_checkpoint_then_resumes(i
     steps = [json.loads(line)["step"] for line in (tmp_path / "ft.metrics.jsonl").read_text().splitlines()]
     assert steps == list(range(50, 201, 50))  # the resumed run continued the log where the checkpoint was
     assert not ckpt.exists()
+
+
+def _cli_finetune_args(root: Path, out: Path, accum: int) -> list[str]:
+    return ["finetune", str(root / "pre"), "--data", str(root / "new-demos"), "--task", "c-v3", "--out", str(out), "--method", "sambar", "--rho", "0.5",
+            "--steps", "12", "--batch-size", "9", "--lr", "1e-2", "--fisher-batches", "3", "--seed", "3", "--grad-accum", str(accum), "--no-progress"]
+
+
+@pytest.mark.parametrize("strategy", ["ddp", "fsdp"])
+def test_grad_accum_under_torchrun_equals_one_process(inputs, tmp_path, strategy):
+    """`--grad-accum 3` on 2 ranks is one process's `--grad-accum 3` (and not its `--grad-accum 1`, which it once was)."""
+    procs = _launch([*_cli_finetune_args(inputs, tmp_path / "dist", 3), "--strategy", strategy], _free_port())
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    for accum in (3, 1):
+        r = subprocess.run([sys.executable, "-m", "sambar_cli", *_cli_finetune_args(inputs, tmp_path / f"one-{accum}", accum)], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+    dist_w = Bundle.load(tmp_path / "dist").state_dict()
+    same, other = Bundle.load(tmp_path / "one-3").state_dict(), Bundle.load(tmp_path / "one-1").state_dict()
+    assert _rel(dist_w, same) <= 1e-5, _rel(dist_w, same)
+    assert _rel(dist_w, other) > 1e-3, _rel(dist_w, other)  # accumulation changes the run: the check above can fail
+    assert Bundle.load(tmp_path / "dist").lineage["operation"]["params"]["grad_accum"] == 3
