@@ -21,7 +21,7 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
-from sambar_artifacts.errors import SambarError
+from sambar_artifacts.errors import ParameterError, SambarError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -85,7 +85,8 @@ def handle_errors(fn: F) -> F:
                     import traceback
 
                     traceback.print_exc()
-                raise fail(str(exc)) from None
+                # The library names Python arguments; a declared parameter's error is said with its flag here.
+                raise fail(exc.cli_message() if isinstance(exc, ParameterError) else str(exc)) from None
             except KeyboardInterrupt:
                 raise fail("interrupted", 130) from None
 

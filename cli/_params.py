@@ -1,8 +1,11 @@
-"""CLI flags generated from declared hyperparameters (sambar_artifacts.params), one source for all.
+"""CLI flags generated from declared parameters (sambar_artifacts.params), one source for all.
 
 ``@method_options(sources)`` replaces a command's ``method_params`` argument by one ``--NAME``
 option per hyperparameter that the methods in ``sources`` declare, plus ``--param KEY=VALUE`` for
 plug-ins' own parameters, and hands the command the given values as one dict.
+``@config_options(TrainConfig)`` replaces its ``train`` argument by one option per declared field
+(named like the field, so ``--config`` YAML keys are the field names) and hands it the built config.
+Flags, types and help lines come from :class:`~sambar_artifacts.params.Param` alone.
 """
 
 from __future__ import annotations
@@ -14,13 +17,18 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from sambar_artifacts.params import Param, parse_assignments
+from sambar_artifacts.params import Param, declared, parse_assignments
 
 _PREFIX = "param_"
 
 
 def _default_text(p: Param) -> str:
-    return f"{p.default:g}" if isinstance(p.default, float) else str(p.default)
+    return "none" if p.default is None else f"{p.default:g}" if isinstance(p.default, float) else str(p.default)
+
+
+def _option_type(p: Param) -> Any:
+    # Per-input values arrive as "0.7,0.3" and are split by the command.
+    return str if p.choices or p.per_input else p.value_type()
 
 
 def collect(sources: Mapping[str, Mapping[str, Param]]) -> dict[str, tuple[Param, dict[str, Param]]]:
@@ -38,7 +46,12 @@ def _help(name: str, first: Param, owners: dict[str, Param]) -> str:
     default = f"default {defaults.pop()}" if len(defaults) == 1 else "default " + ", ".join(f"{o} {_default_text(p)}" for o, p in owners.items())
     short = first.help.split(" (")[0].split("; ")[0]
     per_input = "; or one per input: 0.7,0.3" if first.per_input else ""
-    return f"{short} ({default}{per_input})."
+    return help_line(short, default + per_input)
+
+
+def help_line(text: str, default: str) -> str:
+    """The one ``--help`` line of a declared parameter: its help, then ``(default …)``."""
+    return f"{text.rstrip('.')} ({default})."
 
 
 def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], target: str = "method_params") -> Callable:
@@ -49,11 +62,8 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
         declared = collect(sources())
         extra: list[inspect.Parameter] = []
         for name, (first, owners) in declared.items():
-            # Per-input values arrive as "0.7,0.3" and are split by the command.
-            typ = str if first.choices or first.per_input or isinstance(first.default, str) else type(first.default)
-            flag = "--" + (first.flag or name.replace("_", "-"))
-            option = typer.Option(flag, help=_help(name, first, owners), show_default=False, rich_help_panel="Method parameters")
-            extra.append(inspect.Parameter(_PREFIX + name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[typ], option]))
+            option = typer.Option(first.flag_for(name), help=_help(name, first, owners), show_default=False, rich_help_panel="Method parameters")
+            extra.append(inspect.Parameter(_PREFIX + name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[_option_type(first)], option]))
         extra.append(inspect.Parameter(
             _PREFIX + "_assignments", inspect.Parameter.KEYWORD_ONLY, default=None,
             annotation=Annotated[Optional[list[str]], typer.Option("--param", help="A plug-in method's KEY=VALUE (repeatable).", show_default=False, rich_help_panel="Method parameters")],
@@ -66,6 +76,40 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
             given = {k: v for k, v in given.items() if v is not None}
             given.update(parse_assignments(kwargs.pop(_PREFIX + "_assignments", None) or []))
             kwargs[target] = given
+            return fn(*args, **kwargs)
+
+        params = sorted([*kept, *extra], key=lambda p: p.kind)
+        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        return wrapper
+
+    return deco
+
+
+def config_options(config_cls: type, target: str = "train", only: tuple[str, ...] | None = None, panel: str = "Training") -> Callable:
+    """Decorator: one option per declared field of ``config_cls`` (``only``: these fields); the command gets ``target=config_cls(...)``.
+
+    The options keep the declared defaults (so ``ctx.params`` and the saved resolved config hold
+    every value); building the config validates them all at once, naming the flags on error.
+    """
+
+    def deco(fn: Callable) -> Callable:
+        sig = inspect.signature(fn, eval_str=True)
+        fields = {n: p for n, p in declared(config_cls).items() if only is None or n in only}
+        extra = []
+        for name, p in fields.items():
+            typ = p.value_type()
+            annotation = Optional[typ] if p.default is None else typ
+            option = typer.Option(p.flag_for(name), help=help_line(p.help, f"default {_default_text(p)}"), show_default=False, rich_help_panel=panel)
+            extra.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=p.default, annotation=Annotated[annotation, option]))
+        kept = [p for p in sig.parameters.values() if p.name != target]
+        clash = sorted({p.name for p in kept} & set(fields))
+        if clash:
+            raise TypeError(f"{fn.__name__}: options {clash} are declared by {config_cls.__name__}; drop them from the command")
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            kwargs[target] = config_cls(**{name: kwargs.pop(name) for name in fields})
             return fn(*args, **kwargs)
 
         params = sorted([*kept, *extra], key=lambda p: p.kind)

@@ -11,13 +11,14 @@ import typer
 
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.methods import METHODS
+from sambar_artifacts.training.config import TrainConfig
 
 from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, examples, fail, handle_errors, note, save_resolved_config
-from ._params import finetuning_sources, method_options
+from ._params import config_options, finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "Finetuning method (see `sambar methods`)."
+_METHOD_HELP = "Method: `sambar methods`."
 _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
@@ -28,30 +29,27 @@ _STRATEGY_HELP = "none; torchrun: ddp, fsdp."
 
 @app.command("fisher", epilog=examples("sambar fisher model --data demos/reach-v3 -o omega.safetensors"))
 @handle_errors
+@config_options(TrainConfig, only=("batch_size", "granularity", "estimator", "seed", "device", "precision", "num_workers", "threads"), panel="Importance")
 def fisher(
     bundle: Annotated[Path, typer.Argument(help="Bundle whose policy the importance is for.")],
     data: Annotated[Path, typer.Option("--data", help="Demonstrations (LeRobotDataset v3 directory).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Where to write Ω (a float32 safetensors file).")],
-    batches: Annotated[int, typer.Option("--batches", help="N_B, the number of minibatches.")] = 50,
-    batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
-    granularity: Annotated[str, typer.Option(help="batch (Algorithm 1) or sample (eq. 10).")] = "batch",
-    estimator: Annotated[str, typer.Option(help="Importance estimator: empirical (Algorithm 1: demonstrated actions) or expected (actions sampled from the policy).")] = "empirical",
-    seed: Annotated[int, typer.Option(help="Seed of the minibatch draw.")] = 0,
-    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast.")] = "fp32",
-    num_workers: Annotated[int, typer.Option(help="Threads gathering each minibatch.")] = 0,
+    batches: Annotated[int, typer.Option("--batches", help="N_B, the number of minibatches (TrainConfig.fisher_batches).")] = 50,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output file.")] = False,
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    train: TrainConfig | None = None,
 ) -> None:
     """Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."""
-    from sambar_artifacts.finetune import TrainConfig, fisher as estimate_fisher
+    import dataclasses
+
+    from sambar_artifacts.finetune import fisher as estimate_fisher
     from sambar_artifacts.importance_file import save_importance
 
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: already exists (pass --overwrite to replace it)")
-    cfg = TrainConfig(batch_size=batch_size, fisher_batches=batches, granularity=granularity, estimator=estimator, seed=seed, device=device, precision=precision, num_workers=num_workers)
+    cfg = dataclasses.replace(train or TrainConfig(), fisher_batches=batches)
     main = int(os.environ.get("RANK", "0")) == 0 or strategy == "none"
     with StepProgress(f"importance of {data.name}", batches, enabled=progress and main) as bar:
         omega, prov = estimate_fisher(bundle, data, cfg, strategy=strategy, trust_remote_code=trust_remote_code,
@@ -76,6 +74,7 @@ def _resume_command() -> str:
 @app.command("finetune", epilog=_FINETUNE_EXAMPLES)
 @handle_errors
 @method_options(finetuning_sources)
+@config_options(TrainConfig)
 def finetune(
     ctx: typer.Context,
     bundle: Annotated[Path, typer.Argument(help="The bundle to continue from (θ*, Ω̄, task count).")],
@@ -85,21 +84,7 @@ def finetune(
     config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML options file; flags override it.")] = None,
     instruction: Annotated[Optional[str], typer.Option(help="Language instruction [the demo set's].")] = None,
     method: Annotated[str, typer.Option("--method", "-m", help=_METHOD_HELP)] = "sambar",
-    steps: Annotated[int, typer.Option(help="Optimizer steps K.")] = 3000,
-    batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 64,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 1e-4,
-    weight_decay: Annotated[float, typer.Option(help="AdamW weight decay.")] = 0.0,
-    fisher_batches: Annotated[int, typer.Option(help="N_B for the task importance Ωᵢ.")] = 50,
-    granularity: Annotated[str, typer.Option(help="Ω: batch or sample.")] = "batch",
-    estimator: Annotated[str, typer.Option(help="Ω: empirical or expected.")] = "empirical",
     replay: Annotated[Optional[Path], typer.Option(help="cotrain: earlier tasks' demonstrations.")] = None,
-    seed: Annotated[int, typer.Option(help="Seed (sampling, initialization).")] = 0,
-    device: Annotated[str, typer.Option(help="cpu, cuda, cuda:N or mps.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="fp32, or bf16 autocast.")] = "fp32",
-    num_workers: Annotated[int, typer.Option(help="Threads gathering each minibatch.")] = 0,
-    grad_accum: Annotated[int, typer.Option(help="Minibatches per optimizer step.")] = 1,
-    grad_clip: Annotated[Optional[float], typer.Option(help="Clip the gradient norm.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint OUT.ckpt every N steps.")] = 0,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from OUT.ckpt.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Discard OUT.ckpt and start again.")] = False,
     allow_repeat: Annotated[bool, typer.Option("--allow-repeat", help="Learn a task already in the ledger again.")] = False,
@@ -111,10 +96,11 @@ def finetune(
     strategy: Annotated[str, typer.Option(help=_STRATEGY_HELP)] = "none",
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     method_params: dict | None = None,
+    train: TrainConfig | None = None,
 ) -> None:
     """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
     from sambar_artifacts.atomic import output_lock
-    from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step
+    from sambar_artifacts.training.checkpoint import checkpoint_path, checkpoint_step
     from sambar_artifacts.methods import get_method_class
     from sambar_artifacts.params import split_known
     from sambar_artifacts.stage import StageRequest, prepare_stage, run_stage
@@ -123,11 +109,7 @@ def finetune(
     check_log_to(log_to)
     # Keep only what this method declares: --rho means nothing to sft, and saying so beats ignoring it.
     params = split_known(method, get_method_class(method).params(), method_params or {})
-    cfg = TrainConfig(
-        steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, grad_clip=grad_clip,
-        fisher_batches=fisher_batches, granularity=granularity, estimator=estimator, checkpoint_every=checkpoint_every,
-        device=device, precision=precision, grad_accum=grad_accum, num_workers=num_workers,
-    )
+    cfg = train or TrainConfig()
     request = StageRequest(bundle, data, task=task, out=out, instruction=instruction, method=method, method_params=params, config=cfg, replay=replay,
                            allow_repeat=allow_repeat, overwrite=overwrite, resume=resume, restart=restart, allow_task_mismatch=allow_task_mismatch,
                            trust_remote_code=trust_remote_code, strategy=strategy)
@@ -151,7 +133,7 @@ def finetune(
                 logger(step, total, metrics)
 
             try:
-                with StepProgress(f"finetune {task} ({method})", steps, enabled=progress and main) as bar:
+                with StepProgress(f"finetune {task} ({method})", cfg.steps, enabled=progress and main) as bar:
                     child = run_stage(prepared, progress=report)
             finally:
                 logger.close()
@@ -160,7 +142,7 @@ def finetune(
         if at is None:
             hint = "no checkpoint was saved (pass --checkpoint-every N to make a run resumable)"
         else:
-            hint = f"checkpoint {ckpt} is at step {at} of {steps}; resume with:\n  {_resume_command()}"
+            hint = f"checkpoint {ckpt} is at step {at} of {cfg.steps}; resume with:\n  {_resume_command()}"
         raise fail(f"interrupted; {hint}", 130) from None
     if child is None:  # a rank other than 0 of a distributed run: rank 0 wrote the bundle
         return
@@ -174,21 +156,21 @@ def finetune(
 @handle_errors
 def methods(
     as_json: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")] = False,
-    markdown: Annotated[bool, typer.Option("--markdown", help="Print the Markdown table of docs/methods.md.")] = False,
+    markdown: Annotated[bool, typer.Option("--markdown", help="Print the Markdown tables of docs/methods.md.")] = False,
 ) -> None:
     """List the finetuning methods, what each does, and its parameters with defaults and ranges."""
-    from sambar_artifacts.methods import methods_markdown
+    from sambar_artifacts.methods import methods_markdown, training_markdown
     from sambar_artifacts.params import params_table
 
     if markdown:
-        typer.echo(methods_markdown())
+        typer.echo(methods_markdown() + "\n\n" + training_markdown())
         return
 
     rows = []
     for name in METHODS.names():
         cls = METHODS.get(name)
         rows.append({"name": name, "description": cls.description, "needs_importance": cls.needs_importance,
-                     "needs_replay": cls.needs_replay, "params": [dict(zip(("name", "default", "range", "help"), r)) for r in params_table(cls.params())]})
+                     "needs_replay": cls.needs_replay, "params": params_table(cls.params())})
     if as_json:
         typer.echo(json.dumps(rows, indent=2, ensure_ascii=False))
         return
@@ -197,4 +179,4 @@ def methods(
         console.print(f"[bold]{r['name']}[/]  {r['description']}" + (f"  [dim]({', '.join(needs)})[/]" if needs else ""), highlight=False)
         for p in r["params"]:
             rng = f", {p['range']}" if p["range"] else ""
-            console.print(f"    --{p['name'].replace('_', '-')} {p['default']}{rng}: {p['help']}", highlight=False)
+            console.print(f"    {p['flag']} {p['default']}{rng}: {p['help']}", highlight=False)

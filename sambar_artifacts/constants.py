@@ -30,3 +30,7 @@ SUITE_ENTRY_POINT_GROUP = "sambar_artifacts.suites"
 
 # safetensors __metadata__ key under which `sambar fisher` stores the importance provenance (JSON).
 PROVENANCE_METADATA_KEY = "sambar_provenance"
+
+# The importance estimators (sambar_artifacts.estimators) and training precisions (sambar_artifacts.hardware).
+ESTIMATORS = ("empirical", "expected")
+PRECISIONS = ("fp32", "bf16")

@@ -63,7 +63,8 @@ from .policies import FrameBatches, PolicyFamily, check_demos_fit, load_policy, 
 from .training.checkpoint import fingerprint_differences, fingerprint_fields
 from .training.config import TrainConfig
 from .training.importance import importance_losses, provenance
-from .training.layout import PRECISIONS, STRATEGIES, Layout, check_strategy
+from .constants import PRECISIONS
+from .training.layout import STRATEGIES, Layout, check_strategy
 from .training.sampler import Sampler, importance_batches
 
 __all__ = ["PRECISIONS", "STRATEGIES", "DistEnv", "DistLayout", "check_strategy", "fisher_distributed", "full_state_on_main", "gather_to_main",

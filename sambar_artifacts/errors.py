@@ -30,4 +30,18 @@ class RegistryError(SambarError):
 
 
 class ParameterError(SambarError):
-    """A method's hyperparameter is unknown or outside its declared range."""
+    """A declared parameter (a method's hyperparameter, a training setting) is unknown or outside its range.
+
+    The message names the Python argument (``TrainConfig: steps must be >= 1, got 0``); ``flag``
+    and ``detail``, when set, let the CLI say it with the flag instead (``--steps must be >= 1``).
+    """
+
+    def __init__(self, message: str, *, owner: str | None = None, argument: str | None = None, flag: str | None = None, detail: str | None = None):
+        super().__init__(message)
+        self.owner, self.argument, self.flag, self.detail = owner, argument, flag, detail
+
+    def cli_message(self) -> str:
+        """The message with the CLI flag in place of the Python argument."""
+        if self.flag is None or self.detail is None:
+            return str(self)
+        return f"{self.owner}: {self.flag} {self.detail}" if self.owner and self.owner != "TrainConfig" else f"{self.flag} {self.detail}"

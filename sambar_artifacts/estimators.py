@@ -25,10 +25,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from .constants import ESTIMATORS
 from .errors import TrainingError
 from .importance import Batch, estimate_importance
 
-ESTIMATORS = ("empirical", "expected")
 # The name each estimator is recorded under in importance provenance (spec/SPEC.md §3.1).
 PROVENANCE_NAMES = {"empirical": "diagonal-empirical-fisher", "expected": "diagonal-expected-fisher"}
 

@@ -20,9 +20,9 @@ from typing import Any
 
 import torch
 
+from .constants import PRECISIONS
 from .errors import TrainingError
 
-PRECISIONS = ("fp32", "bf16")
 _DEVICE_RE = re.compile(r"^(cpu|mps|cuda)(:\d+)?$")
 
 

@@ -32,6 +32,8 @@ class Param:
         choices: The allowed values for strings.
         per_input: A merge parameter that may take one number per input bundle.
         flag: The CLI flag name when it differs from the field name (``ewc-fisher`` for EWC's ``fisher``).
+        kind: The value's type when the default is ``None`` (``grad_clip: float | None``).
+        unit: What the number counts (``steps``, ``frames``), for the docs.
     """
 
     default: Any
@@ -43,6 +45,23 @@ class Param:
     choices: tuple[str, ...] | None = None
     per_input: bool = False
     flag: str | None = None
+    kind: type | None = None
+    unit: str | None = None
+
+    def flag_for(self, name: str) -> str:
+        """The CLI flag of the parameter called ``name``: ``--ewc-fisher``, ``--batch-size``."""
+        return "--" + (self.flag or name.replace("_", "-"))
+
+    def value_type(self) -> type:
+        """The type a value converts to (``str`` for choices)."""
+        if self.choices is not None:
+            return str
+        return type(self.default) if self.default is not None else (self.kind or str)
+
+    def default_text(self) -> str:
+        """The default as ``sambar methods``, ``--help`` and the docs print it."""
+        d = self.default
+        return "none" if d is None else repr(d) if isinstance(d, str) else f"{d:g}" if isinstance(d, float) and not isinstance(d, bool) else str(d)
 
     def range_text(self) -> str:
         """``> 0``, ``in [0, 1]``, ``one of prior, task`` (empty when unconstrained)."""
@@ -60,31 +79,38 @@ class Param:
 
     def check(self, owner: str, name: str, value: Any) -> Any:
         """``value`` converted to the default's type, or a one-line :class:`ParameterError`."""
-        where = f"{owner}: {name}"
+        def bad(detail: str) -> ParameterError:
+            return ParameterError(f"{owner}: {name} {detail}", owner=owner, argument=name, flag=self.flag_for(name), detail=detail)
+
+        if value is None and self.default is None:
+            return None  # an optional value left unset
         if self.choices is not None:
             if value not in self.choices:
-                raise ParameterError(f"{where} must be {self.range_text()}, got {value!r}")
+                raise bad(f"must be {self.range_text()}, got {value!r}")
             return value
-        if isinstance(self.default, bool):
+        typ = self.value_type()
+        if typ is bool:
             if not isinstance(value, bool):
-                raise ParameterError(f"{where} must be true or false, got {value!r}")
+                raise bad(f"must be true or false, got {value!r}")
             return value
-        if isinstance(self.default, (int, float)):
+        if typ in (int, float):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ParameterError(f"{where} must be a number, got {value!r}")
-            if isinstance(self.default, int) and not isinstance(self.default, bool) and float(value) != int(value):
-                raise ParameterError(f"{where} must be an integer, got {value!r}")
+                raise bad(f"must be a number, got {value!r}")
+            if typ is int and float(value) != int(value):
+                raise bad(f"must be an integer, got {value!r}")
             if not math.isfinite(value):
-                raise ParameterError(f"{where} must be a finite number, got {value}")
-            bad = (
+                raise bad(f"must be a finite number, got {value}")
+            out_of_range = (
                 (self.gt is not None and not value > self.gt)
                 or (self.ge is not None and not value >= self.ge)
                 or (self.lt is not None and not value < self.lt)
                 or (self.le is not None and not value <= self.le)
             )
-            if bad:
-                raise ParameterError(f"{where} must be {self.range_text()}, got {value:g}")
-            return type(self.default)(value)
+            if out_of_range:
+                raise bad(f"must be {self.range_text()}, got {value:g}")
+            return typ(value)
+        if typ is str and not isinstance(value, str):
+            raise bad(f"must be a string, got {value!r}")
         return value
 
 
@@ -149,9 +175,23 @@ def _parse_value(raw: str) -> Any:
     return raw
 
 
-def params_table(params: Mapping[str, Param]) -> list[tuple[str, str, str, str]]:
-    """(name, default, range, help) rows, for ``sambar methods`` and docs."""
-    return [(n, repr(p.default) if isinstance(p.default, str) else f"{p.default:g}" if isinstance(p.default, float) else str(p.default), p.range_text(), p.help) for n, p in params.items()]
+def params_table(params: Mapping[str, Param]) -> list[dict[str, str]]:
+    """One row per parameter, {name, flag, default, range, unit, help}: what ``--help``, ``sambar methods``,
+    ``sambar methods --json`` and the docs tables print, so they cannot disagree."""
+    return [{"name": n, "flag": p.flag_for(n), "default": p.default_text(), "range": p.range_text(), "unit": p.unit or "", "help": p.help}
+            for n, p in params.items()]
 
 
-__all__ = ["Param", "param", "declared", "check_declared", "split_known", "parse_assignments", "params_table"]
+def markdown_params(params: Mapping[str, Param]) -> str:
+    """``--flag`` default (range); … in one Markdown cell (the docs' method and training tables)."""
+    return "; ".join(f"`{r['flag']}` {r['default']}" + (f" ({r['range']})" if r["range"] else "") for r in params_table(params)) or "–"
+
+
+def markdown_table(params: Mapping[str, Param]) -> str:
+    """A Markdown table of declared parameters: flag, Python name, default, range, meaning."""
+    rows = ["| flag | argument | default | range | what it sets |", "| --- | --- | --- | --- | --- |"]
+    rows += [f"| `{r['flag']}` | `{r['name']}` | {r['default']} | {r['range'] or '–'} | {r['help']} |" for r in params_table(params)]
+    return "\n".join(rows)
+
+
+__all__ = ["Param", "param", "declared", "check_declared", "split_known", "parse_assignments", "params_table", "markdown_params", "markdown_table"]

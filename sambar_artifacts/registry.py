@@ -47,11 +47,14 @@ class Registry(Generic[T]):
         kind: What the entries are, for messages (``"policy family"``).
         group: The entry-point group installed packages register under
             (``"sambar_artifacts.policies"``).
+        validate: Called as ``validate(name, obj)`` when an entry is registered or a plug-in
+            loads; raises :class:`RegistryError` for an entry the registry must refuse.
     """
 
-    def __init__(self, kind: str, group: str):
+    def __init__(self, kind: str, group: str, validate: Callable[[str, T], None] | None = None):
         self.kind = kind
         self.group = group
+        self.validate = validate
         self._objects: dict[str, T] = {}
         self._lazy: dict[str, str] = {}
         self._order: list[str] = []
@@ -65,6 +68,7 @@ class Registry(Generic[T]):
                 raise RegistryError(f"{self.kind} {obj!r}: no name to register it under")
             if key in self._objects or key in self._lazy:
                 raise RegistryError(f"{self.kind} {key!r} is registered twice")
+            self._check(key, obj)
             self._objects[key] = obj
             self._order.append(key)
             return obj
@@ -112,7 +116,9 @@ class Registry(Generic[T]):
         if name in self._objects:
             return self._objects[name]
         if name in self._lazy:
-            obj = import_object(self._lazy.pop(name), self.kind)
+            obj = import_object(self._lazy[name], self.kind)
+            self._check(name, obj)
+            del self._lazy[name]
             self._objects[name] = obj
             return obj
         eps = self._entry_points()
@@ -121,6 +127,7 @@ class Registry(Generic[T]):
                 obj = eps[name].load()
             except Exception as exc:  # a broken plug-in must not crash with its own traceback
                 raise RegistryError(f"{self.kind} {name!r}: the installed plug-in failed to load ({type(exc).__name__}: {exc})") from None
+            self._check(name, obj)
             self._objects[name] = obj
             self._order.append(name)
             return obj
@@ -130,8 +137,14 @@ class Registry(Generic[T]):
                     f"{self.kind} {name!r} is not a built-in or installed plug-in; importing it would run its code: "
                     "pass trust_remote_code=True (--trust-remote-code) if you trust its source"
                 )
-            return import_object(name, self.kind)
+            obj = import_object(name, self.kind)
+            self._check(name, obj)
+            return obj
         raise RegistryError(self.unknown_message(name))
+
+    def _check(self, name: str, obj: T) -> None:
+        if self.validate is not None:
+            self.validate(name, obj)
 
     def unknown_message(self, name: str) -> str:
         """``unknown <kind> 'x'; did you mean 'y'?`` (or the list of known names)."""

@@ -169,3 +169,77 @@ def test_docs_methods_table_is_the_generated_one():
     text = (Path(__file__).resolve().parents[1] / "docs" / "methods.md").read_text()
     region = re.search(r"<!-- methods-table:[^>]*-->\n(.*?)\n<!-- /methods-table -->", text, re.S)
     assert region and region.group(1) == methods_markdown(), "regenerate with `sambar methods --markdown`"
+
+
+def test_docs_training_table_is_the_generated_one():
+    import re
+    from pathlib import Path
+
+    from sambar_artifacts.methods import training_markdown
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "methods.md").read_text()
+    region = re.search(r"<!-- training-table:[^>]*-->\n(.*?)\n<!-- /training-table -->", text, re.S)
+    assert region and region.group(1) == training_markdown(), "regenerate with `sambar methods --markdown`"
+
+
+def test_every_flag_sambar_methods_prints_is_a_finetune_flag():
+    """`sambar methods` once told users `--fisher` for EWC; the flag is `--ewc-fisher`."""
+    import json
+    import re
+
+    import typer.main
+    from typer.testing import CliRunner
+
+    from sambar_cli.main import app
+
+    runner = CliRunner()
+    text = runner.invoke(app, ["methods"], terminal_width=200).output
+    printed = set(re.findall(r"^\s+(--[a-z0-9-]+) ", text, re.M))
+    rows = json.loads(runner.invoke(app, ["methods", "--json"]).output)
+    in_json = {p["flag"] for r in rows for p in r["params"]}
+    cmd = typer.main.get_group(app).get_command(None, "finetune")
+    real = {o for p in cmd.params for o in p.opts}
+    assert "--ewc-fisher" in printed and "--fisher" not in printed
+    assert printed == in_json and len(printed) >= 7
+    assert printed <= real, printed - real
+    # and every training flag is there, generated from TrainConfig's declarations
+    from sambar_artifacts.params import declared
+    from sambar_artifacts.training.config import TrainConfig
+
+    assert {p.flag_for(n) for n, p in declared(TrainConfig).items()} <= real
+
+
+def test_a_method_parameter_taking_a_training_flag_is_refused_at_registration():
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    import typer.main
+
+    from sambar_artifacts.constants import METHOD_ENTRY_POINT_GROUP
+    from sambar_artifacts.errors import RegistryError
+    from sambar_artifacts.methods import METHODS, Method, check_method_params, reserved_flags
+    from sambar_artifacts.params import param
+    from sambar_artifacts.registry import Registry
+    from sambar_cli.main import app
+
+    @dataclass
+    class Seeded(Method):
+        name: ClassVar[str] = "seeded"
+        seed: int = param(0, "the method's own seed")
+
+    @dataclass
+    class Renamed(Method):
+        name: ClassVar[str] = "renamed"
+        seed: int = param(0, "the method's own seed", flag="renamed-seed")
+
+    reg = Registry("method", METHOD_ENTRY_POINT_GROUP, validate=check_method_params)
+    with pytest.raises(RegistryError, match=r"method 'seeded': parameter 'seed' would take the flag --seed of TrainConfig.seed"):
+        reg.register()(Seeded)
+    assert "seeded" not in reg
+    reg.register()(Renamed)  # its own flag: accepted
+    assert METHODS.validate is check_method_params
+    # the reserved set is every non-method flag `sambar finetune` has, so it cannot drift
+    cmd = typer.main.get_group(app).get_command(None, "finetune")
+    method_flags = {p.flag_for(n) for name in METHODS.names() for n, p in METHODS.get(name).params().items()}
+    stage_flags = {o for p in cmd.params for o in p.opts if o.startswith("--")} - method_flags
+    assert stage_flags <= set(reserved_flags()), stage_flags - set(reserved_flags())

@@ -69,5 +69,5 @@ def test_parse_assignments():
 
 def test_params_table_rows():
     rows = params_table(declared(Thing))
-    assert rows[0] == ("rho", "0.02", "> 0", "penalty")
-    assert rows[3] == ("fisher", "'prior'", "one of prior, task", "which F")
+    assert rows[0] == {"name": "rho", "flag": "--rho", "default": "0.02", "range": "> 0", "unit": "", "help": "penalty"}
+    assert rows[3] == {"name": "fisher", "flag": "--ewc-fisher", "default": "'prior'", "range": "one of prior, task", "unit": "", "help": "which F"}

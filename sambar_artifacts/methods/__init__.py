@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from ..constants import METHOD_ENTRY_POINT_GROUP
-from ..params import split_known
+from ..params import markdown_params, split_known
 from ..registry import Registry
 from .base import COUNT_WEIGHTED_MEAN, CoTrain, Method, SFT
 from .lora import LoRA
@@ -18,7 +18,38 @@ from .penalties import EWC, L2
 from .retain import Retain
 from .sambar import SambarExpected, SambarMethod, SambarNorm, SambarNormPost, SambarPost, SambarUniform
 
-METHODS: Registry[type[Method]] = Registry("method", METHOD_ENTRY_POINT_GROUP)
+# `sambar finetune`'s own flags besides the training ones: a method parameter may not take one.
+STAGE_FLAGS = frozenset({
+    "--data", "--task", "--out", "--config", "--instruction", "--method", "--replay", "--resume", "--restart", "--allow-repeat",
+    "--allow-task-mismatch", "--overwrite", "--dry-run", "--log-to", "--progress", "--strategy", "--trust-remote-code", "--param",
+    "--verbose", "--quiet", "--help",
+})
+
+
+def reserved_flags() -> dict[str, str]:
+    """Flag → what owns it, for every ``sambar finetune`` flag a method parameter must not reuse."""
+    from ..params import declared
+    from ..training.config import TrainConfig
+
+    out = {f: "sambar finetune" for f in STAGE_FLAGS}
+    out.update({p.flag_for(n): f"TrainConfig.{n}" for n, p in declared(TrainConfig).items()})
+    return out
+
+
+def check_method_params(name: str, cls: Any) -> None:
+    """Refuse a method whose parameter would take a flag of the stage or the training config (two ``--seed`` options)."""
+    from ..errors import RegistryError
+
+    params = cls.params() if isinstance(cls, type) and issubclass(cls, Method) else {}
+    reserved = reserved_flags()
+    for pname, p in params.items():
+        flag = p.flag_for(pname)
+        if flag in reserved:
+            raise RegistryError(f"method {name!r}: parameter {pname!r} would take the flag {flag} of {reserved[flag]}; "
+                                f"declare it with another flag (param(..., flag='{name}-{pname.replace('_', '-')}'))")
+
+
+METHODS: Registry[type[Method]] = Registry("method", METHOD_ENTRY_POINT_GROUP, validate=check_method_params)
 for _cls in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain, SambarExpected):
     METHODS.register()(_cls)
 
@@ -48,18 +79,25 @@ def get_method(name: str, **hyperparameters: Any) -> Method:
     return cls(**split_known(name, cls.params(), hyperparameters))
 
 
+def training_markdown() -> str:
+    """The training-settings table of docs/methods.md, from :class:`~sambar_artifacts.training.config.TrainConfig`'s declarations."""
+    from ..params import declared, markdown_table
+    from ..training.config import TrainConfig
+
+    return markdown_table(declared(TrainConfig))
+
+
 def methods_markdown() -> str:
     """The methods table of docs/methods.md, from the registry and the declarations."""
     rows = ["| method | what it does | parameters (default, range) |", "| --- | --- | --- |"]
     for name in METHODS.names():
         cls = METHODS.get(name)
-        ps = "; ".join(f"`--{p.flag or n.replace('_', '-')}` {p.default!r}" + (f" ({p.range_text()})" if p.range_text() else "") for n, p in cls.params().items())
-        rows.append(f"| `{name}` | {cls.description} | {ps or '–'} |")
+        rows.append(f"| `{name}` | {cls.description} | {markdown_params(cls.params())} |")
     return "\n".join(rows)
 
 
 __all__ = [
-    "methods_markdown",
+    "methods_markdown", "training_markdown", "check_method_params", "reserved_flags",
     "COUNT_WEIGHTED_MEAN", "METHODS", "Method", "get_method", "get_method_class",
     "SFT", "L2", "EWC", "SambarExpected", "SambarMethod", "SambarUniform", "SambarNorm", "SambarPost", "SambarNormPost", "LoRA", "Retain", "CoTrain",
 ]

@@ -1,12 +1,16 @@
-"""A stage's optimization hyperparameters, frozen and validated (all recorded in the bundle)."""
+"""A stage's optimization hyperparameters, frozen, declared once and validated (all recorded in the bundle).
+
+Every field is a :func:`~sambar_artifacts.params.param` declaration, like a method's: the CLI's
+training flags, the ``--config`` YAML keys, ``--help`` and the docs table are generated from it.
+No torch here: ``sambar --help`` reads the declarations.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-
-from .. import hardware
-from ..errors import TrainingError
+from ..constants import ESTIMATORS, PRECISIONS
+from ..params import check_declared, param
 
 
 @dataclass(frozen=True)
@@ -31,43 +35,32 @@ class TrainConfig:
         threads: torch intra-op threads while training; ``None`` picks 1 for small models
             (under 2M parameters, where threading overhead outweighs the work) and the torch
             default otherwise. Fixed per run, so results are reproducible.
+        device: ``cpu``, ``cuda``, ``cuda:N`` or ``mps`` (see :mod:`sambar_artifacts.hardware`).
+        precision: ``fp32``, or ``bf16`` autocast.
+        grad_accum: Minibatches per optimizer step (their mean gradient).
+        num_workers: Threads gathering each minibatch.
     """
 
-    steps: int = 3000
-    batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    seed: int = 0
-    grad_clip: float | None = None
-    fisher_batches: int = 50
-    fisher_batch_size: int | None = None
-    granularity: str = "batch"
-    estimator: str = "empirical"
-    checkpoint_every: int = 0
-    log_every: int = 50
-    threads: int | None = None
-    device: str = "cpu"
-    precision: str = "fp32"
-    grad_accum: int = 1
-    num_workers: int = 0
+    steps: int = param(3000, "Optimizer steps K.", ge=1, unit="steps")
+    batch_size: int = param(64, "Minibatch size.", ge=1, unit="frames")
+    lr: float = param(1e-4, "AdamW learning rate.", gt=0)
+    weight_decay: float = param(0.0, "AdamW weight decay.", ge=0)
+    seed: int = param(0, "Seed (sampling, initialization).")
+    grad_clip: float | None = param(None, "Gradient norm clip; none: off.", gt=0, kind=float)
+    fisher_batches: int = param(50, "N_B, minibatches of Ωᵢ.", ge=1, unit="minibatches")
+    fisher_batch_size: int | None = param(None, "Ωᵢ batch size; none: batch_size.", ge=1, kind=int, unit="frames")
+    granularity: str = param("batch", "Ω: batch or sample (eq. 10).", choices=("batch", "sample"))
+    estimator: str = param("empirical", "Ω: empirical or expected.", choices=ESTIMATORS)
+    checkpoint_every: int = param(0, "Checkpoint every N steps; 0: never.", ge=0, unit="steps")
+    log_every: int = param(50, "A metrics line every N steps.", ge=1, unit="steps")
+    threads: int | None = param(None, "Torch threads; none: by size.", ge=1, kind=int)
+    device: str = param("cpu", "cpu, cuda, cuda:N or mps.")
+    precision: str = param("fp32", "fp32, or bf16 autocast.", choices=PRECISIONS)
+    grad_accum: int = param(1, "Minibatches per optimizer step.", ge=1, unit="minibatches")
+    num_workers: int = param(0, "Threads gathering each minibatch.", ge=0)
 
     def __post_init__(self) -> None:
-        # device / precision / grad_accum / num_workers: see sambar_artifacts.hardware.
-        hardware.check_device_spec(self.device)
-        hardware.check_precision(self.precision)
-        if self.grad_accum < 1:
-            raise TrainingError(f"grad_accum must be >= 1, got {self.grad_accum}")
-        if self.num_workers < 0:
-            raise TrainingError(f"num_workers must be >= 0, got {self.num_workers}")
-        for name in ("steps", "batch_size", "fisher_batches"):
-            if getattr(self, name) < 1:
-                raise TrainingError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise TrainingError(f"--lr must be > 0, got {self.lr}")
-        if self.granularity not in ("batch", "sample"):
-            raise TrainingError(f"--granularity must be 'batch' or 'sample', got {self.granularity!r}")
-        from ..estimators import check_estimator
+        check_declared(self, "TrainConfig")
+        from ..hardware import check_device_spec  # torch, only once a config is made
 
-        check_estimator(self.estimator)
-        if self.checkpoint_every < 0:
-            raise TrainingError("--checkpoint-every must be >= 0")
+        check_device_spec(self.device)

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from .. import hardware
+from ..constants import PRECISIONS
 from ..errors import TrainingError
 from ..methods import Method
 from ..policies import FrameBatches, PolicyFamily
@@ -26,7 +27,6 @@ from .importance import task_importance
 from .sampler import Sampler
 
 STRATEGIES = ("none", "ddp", "fsdp")
-PRECISIONS = ("fp32", "bf16")
 
 
 def check_strategy(strategy: str, precision: str = "fp32") -> None:
