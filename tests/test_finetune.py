@@ -150,7 +150,30 @@ def test_bad_inputs_write_nothing(world, tmp_path):
     with pytest.raises(TrainingError, match="sambar fisher"):
         finetune(tmp_path / "noimp", world / "new-demos", task="c-v3", out=out, config=cfg)
     r = runner.invoke(app, ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--out", str(out), "--rho", "-1", "--no-progress"])
-    assert r.exit_code == 1 and "sambar: rho must be > 0" in r.output and not out.exists()
+    assert r.exit_code == 1 and "sambar: --rho must be > 0" in r.output and not out.exists()  # the CLI names the flag
+
+
+def test_training_settings_are_checked_as_declared_and_named_by_flag_in_the_cli(world, tmp_path):
+    with pytest.raises(ParameterError, match=r"^TrainConfig: log_every must be >= 1, got 0$"):
+        TrainConfig(log_every=0)  # once accepted, then a ZeroDivisionError mid-run
+    with pytest.raises(ParameterError, match="TrainConfig: grad_clip must be > 0"):
+        TrainConfig(grad_clip=0)
+    with pytest.raises(ParameterError, match="TrainConfig: steps must be an integer"):
+        TrainConfig(steps=2.5)
+    assert TrainConfig(lr=1, grad_clip=2).lr == 1.0 and isinstance(TrainConfig(grad_clip=2).grad_clip, float)
+    out = tmp_path / "never"
+    r = runner.invoke(app, ["finetune", str(world / "pre"), "--data", str(world / "new-demos"), "--task", "c-v3", "--out", str(out), "--log-every", "0", "--no-progress"])
+    assert r.exit_code == 1 and "--log-every must be >= 1, got 0" in r.output and "TrainConfig" not in r.output and not out.exists()
+
+
+def test_pretrain_trains_on_the_configured_device(tmp_path):
+    """pretrain() once ignored config.device and trained on the CPU whatever it said."""
+    demos = synthetic_demos({"a-v3": "do a"}, episodes=1, length=8)
+    if torch.cuda.is_available():
+        pytest.skip("needs a machine without CUDA to see the device refused")
+    with pytest.raises(TrainingError, match="cuda"):
+        pretrain(demos, out=tmp_path / "p", config=TrainConfig(steps=2, fisher_batches=1, batch_size=4, device="cuda"))
+    assert not (tmp_path / "p").exists()
 
 
 def test_deterministic_under_seed(world, tmp_path):

@@ -16,7 +16,7 @@ import sambar_artifacts.merge as merge_mod
 import sambar_artifacts.merge.stream as merge_stream
 from sambar_artifacts.merge.methods.ties import _kth_largest
 from sambar_artifacts.bundle import Bundle, TaskCount, task_entry
-from sambar_artifacts.errors import SambarError
+from sambar_artifacts.errors import ParameterError, SambarError
 from sambar_artifacts.merge import METHODS, MergeConfig, PrefixRule, merge, plan_merge, read_config, resolve
 from sambar_cli.main import app
 
@@ -714,3 +714,21 @@ def test_output_memory_is_reused_only_once_nothing_references_it():
     assert bool((b == 2.0).all())  # no aliasing between live tensors
     small = pool.empty((3,), torch.float32)
     assert small.shape == (3,)
+
+
+def test_an_integer_merge_parameter_stays_an_integer(monkeypatch):
+    """Parameters are checked values of their declared type: a plug-in's `seed: 2` is recorded as 2, not 2.0."""
+    from sambar_artifacts.merge.methods import METHODS
+    from sambar_artifacts.merge.methods.linear import Linear
+    from sambar_artifacts.params import Param
+
+    class Seeded(Linear):
+        name = "seeded-linear"
+        params = {**Linear.params, "seed": Param(0, "the plug-in's seed", ge=0)}
+
+    monkeypatch.setitem(METHODS._objects, "seeded-linear", Seeded)
+    cfg = MergeConfig("seeded-linear", ("a", "b"), parameters={"seed": 2, "weights": [1, 3]})
+    assert cfg.value("seed", "any") == 2 and isinstance(cfg.value("seed", "any"), int)
+    assert cfg.value("weights", "any") == (1.0, 3.0) and all(isinstance(w, float) for w in cfg.value("weights", "any"))
+    with pytest.raises(ParameterError, match="seeded-linear: seed must be an integer, got 2.5"):
+        MergeConfig("seeded-linear", ("a", "b"), parameters={"seed": 2.5})

@@ -10,9 +10,9 @@ from typing import Any
 from ..errors import SambarError
 from ..params import Param
 from .methods import METHODS
+from .methods.base import ParamValue
 
 # ============================================================================ configuration
-ParamValue = float | tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -29,10 +29,10 @@ class PrefixRule:
 
 
 
-def _number(value: Any, where: str) -> float:
+def _number(value: Any, where: str) -> int | float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SambarError(f"{where}: expected a number, got {value!r}")
-    return float(value)
+    return value
 
 
 def _normalize_rules(method: str, name: str, raw: Any, n_inputs: int, spec: Param) -> tuple[PrefixRule, ...]:
@@ -66,14 +66,10 @@ def _normalize_rules(method: str, name: str, raw: Any, n_inputs: int, spec: Para
                 raise SambarError(f"{where}: takes one number, not one per input")
             if len(value) != n_inputs:
                 raise SambarError(f"{where}: has {len(value)} values for {n_inputs} inputs")
-            nums = tuple(_number(v, where) for v in value)
-            for v in nums:
-                spec.check(method, name, v)
-            rules.append(PrefixRule(prefix, nums))
+            # the checked values: of the declared type (an integer parameter stays an integer)
+            rules.append(PrefixRule(prefix, tuple(spec.check(method, name, _number(v, where)) for v in value)))
         else:
-            v = _number(value, where)
-            spec.check(method, name, v)
-            rules.append(PrefixRule(prefix, v))
+            rules.append(PrefixRule(prefix, spec.check(method, name, _number(value, where))))
     return tuple(sorted(rules, key=lambda r: r.prefix))
 
 
@@ -134,7 +130,7 @@ class MergeConfig:
         for p in self.include:
             if not isinstance(p, str) or not p:
                 raise SambarError(f"include: prefixes must be non-empty strings, got {p!r}")
-        raw = dict(self.parameters) if isinstance(self.parameters, Mapping) else dict(self.parameters)
+        raw = dict(self.parameters)  # a mapping, or the (name, rules) pairs of a config already built
         unknown = sorted(set(raw) - set(cls.params))
         if unknown:
             takes = ", ".join(cls.params) or "no parameters"

@@ -16,7 +16,7 @@ from ..stream import ChunkReader, _chunks
 if TYPE_CHECKING:
     from ..config import MergeConfig
 
-ParamValue = float | tuple[float, ...]
+ParamValue = float | tuple[float, ...]  # one number, or one per input bundle
 
 
 @dataclass
@@ -124,9 +124,6 @@ class MergeMethod:
         xs = job.read_inputs(rows)
         base = job.read_base(rows) if job.base is not None else None
         out.copy_(self.combine(job, rows, xs, base, state))
-
-
-METHODS: dict[str, type[MergeMethod]] = {}
 
 
 
