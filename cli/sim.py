@@ -10,11 +10,11 @@ import typer
 from rich.table import Table
 
 from sambar_artifacts.bundle import Bundle
-from sambar_artifacts.demos import concat_demos, load_demos, write_demos
+from sambar_artifacts.data import concat_demos, load_demos, write_demos
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
 from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
-from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
+from sambar_artifacts.experiments.retention import check_retention, evaluate_bundle, latest_evaluation
 from sambar_artifacts.sim import cached_demos, get_suite, record_demos
 
 from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, err_console, examples, handle_errors, note, percent, save_resolved_config

@@ -41,14 +41,14 @@ from typing import Any
 
 from .. import __version__
 from ..bundle import Bundle
-from ..demos import DemoSet, concat_demos, load_demos
+from ..data import DemoSet, concat_demos, load_demos
 from ..errors import SambarError
 from ..evaluate import mean_ci, result_record
 from ..finetune import TrainConfig, finetune, pretrain
 from ..constants import MANIFEST_NAME
 from ..methods import METHODS
 from ..params import split_known
-from ..retention import evaluate_bundle
+from .retention import evaluate_bundle
 from ..sim import cached_demos, demo_generation, get_suite
 from ..spec import canonical_json
 

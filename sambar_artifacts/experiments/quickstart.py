@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from ..bundle import Bundle
-from ..demos import DemoSet, concat_demos
+from ..data import DemoSet, concat_demos
 from ..finetune import TrainConfig, finetune, pretrain
 from ..methods import METHODS
-from ..retention import evaluate_bundle
+from .retention import evaluate_bundle
 from ..sim import cached_demos
 
 # Chosen so that the whole run fits in ~10 minutes on 2 CPU cores; see docs/quickstart.md.
