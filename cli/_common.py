@@ -85,15 +85,45 @@ def handle_errors(fn: F) -> F:
                     import traceback
 
                     traceback.print_exc()
-                # The library names Python arguments; a declared parameter's error is said with its flag here.
-                raise fail(exc.cli_message() if isinstance(exc, ParameterError) else str(exc)) from None
+                # The library names Python arguments; the CLI says them with their flags.
+                raise fail(with_flags(exc.cli_message() if isinstance(exc, ParameterError) else str(exc), flags)) from None
             except KeyboardInterrupt:
                 raise fail("interrupted", 130) from None
 
     params = sorted([*sig.parameters.values(), _VERBOSE, _QUIET], key=lambda p: p.kind)
     wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
     wrapper.__annotations__ = {p.name: p.annotation for p in params}
+    flags = option_flags(sig)
     return wrapper  # type: ignore[return-value]
+
+
+def option_flags(sig: inspect.Signature) -> dict[str, str]:
+    """Python argument → its ``--flag``, for every option of a command's signature."""
+    out = {}
+    for p in sig.parameters.values():
+        info = next((m for m in getattr(p.annotation, "__metadata__", ()) if isinstance(m, typer.models.OptionInfo)), None)
+        if info is None:
+            continue
+        decls = [d for d in (info.param_decls or ()) if d.startswith("--")]
+        out[p.name] = decls[0].split("/")[0] if decls else "--" + p.name.replace("_", "-")
+    return out
+
+
+def with_flags(message: str, flags: Mapping[str, str]) -> str:
+    """A library message said with the command's flags: ``allow_repeat=True`` → ``--allow-repeat``,
+    ``replay=DEMOS`` → ``--replay DEMOS``, a leading ``task:`` → ``--task:``."""
+
+    def repl(m: re.Match) -> str:
+        flag = flags.get(m.group(1))
+        if flag is None:
+            return m.group(0)
+        return flag if m.group(2) == "True" else f"{flag} {m.group(2)}"
+
+    message = re.sub(r"(?<![\w.-])([a-z][a-z0-9_]*)=(True|[A-Z][A-Z0-9_]*)\b", repl, message)
+    head = re.match(r"([a-z][a-z0-9_]*): ", message)
+    if head and head.group(1) in flags:
+        message = flags[head.group(1)] + message[len(head.group(1)):]
+    return message
 
 
 def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:

@@ -471,7 +471,7 @@ def load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.
     if meta["fingerprint"] != digest:
         diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
         what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
-        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
+        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass restart=True to discard it")
     # DTensor templates first: a fresh optimizer has no state for DCP to load into.
     _opt_templates(model, opt)
     state, _ = _tensor_state(model, opt, method)

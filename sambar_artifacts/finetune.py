@@ -203,7 +203,7 @@ def pretrain(
     """
     out = Path(out)
     if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+        raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
     if tasks is not None:
         demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks
     family = get_family(family_name, trust_remote_code=trust_remote_code)

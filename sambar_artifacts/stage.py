@@ -149,7 +149,7 @@ def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = Fa
     hint = f"did you mean {close[0]!r}? " if close else ""
     raise DemoError(
         f"task {task!r} is not the task of {where} (it holds {', '.join(names)}); {hint}"
-        "pass allow_task_mismatch=True (--allow-task-mismatch) if the name is right"
+        "pass allow_task_mismatch=True if the name is right"
     )
 
 
@@ -162,18 +162,18 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
     r = request
     m = get_method(r.method, **dict(r.method_params))  # unknown name → "did you mean"; bad values → their range
     if r.out.exists() and not r.overwrite:
-        raise SambarError(f"{r.out}: bundle directory already exists (pass --overwrite to replace it)")
+        raise SambarError(f"{r.out}: bundle directory already exists (pass overwrite=True to replace it)")
     ckpt = checkpoint_path(r.out)
     step = checkpoint_step(ckpt)
     if r.resume and step is None:
-        raise TrainingError(f"--resume: no checkpoint at {ckpt}")
+        raise TrainingError(f"resume: no checkpoint at {ckpt}")
     if step is not None and not (r.resume or r.restart):
-        raise TrainingError(f"{ckpt}: a checkpoint of an interrupted run (step {step}) exists; pass --resume to continue it or --restart to discard it")
+        raise TrainingError(f"{ckpt}: a checkpoint of an interrupted run (step {step}) exists; pass resume=True to continue it or restart=True to discard it")
     parent = r.bundle if isinstance(r.bundle, Bundle) else Bundle.load(r.bundle)
     if r.task in {t["name"] for t in parent.tasks} and not r.allow_repeat:
-        raise SambarError(f"--task: {r.task!r} is already in the task ledger of {parent.path} (pass --allow-repeat to learn it again)")
+        raise SambarError(f"task: {r.task!r} is already in the task ledger of {parent.path} (pass allow_repeat=True to learn it again)")
     if m.needs_importance and parent.importance is None:
-        raise TrainingError(f"--method {r.method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
+        raise TrainingError(f"method: {r.method} needs the bundle's importance Ω̄, and {parent.path} has none (make one with `sambar fisher` then `sambar init --importance`, or `sambar pretrain`)")
     config = r.config
     if m.estimator:  # a method that fixes its importance estimator (sambar-xf)
         config = dataclasses.replace(config, estimator=m.estimator)
@@ -181,13 +181,13 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
     if recorded is not None and recorded != config.estimator:
         raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {recorded!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
     if m.needs_replay and r.replay is None:
-        raise TrainingError(f"--method {r.method} needs --replay DEMOS (earlier tasks' demonstrations)")
+        raise TrainingError(f"method: {r.method} needs replay=DEMOS (earlier tasks' demonstrations)")
     demo_set = r.demos if isinstance(r.demos, DemoSet) else load_demos(r.demos)
     check_task_matches(r.task, demo_set, r.allow_task_mismatch)
     instruction = r.instruction
     if instruction is None:
         if len(set(demo_set.instructions)) != 1:
-            raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
+            raise SambarError("instruction: the demo set holds several tasks; say which instruction the new task has")
         instruction = demo_set.instructions[0]
     family = get_family(parent.policy["family"], trust_remote_code=r.trust_remote_code)
     check_demos_fit(family, parent.policy["config"], demo_set)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib
 import subprocess
 import sys
+from typing import Annotated
 
+import typer
 from typer.testing import CliRunner
 
 from sambar_cli.main import COMMANDS, app
@@ -57,3 +59,19 @@ def test_version_and_help_do_not_import_torch():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "TORCH False" in r.stdout, r.stdout + r.stderr
+
+
+def test_library_errors_name_python_arguments_and_the_cli_says_flags():
+    import inspect
+
+    from sambar_cli._common import option_flags, with_flags
+
+    def cmd(data: Annotated[str, typer.Option("--data")], allow_repeat: Annotated[bool, typer.Option("--allow-repeat")] = False,
+            out: Annotated[str, typer.Option("--out", "-o")] = "", replay: Annotated[str, typer.Option()] = "") -> None: ...
+
+    flags = option_flags(inspect.signature(cmd, eval_str=True))
+    assert flags == {"data": "--data", "allow_repeat": "--allow-repeat", "out": "--out", "replay": "--replay"}
+    assert with_flags("task 'a' is in the ledger (pass allow_repeat=True to learn it again)", flags) == "task 'a' is in the ledger (pass --allow-repeat to learn it again)"
+    assert with_flags("method: cotrain needs replay=DEMOS (old demos)", flags) == "method: cotrain needs --replay DEMOS (old demos)"
+    assert with_flags("out: exists", flags) == "--out: exists"
+    assert with_flags("x.y=True and other=True stay", flags) == "x.y=True and other=True stay"  # not this command's arguments

@@ -160,7 +160,7 @@ def test_finetune_under_a_strategy_runs_finetunes_checks_first(world, tmp_path):
         ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, method="sambar-xf", strategy="ddp")
     ft.checkpoint_path(out).mkdir()
     (ft.checkpoint_path(out) / "state.json").write_text(json.dumps({"step": 3}))
-    with pytest.raises(TrainingError, match="pass --resume to continue it or --restart"):
+    with pytest.raises(TrainingError, match="pass resume=True to continue it or restart=True"):
         ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, strategy="ddp")
     with pytest.raises(TrainingError, match="resume and restart exclude each other"):
         ft.finetune(world / "pre", world / "new-demos", task="c-v3", out=out, strategy="ddp", resume=True, restart=True)

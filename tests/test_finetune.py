@@ -122,7 +122,7 @@ def test_retain_interpolates_between_start_and_sft(world, tmp_path):
 
 
 def test_cotrain_uses_replay(world, tmp_path):
-    with pytest.raises(TrainingError, match="needs --replay"):
+    with pytest.raises(TrainingError, match="needs replay=DEMOS"):
         finetune(world / "pre", world / "new-demos", task="c-v3", method="cotrain", out=tmp_path / "x", config=TrainConfig(steps=5, **FAST))
     child = finetune(world / "pre", world / "new-demos", task="c-v3", method="cotrain", replay=world / "old-demos", out=tmp_path / "co", config=TrainConfig(steps=10, **FAST))
     assert child.task_count.finetune == 1

@@ -44,7 +44,9 @@ from ..bundle import Bundle
 from ..data import DemoSet, concat_demos, load_demos
 from ..errors import SambarError
 from ..evaluate import mean_ci, result_record
-from ..finetune import TrainConfig, finetune, pretrain
+from ..finetune import TrainConfig, pretrain
+from ..stage import StageRequest
+from ..stage import run as run_stage
 from ..constants import MANIFEST_NAME
 from ..methods import METHODS
 from ..params import split_known
@@ -332,8 +334,9 @@ class Bench:
                     bar = self.stage(f"{where}: train {task}", tc.steps)
                     t0 = time.perf_counter()
                     d.mkdir(parents=True, exist_ok=True)
-                    finetune(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.method_params(name),
-                             config=tc, replay=replay, overwrite=False, progress=lambda s, n, m: bar(s, n))
+                    request = StageRequest(parent, self.demos(task), task=task, out=bundle_path, method=name, method_params=self.method_params(name),
+                                           config=tc, replay=replay)
+                    run_stage(request, progress=lambda s, n, m: bar(s, n))
                     (d / "train.json").write_text(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "steps": tc.steps}))
                     self.log(f"{where} ({task}): trained in {time.perf_counter() - t0:.0f} s")
                 else:

@@ -109,7 +109,7 @@ def load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.
     if meta["fingerprint"] != digest:
         diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
         what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
-        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
+        raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass restart=True to discard it")
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
     state = {int(i): {key: tensors[f"opt.{i}.{key}"] for key in keys} for i, keys in meta["opt_keys"].items()}
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
