@@ -57,7 +57,7 @@ from .atomic import atomic_dir
 from .bundle import Bundle
 from .data import DemoSet, load_demos
 from .errors import TrainingError
-from .importance import _batch_fisher, _sample_fisher
+from .importance import batch_fisher_sums, sample_fisher_sums
 from .methods import Method
 from .policies import FrameBatches, PolicyFamily, check_demos_fit, load_policy, threads_for
 from .training.checkpoint import fingerprint_differences, fingerprint_fields
@@ -339,9 +339,9 @@ def importance_replicated(
     # The single-process estimators, on this rank's share of the batches: same sums of squares.
     with _autocast(env):
         if granularity == "batch":
-            count = _batch_fisher(model, loss_fn, mine, params, acc, None)
+            count = batch_fisher_sums(model, loss_fn, mine, params, acc, None)
         else:
-            count = _sample_fisher(model, loss_fn, mine, params, acc, None, sample_method, per_sample_loss_fn)
+            count = sample_fisher_sums(model, loss_fn, mine, params, acc, None, sample_method, per_sample_loss_fn)
     # Sums of squares, then one reduction and one division: exact up to float32 rounding.
     flat = torch.cat([a.reshape(-1) for a in acc.values()] + [torch.tensor([float(count)], device=env.device)])
     dist.all_reduce(flat)

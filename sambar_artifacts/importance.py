@@ -115,10 +115,10 @@ def estimate_importance(
     if granularity == "batch":
         # Not zeroed: each accumulator's first square is written, which saves a pass over them.
         acc = {k: torch.empty_like(p, dtype=torch.float32) for k, p in params.items()}
-        count = _batch_fisher(model, loss_fn, batches, params, acc, progress)
+        count = batch_fisher_sums(model, loss_fn, batches, params, acc, progress)
     else:
         acc = {k: torch.zeros_like(p, dtype=torch.float32) for k, p in params.items()}
-        count = _sample_fisher(model, loss_fn, batches, params, acc, progress, sample_method, per_sample_loss_fn)
+        count = sample_fisher_sums(model, loss_fn, batches, params, acc, progress, sample_method, per_sample_loss_fn)
     if count == 0:
         raise ValueError("estimate_importance: no batches (the demo set is empty?)")
     bad = _divide_and_check(acc, count)
@@ -154,7 +154,7 @@ def _divide_and_check(acc: dict[str, torch.Tensor], count: int) -> list[str]:
     return list(dict.fromkeys(k for k, good in zip(owners, ok) if not good))
 
 
-def _batch_fisher(
+def batch_fisher_sums(
     model: nn.Module,
     loss_fn: LossFn,
     batches: Iterable[Batch],
@@ -207,7 +207,7 @@ def _batch_fisher(
     return count
 
 
-def _sample_fisher(
+def sample_fisher_sums(
     model: nn.Module,
     loss_fn: LossFn,
     batches: Iterable[Batch],
