@@ -45,3 +45,7 @@ class ParameterError(SambarError):
         if self.flag is None or self.detail is None:
             return str(self)
         return f"{self.owner}: {self.flag} {self.detail}" if self.owner and self.owner != "TrainConfig" else f"{self.flag} {self.detail}"
+
+
+class TrainConfigError(ParameterError, TrainingError):
+    """A training setting outside its declared range (a :class:`TrainingError` too, as it always was)."""

@@ -77,10 +77,10 @@ class Param:
             return f"{'<' if self.lt is not None else '<='} {hi[:-1]}"
         return ""
 
-    def check(self, owner: str, name: str, value: Any) -> Any:
-        """``value`` converted to the default's type, or a one-line :class:`ParameterError`."""
+    def check(self, owner: str, name: str, value: Any, error: type[ParameterError] = ParameterError) -> Any:
+        """``value`` converted to the declared type, or a one-line :class:`ParameterError` (or ``error``, a subclass)."""
         def bad(detail: str) -> ParameterError:
-            return ParameterError(f"{owner}: {name} {detail}", owner=owner, argument=name, flag=self.flag_for(name), detail=detail)
+            return error(f"{owner}: {name} {detail}", owner=owner, argument=name, flag=self.flag_for(name), detail=detail)
 
         if value is None and self.default is None:
             return None  # an optional value left unset
@@ -126,11 +126,11 @@ def declared(cls_or_obj: Any) -> dict[str, Param]:
     return {f.name: f.metadata[_KEY] for f in dataclasses.fields(cls_or_obj) if _KEY in f.metadata}
 
 
-def check_declared(obj: Any, owner: str | None = None) -> None:
+def check_declared(obj: Any, owner: str | None = None, error: type[ParameterError] = ParameterError) -> None:
     """Validate every declared field of a dataclass instance in place (call from ``__post_init__``)."""
     owner = owner or getattr(obj, "name", type(obj).__name__)
     for name, p in declared(obj).items():
-        object.__setattr__(obj, name, p.check(owner, name, getattr(obj, name)))
+        object.__setattr__(obj, name, p.check(owner, name, getattr(obj, name), error))
 
 
 def split_known(owner: str, params: Mapping[str, Param], given: Mapping[str, Any], *, strict: bool = True) -> dict[str, Any]:

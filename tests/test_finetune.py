@@ -212,3 +212,32 @@ def test_killed_run_resumes_bit_identical(world, tmp_path):
     lines_res = (tmp_path / "killed.metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["loss"] for x in lines_ref] == [json.loads(x)["loss"] for x in lines_res]
     assert not (tmp_path / "killed.ckpt").exists()  # cleaned up after success
+
+
+def test_close_stage_updates_importance_appends_the_task_and_saves(world, tmp_path):
+    """The one stage close (finetune, torchrun and import-lerobot-checkpoint use it), on its own."""
+    from sambar_artifacts.importance import accumulate_importance
+    from sambar_artifacts.methods import get_method
+    from sambar_artifacts.stage import close_stage
+
+    parent = Bundle.load(world / "pre")
+    omega, _ = fisher(parent, world / "new-demos", TrainConfig(**FAST))
+    weights = {k: v + 0.5 for k, v in parent.state_dict().items()}
+    ckpt = tmp_path / "child.ckpt"
+    ckpt.mkdir()
+    child = close_stage(parent, out=tmp_path / "child", task="c-v3", instruction="do task c", method=get_method("sambar"),
+                        hyperparameters={"trainer": "elsewhere", "steps": 7}, weights=weights, prior=parent.importance.to_dict(),
+                        task_importance=omega, checkpoint=ckpt)
+    saved = Bundle.load(tmp_path / "child")
+    assert saved.content_id == child.content_id and saved.verify() == []
+    want = accumulate_importance(parent.importance.to_dict(), parent.task_count.total, omega)  # eq. (11), m = 2
+    assert all(torch.equal(saved.importance[k], want[k]) for k in want)
+    assert all(torch.equal(saved.weights[k], weights[k]) for k in weights)
+    assert saved.task_count.pretrain == 2 and saved.task_count.finetune == 1
+    entry = saved.tasks[-1]
+    assert entry["name"] == "c-v3" and entry["method"] == "sambar" and entry["hyperparameters"] == {"trainer": "elsewhere", "steps": 7}
+    assert saved.lineage["operation"] == {"kind": "finetune", "method": "sambar", "params": {"trainer": "elsewhere", "steps": 7}}
+    assert not ckpt.exists()  # the stage's checkpoint goes once the child is saved
+    with pytest.raises(SambarError, match="already exists"):  # never replaces what is there
+        close_stage(parent, out=tmp_path / "child", task="c-v3", instruction="do task c", method=get_method("sft"), hyperparameters={}, weights=weights)
+    assert Bundle.load(tmp_path / "child").content_id == child.content_id

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..constants import ESTIMATORS, PRECISIONS
+from ..errors import TrainConfigError
 from ..params import check_declared, param
 
 
@@ -60,7 +61,7 @@ class TrainConfig:
     num_workers: int = param(0, "Threads gathering each minibatch.", ge=0)
 
     def __post_init__(self) -> None:
-        check_declared(self, "TrainConfig")
+        check_declared(self, "TrainConfig", TrainConfigError)
         from ..hardware import check_device_spec  # torch, only once a config is made
 
         check_device_spec(self.device)
