@@ -100,7 +100,22 @@ def run(root: Path, distributed: bool = True) -> dict[str, dict[str, str]]:
                 _torchrun(["finetune", str(root / "pre"), "--data", str(root / "new"), "--task", "c-v3", "--out", str(root / name),
                            "--method", "sambar", "--rho", "0.5", *CLI_FT, "--grad-accum", str(accum), "--strategy", strategy], world)
                 out[name] = _hashes(root / name)
+        _report_closeness(root)
     return out
+
+
+def _report_closeness(root: Path) -> None:
+    """How close each torchrun stage is to the one-process stage it must equal (and to the one it must not)."""
+    from sambar_artifacts.bundle import Bundle
+
+    def rel(a: str, b: str) -> float:
+        x, y = Bundle.load(root / a).state_dict(), Bundle.load(root / b).state_dict()
+        return max(float((x[k].double() - y[k].double()).norm() / y[k].double().norm().clamp_min(1e-30)) for k in y)
+
+    for strategy in ("ddp", "fsdp"):
+        print(f"{strategy} 2 ranks: accum 1 vs one process accum 1 {rel(f'{strategy}-w2-accum1', 'sambar'):.1e}; "
+              f"accum 3 vs one process accum 3 {rel(f'{strategy}-w2-accum3', 'sambar-accum3'):.1e}, "
+              f"vs one process accum 1 {rel(f'{strategy}-w2-accum3', 'sambar'):.1e}", file=sys.stderr)
 
 
 def main() -> None:

@@ -239,5 +239,6 @@ def test_close_stage_updates_importance_appends_the_task_and_saves(world, tmp_pa
     assert saved.lineage["operation"] == {"kind": "finetune", "method": "sambar", "params": {"trainer": "elsewhere", "steps": 7}}
     assert not ckpt.exists()  # the stage's checkpoint goes once the child is saved
     with pytest.raises(SambarError, match="already exists"):  # never replaces what is there
-        close_stage(parent, out=tmp_path / "child", task="c-v3", instruction="do task c", method=get_method("sft"), hyperparameters={}, weights=weights)
+        close_stage(parent, out=tmp_path / "child", task="c-v3", instruction="do task c", method=get_method("sft"), hyperparameters={}, weights=weights,
+                    prior=parent.importance.to_dict(), task_importance=omega)
     assert Bundle.load(tmp_path / "child").content_id == child.content_id
