@@ -6,14 +6,18 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH_PIN ?= torch==2.13.0
 DEMO_OUT ?= quickstart-out
+# The exact versions the set-up installs (requirements/lock/, made by .ci/lock.sh); pyproject.toml
+# keeps ranges for users. `make test-latest` (or LOCK=) installs the newest releases instead.
+LOCK ?= requirements/lock/main.txt
+CONSTRAINTS := $(if $(LOCK),-c $(LOCK))
 
-.PHONY: demo test test-fast install bench clean
+.PHONY: demo test test-fast test-latest install bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(LOCK)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q "$(TORCH_PIN)"
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q --upgrade pip $(CONSTRAINTS)
+	$(PY) -m pip install -q "$(TORCH_PIN)" $(CONSTRAINTS)
+	$(PY) -m pip install -q -e ".[dev]" $(CONSTRAINTS)
 	touch $@
 
 install: $(VENV)/.installed
@@ -23,6 +27,11 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# Not a gate: the suite and the Hub 1.x lane against the newest releases the ranges allow, in a
+# venv of its own, so an upgrade is taken on purpose (then .ci/lock.sh, committed on its own).
+test-latest:
+	bash .ci/test-latest.sh
 
 test-fast: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not slow and not sim"

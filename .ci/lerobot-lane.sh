@@ -3,6 +3,7 @@
 #
 # LeRobot and its torch (~5 GB), with the offline LIBERO backend (~1 GB), are installed once into
 # a venv cached outside the repo, named by the hash of requirements/lerobot-lane{,-nodeps}.txt and
+# requirements/lock/lerobot.txt (the exact versions), and
 # reused while they are unchanged. This repo (and its lerobot-train plug-in) goes into a small
 # per-checkout venv layered on top of the cached one through a .pth file, so two checkouts never
 # fight over one editable install.
@@ -12,8 +13,9 @@ cd "$(dirname "$0")/.."
 ROOT=$(pwd)
 REQ=requirements/lerobot-lane.txt
 NODEPS=requirements/lerobot-lane-nodeps.txt  # the LIBERO backend, whose opencv-python would clobber lerobot's cv2
+LOCK=requirements/lock/lerobot.txt  # the exact versions (.ci/lock.sh); the cache is keyed by it too
 CACHE=${SAMBAR_CACHE:-$HOME/.cache/sambar}
-HASH=$(cat "$REQ" "$NODEPS" | sha256sum | cut -c1-12)
+HASH=$(cat "$REQ" "$NODEPS" "$LOCK" | sha256sum | cut -c1-12)
 BASE="$CACHE/venv-lerobot-$HASH"
 PY312=${SAMBAR_PY312:-}
 if [ -z "$PY312" ]; then
@@ -29,8 +31,8 @@ if [ ! -f "$BASE/.complete" ]; then
   TMP="$BASE.tmp.$$"
   rm -rf "$TMP"
   "$PY312" -m venv "$TMP"
-  "$TMP/bin/python" -m pip install -q --upgrade pip
-  "$TMP/bin/python" -m pip install -q -r "$REQ"
+  "$TMP/bin/python" -m pip install -q --upgrade pip -c "$LOCK"
+  "$TMP/bin/python" -m pip install -q -r "$REQ" -c "$LOCK"
   "$TMP/bin/python" -m pip install -q --no-deps -r "$NODEPS"
   # Consistent apart from the one requirement left out on purpose (cv2 is opencv-python-headless).
   ISSUES=$("$TMP/bin/python" -m pip check 2>&1 | grep -v "requires opencv-python, which is not installed" || true)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 import zipfile
@@ -25,3 +27,37 @@ def test_wheel_contains_library_cli_and_spec(tmp_path):
     assert not any(n.startswith(("cli/", "spec/", "tests/")) for n in names)  # no generic top-level names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "sambar = sambar_cli.main:app" in zipfile.ZipFile(wheel).read(entry).decode()
+
+
+def _broken_plugin_dir(root: Path) -> Path:
+    """A folder whose dist-info registers a pytest11 plugin with no module behind it.
+
+    The shape of the Hub 1.x lane's failure (issue 29): the main venv's huggingface_hub 2.x
+    registers ``huggingface_hub._pytest_plugin``, which the 1.x client first on PYTHONPATH lacks.
+    """
+    info = root / "broken_plugin-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text("[pytest11]\nbroken = sambar_no_such_module_xyz\n")
+    return root
+
+
+@pytest.mark.slow
+def test_hub_1x_lane_collects_whatever_plugins_are_registered(tmp_path):
+    """The Hub 1.x lane's pytest starts under its real 1.x client with a broken plugin registered.
+
+    Runs .ci/hub-majors.sh itself (installing requirements/lock/hub1.txt into .hub1/ when it is
+    not there yet, as the lane does) with ``--collect-only``; the control shows that the planted
+    plugin does break a plain pytest, so the lane's passing is not vacuous.
+    """
+    plugins = _broken_plugin_dir(tmp_path / "plugins")
+    env = {**os.environ, "PYTHONPATH": str(plugins), "PY": sys.executable}
+    plain = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "tests/test_hubserver.py"],
+                           cwd=ROOT, env=env, capture_output=True, text=True)
+    assert plain.returncode != 0 and "sambar_no_such_module_xyz" in plain.stdout + plain.stderr
+    lane = subprocess.run(["bash", ".ci/hub-majors.sh", "--collect-only"], cwd=ROOT, env=env, capture_output=True, text=True)
+    out = lane.stdout + lane.stderr
+    assert lane.returncode == 0, out[-3000:]
+    assert "hub-majors: huggingface_hub 1." in out
+    collected = re.search(r"(\d+) tests? collected", out)
+    assert collected and int(collected.group(1)) >= 20, out[-2000:]
