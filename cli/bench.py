@@ -41,6 +41,7 @@ def _config(
     train_seed: Optional[int] = None,
     suite: Optional[str] = None,
     demos: Optional[Path] = None,
+    family: Optional[str] = None,
 ) -> Any:
     from sambar_artifacts.experiments import paper as bench
 
@@ -60,6 +61,11 @@ def _config(
         cfg = dataclasses.replace(cfg, suite=suite)
     if demos is not None:
         cfg = dataclasses.replace(cfg, demos_dir=str(demos))
+    if family is not None:
+        from sambar_artifacts.policies import get_family
+
+        get_family(family)  # refused before any demo is generated
+        cfg = dataclasses.replace(cfg, family=family)
     for spec in cfg.methods:
         bench.parse_method(spec)
     if train_seed is not None:  # one policy per method, evaluated on every seed
@@ -140,6 +146,7 @@ _MP = Annotated[Optional[list[str]], typer.Option("--method-param", help="KEY=VA
 _TSeed = Annotated[Optional[int], typer.Option(help="Train one policy per method with this finetuning seed and evaluate it on every seed (instead of one run per seed).")]
 _Prog = Annotated[bool, typer.Option(help="Show progress bars.")]
 _Suite = Annotated[Optional[str], typer.Option(help="Simulator suite: metaworld [default] or libero (LIBERO: pass --demos; presets paper-sequential, paper-narrow, ...).")]
+_Family = Annotated[Optional[str], typer.Option(help="Policy family of the pretrained policy: mlp-gaussian [default], mlp-mse or mlp-flow.")]
 _Demos = Annotated[Optional[Path], typer.Option("--demos", help="Read each task's demos from DIR/TASK (a LeRobot v3 dataset) instead of generating them (needed for LIBERO).")]
 
 
@@ -170,10 +177,11 @@ def sequential(
     train_seed: _TSeed = None,
     suite: _Suite = None,
     demos: _Demos = None,
+    family: _Family = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method through the sequence, evaluate after every stage (Table III)."""
-    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos)
+    cfg = _config(pretrain_tasks or "", sequence, methods, seeds, episodes, stage_seeds, stage_episodes, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos, family)
     _run(out, cfg, progress)
 
 
@@ -198,10 +206,11 @@ def single(
     train_seed: _TSeed = None,
     suite: _Suite = None,
     demos: _Demos = None,
+    family: _Family = None,
     progress: _Prog = True,
 ) -> None:
     """Pretrain once, finetune each method on one new task, evaluate on all tasks (Tables I–II)."""
     if "," in task:
         raise SambarError("--task: one task (use `sambar bench sequential` for several)")
-    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos)
+    cfg = _config(pretrain_tasks or "", task, methods, seeds, episodes, None, None, steps, pretrain_steps, lr, rho, lam, demo_episodes, quick, config, method_param, train_seed, suite, demos, family)
     _run(out, cfg, progress)

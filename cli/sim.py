@@ -227,6 +227,7 @@ def quickstart(
     new_task: Annotated[Optional[str], typer.Option(help="The new task to learn.")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="Evaluation episodes per task and seed.")] = None,
     seeds: Annotated[Optional[int], typer.Option(help="Evaluation seeds.")] = None,
+    family: Annotated[str, typer.Option(help="Policy family of the pretrained policy: mlp-gaussian, mlp-mse or mlp-flow (docs/policies.md).")] = "mlp-gaussian",
     overwrite: Annotated[bool, typer.Option(help="Retrain bundles that already exist in OUT (demos are reused).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
@@ -235,7 +236,10 @@ def quickstart(
 
     from sambar_artifacts.experiments import quickstart as qs
 
-    cfg = qs.QuickstartConfig()
+    from sambar_artifacts.policies import get_family
+
+    get_family(family)  # an unknown family is refused before any demo is generated
+    cfg = qs.QuickstartConfig(family=family)
     if pretrain_tasks:
         cfg = replace(cfg, pretrain_tasks=qs.task_list(pretrain_tasks))
     if new_task:

@@ -85,6 +85,9 @@ class BenchConfig:
         stage_eval_episodes: Their episodes; ``None``: ``eval_episodes``.
         demos_dir: Read each task's demos from ``demos_dir/TASK`` (a LeRobot v3 dataset)
             instead of recording them with the suite's scripted expert (LIBERO has none).
+        family: Policy family of the pretrained policy (``mlp-gaussian``, ``mlp-mse``,
+            ``mlp-flow``, or an installed one).
+        policy_config: Overrides of the family's default config (``hidden``, ``chunk``, ...).
     """
 
     suite: str = "metaworld"
@@ -106,6 +109,8 @@ class BenchConfig:
     stage_eval_seeds: tuple[int, ...] | None = None
     stage_eval_episodes: int | None = None
     demos_dir: str | None = None
+    family: str = "mlp-gaussian"
+    policy_config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.eval_seeds:
@@ -231,7 +236,10 @@ class Bench:
 
     def pretrain_key(self) -> str:
         c = self.cfg
-        return _hash({"tasks": self.pretrain_tasks, "demos": [c.demo_episodes, c.demo_seed], "train": asdict(c.pretrain)})
+        key: dict[str, Any] = {"tasks": self.pretrain_tasks, "demos": [c.demo_episodes, c.demo_seed], "train": asdict(c.pretrain)}
+        if c.family != "mlp-gaussian" or c.policy_config:  # the default family keeps the keys of runs made before families
+            key["policy"] = {"family": c.family, "config": c.policy_config}
+        return _hash(key)
 
     def pretrained(self) -> Bundle:
         """The pretrained bundle, trained once per pretraining config."""
@@ -240,7 +248,8 @@ class Bench:
             sets = [self.demos(t) for t in self.pretrain_tasks]
             bar = self.stage("pretrain (multi-task BC)", self.cfg.pretrain.steps)
             t0 = time.perf_counter()
-            pretrain(concat_demos(sets), out=path, config=self.cfg.pretrain, progress=lambda s, n, m: bar(s, n))
+            pretrain(concat_demos(sets), out=path, family_name=self.cfg.family, policy_config=self.cfg.policy_config,
+                     config=self.cfg.pretrain, progress=lambda s, n, m: bar(s, n))
             self.timings["pretrain"] = round(time.perf_counter() - t0, 1)
         return Bundle.load(path)
 

@@ -42,6 +42,8 @@ class QuickstartConfig:
     eval_episodes: int = 10
     eval_seeds: int = 3
     methods: tuple[str, ...] = ("sft", "sambar", "cotrain")
+    family: str = "mlp-gaussian"  # the pretrained policy's family (mlp-gaussian, mlp-mse, mlp-flow, ...)
+    policy_config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -72,7 +74,8 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
     pre_path = out / "pretrained"
     if overwrite or not pre_path.exists():
         bar = stage("pretrain (multi-task BC)", cfg.pretrain.steps)
-        pretrain(concat_demos(pre_sets), out=pre_path, config=cfg.pretrain, overwrite=True, progress=lambda s, n, m: bar(s, n))
+        pretrain(concat_demos(pre_sets), out=pre_path, family_name=cfg.family, policy_config=cfg.policy_config, config=cfg.pretrain,
+                 overwrite=True, progress=lambda s, n, m: bar(s, n))
     pre = Bundle.load(pre_path)
 
     bundles: dict[str, Bundle] = {"pretrained": pre}

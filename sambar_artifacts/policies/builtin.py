@@ -24,6 +24,7 @@ from .base import (
     OBS_STATE,
     Actor,
     FeatureType,
+    PAD_SUFFIX,
     FrameBatches,
     PolicyFamily,
     PolicyFeature,
@@ -91,7 +92,7 @@ def _dims(config: Mapping[str, Any]) -> tuple[int, int]:
 class MLPGaussianActor(Actor):
     """The mean action of each observation (no per-slot state, so reset is a no-op)."""
 
-    def __init__(self, family: MLPGaussianFamily, model: MLPGaussian, num_envs: int):
+    def __init__(self, family: StateMLPFamily, model: nn.Module, num_envs: int):
         super().__init__(num_envs)
         self.family, self.model = family, model
 
@@ -102,25 +103,81 @@ class MLPGaussianActor(Actor):
         return mean.clamp(-1.0, 1.0).numpy()
 
 
-class MLPGaussianFamily(PolicyFamily):
-    """``mlp-gaussian``: the embedded default's policy (``observation.state`` in, ``action`` out)."""
+class StateMLPFamily(PolicyFamily):
+    """What the built-in state MLPs share: features, the instruction input, samples, normalization.
 
-    name = "mlp-gaussian"
-    loss_name = "gaussian-nll"
+    A subclass gives the module (``build``), its loss and its actor; ``observation.state`` plus the
+    instruction embedding go in, ``action`` comes out. With ``chunk`` > 1 in the config a sample's
+    action is the next ``chunk`` frames ``(chunk, act_dim)`` with ``action_is_pad`` where the
+    episode ended (LeRobot's ``action_delta_indices``).
+    """
 
     def default_config(self, features: Mapping[str, PolicyFeature], **overrides: Any) -> dict[str, Any]:
         state, action = features.get(OBS_STATE), features.get(ACTION)
         if state is None or action is None or len(state.shape) != 1 or len(action.shape) != 1:
-            raise SambarError(f"mlp-gaussian needs a vector {OBS_STATE!r} and {ACTION!r}, got features {sorted(features)}")
+            raise SambarError(f"{self.name} needs a vector {OBS_STATE!r} and {ACTION!r}, got features {sorted(features)}")
         cfg = {
             "input_features": features_to_json({OBS_STATE: PolicyFeature(FeatureType.STATE, state.shape)}),
             "output_features": features_to_json({ACTION: PolicyFeature(FeatureType.ACTION, action.shape)}),
             "text_dim": 64,
             "text_scale": 4.0,
             "hidden": [256, 256],
+            **self.extra_config(),
         }
         cfg.update(overrides)
         return cfg
+
+    def extra_config(self) -> dict[str, Any]:
+        """Config keys of the subclass's own, with their defaults."""
+        return {}
+
+    def input_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        return {OBS_STATE: PolicyFeature(FeatureType.STATE, (_dims(config)[0],))}
+
+    def output_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
+        return {ACTION: PolicyFeature(FeatureType.ACTION, (_dims(config)[1],))}
+
+    def delta_indices(self, config: dict[str, Any]) -> dict[str, list[int]]:
+        chunk = int(config.get("chunk", 1))
+        return {ACTION: list(range(chunk))} if chunk > 1 else {}
+
+    def _text(self, model: nn.Module, instructions: list[str]) -> torch.Tensor:
+        dim = model.text_dim
+        cache: dict[str, np.ndarray] = {}
+        rows = [cache.setdefault(s, embed_instruction(s, dim)) for s in instructions]
+        # Unit-norm embeddings are small next to standardized state; scale to a comparable range.
+        return torch.from_numpy(np.stack(rows)) * model.text_scale if rows else torch.zeros(0, dim)
+
+    def batches(self, model: nn.Module, demos: DemoSet, *, device: str | torch.device = "cpu") -> FrameBatches:
+        # Small enough to hold every frame's tensors (an action chunk is a window of frames).
+        tensors = {
+            OBS_STATE: torch.tensor(demos.observations, dtype=torch.float32, device=device),  # copies: demo arrays may be read-only
+            "text": self._text(model, demos.frame_instructions()).to(device),
+        }
+        deltas = self.delta_indices(getattr(model, "sambar_config", None) or {})
+        if ACTION in deltas:
+            values, pad = demos.window(ACTION, np.arange(demos.num_frames), deltas[ACTION])
+            tensors[ACTION] = torch.tensor(values, dtype=torch.float32, device=device)
+            tensors[ACTION + PAD_SUFFIX] = torch.from_numpy(pad).to(device)
+        else:
+            tensors[ACTION] = torch.tensor(demos.actions, dtype=torch.float32, device=device)
+        return TensorFrames(tensors)
+
+    def fit_normalization(self, model: nn.Module, demos: DemoSet) -> None:
+        obs = torch.tensor(demos.observations, dtype=torch.float32)
+        with torch.no_grad():
+            model.obs_mean.copy_(obs.mean(0))
+            model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
+
+    def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.per_sample_loss(model, batch).mean()
+
+
+class MLPGaussianFamily(StateMLPFamily):
+    """``mlp-gaussian``: the embedded default's policy (``observation.state`` in, ``action`` out)."""
+
+    name = "mlp-gaussian"
+    loss_name = "gaussian-nll"
 
     def build(self, config: dict[str, Any]) -> nn.Module:
         try:
@@ -132,29 +189,8 @@ class MLPGaussianFamily(PolicyFamily):
         except (KeyError, TypeError, ValueError, SambarError) as exc:
             raise SambarError(f"policy config for mlp-gaussian is invalid ({exc!r}); it needs input_features[{OBS_STATE!r}], output_features['action'], text_dim, hidden") from None
 
-    def input_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
-        return {OBS_STATE: PolicyFeature(FeatureType.STATE, (_dims(config)[0],))}
-
-    def output_features(self, config: dict[str, Any]) -> dict[str, PolicyFeature]:
-        return {ACTION: PolicyFeature(FeatureType.ACTION, (_dims(config)[1],))}
-
-    def _text(self, model: MLPGaussian, instructions: list[str]) -> torch.Tensor:
-        dim = model.text_dim
-        cache: dict[str, np.ndarray] = {}
-        rows = [cache.setdefault(s, embed_instruction(s, dim)) for s in instructions]
-        # Unit-norm embeddings are small next to standardized state; scale to a comparable range.
-        return torch.from_numpy(np.stack(rows)) * model.text_scale if rows else torch.zeros(0, dim)
-
-    def batches(self, model: nn.Module, demos: DemoSet, *, device: str | torch.device = "cpu") -> FrameBatches:
-        # Current frame only (delta_indices {}): small enough to hold every frame's tensors.
-        return TensorFrames({
-            OBS_STATE: torch.tensor(demos.observations, dtype=torch.float32, device=device),  # copies: demo arrays may be read-only
-            "text": self._text(model, demos.frame_instructions()).to(device),
-            ACTION: torch.tensor(demos.actions, dtype=torch.float32, device=device),
-        })
-
-    def loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.per_sample_loss(model, batch).mean()
+    def delta_indices(self, config: dict[str, Any]) -> dict[str, list[int]]:
+        return {}  # one action per frame: the Gaussian head has no chunk
 
     def per_sample_loss(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         mean, log_std = model(batch[OBS_STATE], batch["text"])
@@ -173,12 +209,6 @@ class MLPGaussianFamily(PolicyFamily):
             noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
             action = mean + torch.exp(log_std) * noise
         return self.loss(model, {**batch, ACTION: action})
-
-    def fit_normalization(self, model: nn.Module, demos: DemoSet) -> None:
-        obs = torch.tensor(demos.observations, dtype=torch.float32)
-        with torch.no_grad():
-            model.obs_mean.copy_(obs.mean(0))
-            model.obs_std.copy_(obs.std(0).clamp_min(1e-3))
 
     def actor(self, model: nn.Module, num_envs: int) -> Actor:
         return MLPGaussianActor(self, model, num_envs)

@@ -14,6 +14,8 @@ if TYPE_CHECKING:
 
 FAMILIES: Registry[Any] = Registry("policy family", POLICY_ENTRY_POINT_GROUP)
 FAMILIES.add_lazy("mlp-gaussian", "sambar_artifacts.policies.builtin:MLPGaussianFamily")
+FAMILIES.add_lazy("mlp-mse", "sambar_artifacts.policies.heads:MLPMSEFamily")
+FAMILIES.add_lazy("mlp-flow", "sambar_artifacts.policies.heads:MLPFlowFamily")
 FAMILIES.add_lazy("lerobot", "sambar_artifacts.policies.lerobot:LeRobotFamily")
 
 

@@ -1,0 +1,253 @@
+"""Round 4 of the retention protocol (docs/protocol.md, amendment 5): loss family × schedule.
+
+    narrow   phase 1: the quickstart's single-task regime (5 pretraining tasks, faucet-open-v3) for
+             every family × schedule × method × run; rows to docs/results/round4/narrow.jsonl
+    table    the phase-1 tables, paired differences, the registered verdicts and the plot
+
+Every run is deterministic under its seeds. Stages and evaluations are cached under ROOT
+(default ``out/round4``), so an interrupted run resumes; a row already in the committed JSONL is
+not recomputed. The portable CPU setting (sambar_artifacts.machine) is put into the
+environment before torch is imported, and the machine record goes into every row.
+
+Usage: python benchmarks/round4.py narrow [--families mlp-gaussian,mlp-mse,mlp-flow] [--schedules s3,paper]
+                                          [--runs 0,1,2] [--methods pretrained,sft,sambar,cotrain]
+       python benchmarks/round4.py table
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from sambar_artifacts.machine import PORTABLE_CPU_ENV  # noqa: E402  (no torch import yet)
+
+for _k, _v in PORTABLE_CPU_ENV.items():
+    os.environ.setdefault(_k, _v)
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+from sambar_artifacts import machine  # noqa: E402
+from sambar_artifacts.bundle import Bundle  # noqa: E402
+from sambar_artifacts.demos import DemoSet, concat_demos  # noqa: E402
+from sambar_artifacts.evaluate import mean_ci  # noqa: E402
+from sambar_artifacts.experiments.quickstart import NEW_TASK, PRETRAIN_TASKS  # noqa: E402
+from sambar_artifacts.finetune import TrainConfig, finetune, pretrain  # noqa: E402
+from sambar_artifacts.methods import METHODS  # noqa: E402
+from sambar_artifacts.retention import evaluate_bundle  # noqa: E402
+from sambar_artifacts.sim import cached_demos  # noqa: E402
+
+FAMILIES = ("mlp-gaussian", "mlp-mse", "mlp-flow")
+DEMOS, DEMO_SEED = 30, 0  # the quickstart's
+PRE_CFG = TrainConfig(steps=6000, lr=1e-3, batch_size=128, fisher_batches=50)  # the quickstart's
+# Schedules (amendment 5): round 3's, and the paper's ratios (10x smaller lr, batch 16, SAMBAR 2K).
+# Ω_i is always N_B = 50 minibatches of 64 (the same estimate under both schedules).
+SCHEDULES: dict[str, dict[str, Any]] = {
+    "s3": {"cfg": TrainConfig(steps=3000, lr=1e-4, batch_size=64, fisher_batches=50, fisher_batch_size=64), "sambar_mult": 1},
+    "paper": {"cfg": TrainConfig(steps=10000, lr=1e-5, batch_size=16, fisher_batches=50, fisher_batch_size=64), "sambar_mult": 2},
+}
+METHOD_PARAMS = {"sft": {}, "sambar": {"rho": 0.02}, "cotrain": {}}
+RUNS, EPISODES = (0, 1, 2), 10
+TASKS = [*PRETRAIN_TASKS, NEW_TASK]
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "results" / "round4"
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Narrow:
+    def __init__(self, root: Path):
+        self.root = root
+        root.mkdir(parents=True, exist_ok=True)
+        DOCS.mkdir(parents=True, exist_ok=True)
+        self.rows_path = DOCS / "narrow.jsonl"
+
+    def demos(self, task: str) -> DemoSet:
+        return cached_demos("metaworld", task, self.root / "demos" / task, DEMOS, DEMO_SEED)
+
+    def pretrained(self, family: str) -> Bundle:
+        path = self.root / family / "pretrained"
+        if not path.exists():
+            t0 = time.perf_counter()
+            pretrain(concat_demos([self.demos(t) for t in PRETRAIN_TASKS]), out=path, family_name=family, config=PRE_CFG)
+            log(f"{family}: pretrained in {time.perf_counter() - t0:.0f} s")
+        return Bundle.load(path)
+
+    def stage(self, family: str, schedule: str, method: str, run: int) -> tuple[Bundle, float]:
+        path = self.root / family / schedule / method / f"run{run}"
+        seconds = 0.0
+        if not path.exists():
+            spec = SCHEDULES[schedule]
+            cfg: TrainConfig = spec["cfg"]
+            steps = cfg.steps * (spec["sambar_mult"] if method.startswith("sambar") else 1)
+            cfg = dataclasses.replace(cfg, steps=steps, seed=run)
+            replay = concat_demos([self.demos(t) for t in PRETRAIN_TASKS]) if METHODS[method].needs_replay else None
+            t0 = time.perf_counter()
+            finetune(self.pretrained(family), self.demos(NEW_TASK), task=NEW_TASK, out=path, method=method,
+                     method_params=METHOD_PARAMS[method], config=cfg, replay=replay)
+            seconds = time.perf_counter() - t0
+            log(f"{family} {schedule} {method} run {run}: trained {steps} steps in {seconds:.0f} s")
+        return Bundle.load(path), seconds
+
+    def done(self) -> set[str]:
+        if not self.rows_path.exists():
+            return set()
+        return {r["key"] for r in map(json.loads, self.rows_path.read_text().splitlines()) if r}
+
+    def row(self, family: str, schedule: str, method: str, run: int) -> None:
+        key = f"{family}/{schedule}/{method}/run{run}"
+        if key in self.done():
+            return
+        if method == "pretrained":
+            bundle, seconds = self.pretrained(family), 0.0
+        else:
+            bundle, seconds = self.stage(family, schedule, method, run)
+        t0 = time.perf_counter()
+        rec = evaluate_bundle(bundle, tasks=TASKS, episodes=EPISODES, seeds=[run], finetune_tasks=[NEW_TASK])
+        ev = time.perf_counter() - t0
+        m = rec["metrics"]
+        row = {
+            "key": key, "family": family, "schedule": schedule, "method": method, "run": run,
+            "train_seed": run, "eval_seed": run, "episodes": EPISODES,
+            "per_task": {t: v["sr"] for t, v in rec["per_task"].items()},
+            "pretrain_sr": m["pretrain_sr"]["mean"], "finetune_sr": m["finetune_sr"]["mean"], "weighted_avg_sr": m["weighted_avg_sr"]["mean"],
+            "content_id": bundle.content_id, "train_seconds": round(seconds, 1), "eval_seconds": round(ev, 1),
+            "machine": machine.record(), "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        }
+        with self.rows_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        log(f"{key}: pretrain {100 * row['pretrain_sr']:.1f} finetune {100 * row['finetune_sr']:.1f} weighted {100 * row['weighted_avg_sr']:.1f} (eval {ev:.0f} s)")
+
+    def run(self, families: list[str], schedules: list[str], methods: list[str], runs: list[int]) -> None:
+        # Run by run, so that every arm has its first runs before any has its last.
+        for run in runs:
+            for family in families:
+                for schedule in schedules:
+                    for method in methods:
+                        if method == "pretrained" and schedule != schedules[0]:
+                            continue  # one pretrained row per family and run (it has no schedule)
+                        self.row(family, schedule, method, run)
+
+    # ------------------------------------------------------------------ tables
+    def rows(self) -> list[dict[str, Any]]:
+        return [json.loads(x) for x in self.rows_path.read_text().splitlines() if x.strip()]
+
+    def table(self) -> None:
+        rows = self.rows()
+        by = {(r["family"], r["schedule"] if r["method"] != "pretrained" else "-", r["method"], r["run"]): r for r in rows}
+        out: dict[str, Any] = {"arms": {}}
+        lines = ["# Round 4, phase 1: the quickstart's single-task regime (amendment 5)", "",
+                 f"Pretraining: {', '.join(PRETRAIN_TASKS)} ({DEMOS} demos each); new task {NEW_TASK}. "
+                 f"Runs: train seed s, evaluation seed s, {EPISODES} episodes per task. Percent, mean ± 95% CI (t over runs).", ""]
+        for family in FAMILIES:
+            for schedule in SCHEDULES:
+                arm: dict[str, Any] = {}
+                for method in ("pretrained", "sft", "sambar", "cotrain"):
+                    sched = "-" if method == "pretrained" else schedule
+                    rs = [by[k] for k in sorted(by) if k[:3] == (family, sched, method)]
+                    if rs:
+                        arm[method] = {"runs": [r["run"] for r in rs], **{k: mean_ci([r[k] for r in rs]).as_dict() for k in ("pretrain_sr", "finetune_sr", "weighted_avg_sr")},
+                                       "per_run": {r["run"]: r["weighted_avg_sr"] for r in rs}}
+                if not arm:
+                    continue
+                out["arms"][f"{family}/{schedule}"] = arm
+                lines += [f"## {family}, schedule {schedule}", "", "| method | runs | Pretrain SR | Finetune SR | Weighted Avg SR |", "| --- | ---: | ---: | ---: | ---: |"]
+                for method, a in arm.items():
+                    lines.append(f"| {method} | {len(a['runs'])} | {_fmt(a['pretrain_sr'])} | {_fmt(a['finetune_sr'])} | {_fmt(a['weighted_avg_sr'])} |")
+                diffs = _paired(arm)
+                if diffs:
+                    lines += ["", "| sambar − … (paired by run) | runs | mean ± 95% CI | per run |", "| --- | ---: | ---: | --- |"]
+                    for other, d in diffs.items():
+                        lines.append(f"| {other} | {d['n']} | {_fmt(d)} | {', '.join(f'{100 * v:+.1f}' for v in d['per_run'])} |")
+                    arm["paired"] = diffs
+                    arm["verdict"] = _verdict(diffs, len(RUNS))
+                    lines += ["", f"Verdict (registered rule): **{arm['verdict']}**"]
+                lines.append("")
+        out["machine"] = sorted({json.dumps(r["machine"], sort_keys=True) for r in rows})
+        (DOCS / "narrow.json").write_text(json.dumps(out, indent=1, default=str) + "\n")
+        (DOCS / "narrow.md").write_text("\n".join(lines) + "\n")
+        _plot(out, DOCS / "narrow.png")
+        print("\n".join(lines))
+
+
+def _fmt(m: dict[str, Any]) -> str:
+    ci = m.get("ci")
+    return f"{100 * m['mean']:.1f}" + (f" ± {100 * ci:.1f}" if ci is not None else "")
+
+
+def _paired(arm: dict[str, Any]) -> dict[str, Any]:
+    if "sambar" not in arm:
+        return {}
+    out = {}
+    for other in ("sft", "cotrain"):
+        if other not in arm:
+            continue
+        common = sorted(set(arm["sambar"]["per_run"]) & set(arm[other]["per_run"]))
+        if not common:
+            continue
+        vals = [arm["sambar"]["per_run"][r] - arm[other]["per_run"][r] for r in common]
+        out[other] = {**mean_ci(vals).as_dict(), "n": len(vals), "per_run": vals}
+    return out
+
+
+def _verdict(diffs: dict[str, Any], needed: int) -> str:
+    """Amendment 5's rule: within 3 points of cotrain, or > 5 points above SFT with a CI excluding 0."""
+    if any(d["n"] < needed for d in diffs.values()) or len(diffs) < 2:
+        return f"descriptive only (fewer than {needed} paired runs)"
+    co, sft = diffs["cotrain"], diffs["sft"]
+    if co["mean"] >= -0.03:
+        return "passes (within 3 points of cotrain)"
+    if sft["mean"] > 0.05 and sft.get("ci") is not None and sft["mean"] - sft["ci"] > 0:
+        return "passes (more than 5 points above sft, CI excludes 0)"
+    return "does not pass"
+
+
+def _plot(res: dict[str, Any], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    arms = list(res["arms"])
+    if not arms:
+        return
+    methods = ["pretrained", "sft", "sambar", "cotrain"]
+    fig = Figure(figsize=(max(6, 1.6 * len(arms)), 4))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    width = 0.8 / len(methods)
+    for i, method in enumerate(methods):
+        vals = [100 * res["arms"][a].get(method, {}).get("weighted_avg_sr", {}).get("mean", float("nan")) for a in arms]
+        errs = [100 * (res["arms"][a].get(method, {}).get("weighted_avg_sr", {}).get("ci") or 0.0) for a in arms]
+        ax.bar([j + i * width for j in range(len(arms))], vals, width, yerr=errs, capsize=2, label=method)
+    ax.set_xticks([j + width * 1.5 for j in range(len(arms))], [a.replace("/", "\n") for a in arms], fontsize=8)
+    ax.set_ylabel("Weighted Avg SR (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Round 4 phase 1: after learning {NEW_TASK} (mean ± 95% CI over runs)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("step", choices=["narrow", "table"])
+    ap.add_argument("--root", type=Path, default=Path("out/round4"))
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--schedules", default=",".join(SCHEDULES))
+    ap.add_argument("--methods", default="pretrained,sft,sambar,cotrain")
+    ap.add_argument("--runs", default=",".join(map(str, RUNS)))
+    a = ap.parse_args(argv)
+    n = Narrow(a.root)
+    if a.step == "narrow":
+        n.run(a.families.split(","), a.schedules.split(","), a.methods.split(","), [int(r) for r in a.runs.split(",")])
+    else:
+        n.table()
+
+
+if __name__ == "__main__":
+    main()
