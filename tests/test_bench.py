@@ -118,6 +118,29 @@ def test_bench_cli_smoke(tmp_path):
     assert res.exit_code == 0 and "done before" in res.output
 
 
+def test_bench_cli_takes_the_family(tmp_path):
+    pytest.importorskip("metaworld")
+    from sambar_cli.main import app
+
+    out = tmp_path / "bench"
+    args = [
+        "bench", "sequential", "--out", str(out), "--quick", "--family", "mlp-flow",
+        "--pretrain-tasks", "reach-v3", "--sequence", "faucet-open-v3", "--methods", "sambar", "--seeds", "1",
+        "--episodes", "1", "--stage-seeds", "1", "--stage-episodes", "1", "--steps", "10", "--pretrain-steps", "20",
+        "--demo-episodes", "2", "--no-progress",
+    ]
+    res = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["config"]["family"] == "mlp-flow" and cfg["machine"]["cpu"]
+    (pre,) = out.glob("pretrained-*/sambar.json")
+    assert json.loads(pre.read_text())["policy"]["family"] == "mlp-flow"
+    stage = next((out / "stages" / "sambar").glob("1-*"))
+    assert json.loads((stage / "bundle" / "sambar.json").read_text())["policy"]["family"] == "mlp-flow"
+    bad = CliRunner().invoke(app, [*args[:5], "--family", "mlp-nope", *args[7:]])
+    assert bad.exit_code != 0 and "mlp-nope" in bad.output
+
+
 def test_paired_runs_pool_one_value_per_training_seed(tmp_path):
     """Default protocol: run s finetunes with seed s and is evaluated on evaluation seed s."""
     pytest.importorskip("metaworld")

@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .. import __version__
+from .. import __version__, machine
 from ..bundle import Bundle
 from ..demos import DemoSet, concat_demos, load_demos
 from ..errors import SambarError
@@ -390,6 +390,7 @@ class Bench:
                 "meaning": self.seeds_meaning(),
             },
             "versions": versions(),
+            "machine": machine.record(),  # results move with the CPU's kernels (sambar_artifacts.machine)
         }, indent=2))
         for t in self.tasks:
             self.demos(t)
@@ -447,6 +448,7 @@ class Bench:
             "runs": {spec: res["runs"] for spec, res in per_method.items()},
             "paired": paired_differences(table, self.tasks) if self.cfg.train_seeds is not None else None,
             "versions": versions(),
+            "machine": machine.record(),
         }
 
 

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .. import machine
 from ..bundle import Bundle
 from ..demos import DemoSet, concat_demos
 from ..finetune import TrainConfig, finetune, pretrain
@@ -101,6 +102,7 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
     summary = {
         "config": {**asdict(cfg), "pretrain": asdict(cfg.pretrain), "finetune": asdict(cfg.finetune)},
         "bundles": {k: str(out / k) for k in bundles},
+        "machine": machine.record(),  # results move with the CPU's kernels (sambar_artifacts.machine)
         "results": {
             name: {
                 "pretrain_sr": rec["metrics"]["pretrain_sr"],
