@@ -22,8 +22,12 @@ $(VENV)/.installed: pyproject.toml $(LOCK)
 
 install: $(VENV)/.installed
 
+# The portable CPU setting (sambar_artifacts/machine.py): the AVX2 kernels on every x86 machine, so
+# the numbers of docs/quickstart.md come out the same on AVX2 and AVX-512 CPUs.
+PORTABLE_CPU_ENV := ATEN_CPU_CAPABILITY=avx2 MKL_CBWR=AVX2,STRICT ONEDNN_MAX_CPU_ISA=AVX2
+
 demo: $(VENV)/.installed
-	$(VENV)/bin/sambar quickstart --out $(DEMO_OUT)
+	$(PORTABLE_CPU_ENV) $(VENV)/bin/sambar quickstart --out $(DEMO_OUT)
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

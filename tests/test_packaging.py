@@ -61,3 +61,14 @@ def test_hub_1x_lane_collects_whatever_plugins_are_registered(tmp_path):
     assert "hub-majors: huggingface_hub 1." in out
     collected = re.search(r"(\d+) tests? collected", out)
     assert collected and int(collected.group(1)) >= 20, out[-2000:]
+
+
+def test_make_demo_uses_the_portable_cpu_setting_the_library_declares():
+    """`make demo` exports exactly machine.PORTABLE_CPU_ENV (one declaration, two places it is used)."""
+    from sambar_artifacts.machine import PORTABLE_CPU_ENV
+
+    text = (ROOT / "Makefile").read_text()
+    line = next(x for x in text.splitlines() if x.startswith("PORTABLE_CPU_ENV :="))
+    declared = dict(item.split("=", 1) for item in line.split(":=", 1)[1].split())
+    assert declared == PORTABLE_CPU_ENV
+    assert "$(PORTABLE_CPU_ENV) $(VENV)/bin/sambar quickstart" in text
