@@ -3,6 +3,9 @@
     narrow   phase 1: the quickstart's single-task regime (5 pretraining tasks, faucet-open-v3) for
              every family × schedule × method × run; rows to docs/results/round4/narrow.jsonl
     table    the phase-1 tables, paired differences, the registered verdicts and the plot
+    mechanism  per arm, run 0: ‖θ − z‖ and ‖u‖ over the SAMBAR stage, the new task's Fisher mass
+             over the mean pretraining task's, and the drift |θ* − θ*₀| by decile of
+             w = Ω̄₀/(Ω̄₀ + Ω₁ + ε) for sambar and sft (docs/results/round4/mechanism.{json,png})
 
 Every run is deterministic under its seeds. Stages and evaluations are cached under ROOT
 (default ``out/round4``), so an interrupted run resumes; a row already in the committed JSONL is
@@ -176,6 +179,86 @@ class Narrow:
         print("\n".join(lines))
 
 
+def mechanism(root: Path) -> None:
+    import numpy as np
+    import torch
+
+    m_tasks, eps = len(PRETRAIN_TASKS), 1e-8
+    out: dict[str, Any] = {}
+    for family in FAMILIES:
+        pre_path = root / family / "pretrained"
+        if not pre_path.exists():
+            continue
+        pre = Bundle.load(pre_path)
+        keys = sorted(pre.importance)
+
+        def flat(t: Any) -> np.ndarray:
+            return np.concatenate([t[k].detach().double().flatten().numpy() for k in keys])
+
+        theta0, omega_bar0 = flat(pre.weights), flat(pre.importance)
+        for schedule in SCHEDULES:
+            sam_path = root / family / schedule / "sambar" / "run0"
+            if not sam_path.exists():
+                continue
+            sam = Bundle.load(sam_path)
+            omega1 = (m_tasks + 1) * flat(sam.importance) - m_tasks * omega_bar0  # eq. (11) inverted
+            w = omega_bar0 / (omega_bar0 + np.clip(omega1, 0, None) + eps)
+            dec = np.empty(len(w), dtype=np.int64)  # deciles by rank: ties (many equal w) still fill all ten
+            dec[np.argsort(w, kind="stable")] = np.arange(len(w)) * 10 // len(w)
+            arm: dict[str, Any] = {
+                "mass_ratio_new_over_mean_pretrain": float(omega1.sum() / omega_bar0.sum()),
+                "pretrain_share_of_omega_bar1": float(m_tasks * omega_bar0.sum() / ((m_tasks + 1) * flat(sam.importance).sum())),
+                "w_gt_half": float((w > 0.5).mean()),
+                "drift_by_w_decile": {},
+            }
+            for method in ("sambar", "sft"):
+                path = root / family / schedule / method / "run0"
+                if path.exists():
+                    d = np.abs(flat(Bundle.load(path).weights) - theta0)
+                    arm["drift_by_w_decile"][method] = [float(d[dec == i].mean()) for i in range(10)]
+            lines = [json.loads(x) for x in (root / family / schedule / "sambar" / "run0.metrics.jsonl").read_text().splitlines() if x.strip()]
+            arm["curve"] = {k: [r[k] for r in lines] for k in ("step", "violation", "u_norm", "loss")}
+            out[f"{family}/{schedule}"] = arm
+    (DOCS / "mechanism.json").write_text(json.dumps(out, indent=1) + "\n")
+    _plot_mechanism(out, DOCS / "mechanism.png")
+    for arm, a in out.items():
+        print(f"{arm}: mass ratio {a['mass_ratio_new_over_mean_pretrain']:.3g}, pretraining share of Ω̄₁ {100 * a['pretrain_share_of_omega_bar1']:.1f} %, "
+              f"w > 0.5 on {100 * a['w_gt_half']:.0f} %, final ‖θ − z‖ {a['curve']['violation'][-1]:.3g}, ‖u‖ {a['curve']['u_norm'][-1]:.3g}")
+
+
+def _plot_mechanism(res: dict[str, Any], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if not res:
+        return
+    fig = Figure(figsize=(13, 3.6))
+    FigureCanvasAgg(fig)
+    ax1, ax2, ax3, ax4 = fig.subplots(1, 4)
+    for arm, a in res.items():
+        c = a["curve"]
+        ax1.plot(c["step"], c["violation"], label=arm)
+        ax2.plot(c["step"], c["u_norm"], label=arm)
+        ax4.plot(range(1, 11), a["drift_by_w_decile"].get("sambar", [float("nan")] * 10), label=f"{arm} sambar")
+        if "sft" in a["drift_by_w_decile"]:
+            ax4.plot(range(1, 11), a["drift_by_w_decile"]["sft"], "--", label=f"{arm} sft")
+    arms = list(res)
+    ax3.bar(range(len(arms)), [res[a]["mass_ratio_new_over_mean_pretrain"] for a in arms])
+    ax3.set_yscale("log")
+    ax3.set_xticks(range(len(arms)), [a.replace("/", "\n") for a in arms], fontsize=6)
+    ax1.set_title("‖θ − z‖ over the SAMBAR stage", fontsize=9)
+    ax2.set_title("‖u‖ over the SAMBAR stage", fontsize=9)
+    ax3.set_title("ΣΩ₁ / ΣΩ̄₀ (new task / mean pretraining task)", fontsize=9)
+    ax4.set_title("mean |θ* − θ*₀| by decile of w", fontsize=9)
+    ax1.set_yscale("log")
+    ax2.set_yscale("log")
+    ax4.set_yscale("log")
+    ax1.legend(fontsize=6)
+    ax4.legend(fontsize=5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def _fmt(m: dict[str, Any]) -> str:
     ci = m.get("ci")
     return f"{100 * m['mean']:.1f}" + (f" ± {100 * ci:.1f}" if ci is not None else "")
@@ -235,7 +318,7 @@ def _plot(res: dict[str, Any], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("step", choices=["narrow", "table"])
+    ap.add_argument("step", choices=["narrow", "table", "mechanism"])
     ap.add_argument("--root", type=Path, default=Path("out/round4"))
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--schedules", default=",".join(SCHEDULES))
@@ -245,8 +328,10 @@ def main(argv: list[str] | None = None) -> None:
     n = Narrow(a.root)
     if a.step == "narrow":
         n.run(a.families.split(","), a.schedules.split(","), a.methods.split(","), [int(r) for r in a.runs.split(",")])
-    else:
+    elif a.step == "table":
         n.table()
+    else:
+        mechanism(a.root)
 
 
 if __name__ == "__main__":
