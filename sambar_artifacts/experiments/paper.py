@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .. import __version__
+from .. import __version__, machine
 from ..bundle import Bundle
 from ..data import DemoSet, concat_demos, load_demos
 from ..errors import SambarError
@@ -87,6 +87,9 @@ class BenchConfig:
         stage_eval_episodes: Their episodes; ``None``: ``eval_episodes``.
         demos_dir: Read each task's demos from ``demos_dir/TASK`` (a LeRobot v3 dataset)
             instead of recording them with the suite's scripted expert (LIBERO has none).
+        family: Policy family of the pretrained policy (``mlp-gaussian``, ``mlp-mse``,
+            ``mlp-flow``, or an installed one).
+        policy_config: Overrides of the family's default config (``hidden``, ``chunk``, ...).
     """
 
     suite: str = "metaworld"
@@ -108,6 +111,8 @@ class BenchConfig:
     stage_eval_seeds: tuple[int, ...] | None = None
     stage_eval_episodes: int | None = None
     demos_dir: str | None = None
+    family: str = "mlp-gaussian"
+    policy_config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.eval_seeds:
@@ -233,7 +238,10 @@ class Bench:
 
     def pretrain_key(self) -> str:
         c = self.cfg
-        return _hash({"tasks": self.pretrain_tasks, "demos": [c.demo_episodes, c.demo_seed], "train": asdict(c.pretrain)})
+        key: dict[str, Any] = {"tasks": self.pretrain_tasks, "demos": [c.demo_episodes, c.demo_seed], "train": asdict(c.pretrain)}
+        if c.family != "mlp-gaussian" or c.policy_config:  # the default family keeps the keys of runs made before families
+            key["policy"] = {"family": c.family, "config": c.policy_config}
+        return _hash(key)
 
     def pretrained(self) -> Bundle:
         """The pretrained bundle, trained once per pretraining config."""
@@ -242,7 +250,8 @@ class Bench:
             sets = [self.demos(t) for t in self.pretrain_tasks]
             bar = self.stage("pretrain (multi-task BC)", self.cfg.pretrain.steps)
             t0 = time.perf_counter()
-            pretrain(concat_demos(sets), out=path, config=self.cfg.pretrain, progress=lambda s, n, m: bar(s, n))
+            pretrain(concat_demos(sets), out=path, family_name=self.cfg.family, policy_config=self.cfg.policy_config,
+                     config=self.cfg.pretrain, progress=lambda s, n, m: bar(s, n))
             self.timings["pretrain"] = round(time.perf_counter() - t0, 1)
         return Bundle.load(path)
 
@@ -384,6 +393,7 @@ class Bench:
                 "meaning": self.seeds_meaning(),
             },
             "versions": versions(),
+            "machine": machine.record(),  # results move with the CPU's kernels (sambar_artifacts.machine)
         }, indent=2))
         for t in self.tasks:
             self.demos(t)
@@ -441,6 +451,7 @@ class Bench:
             "runs": {spec: res["runs"] for spec, res in per_method.items()},
             "paired": paired_differences(table, self.tasks) if self.cfg.train_seeds is not None else None,
             "versions": versions(),
+            "machine": machine.record(),
         }
 
 
