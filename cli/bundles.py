@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -14,11 +13,11 @@ from rich.table import Table
 from sambar_artifacts.atomic import output_lock
 from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
-from sambar_artifacts.errors import BundleError
+from sambar_artifacts.errors import BundleError, HubError
 from sambar_artifacts.importance_file import load_importance
 from sambar_artifacts.tensorio import json_loads_bounded, open_checkpoint, os_reason
 
-from ._common import console, examples, handle_errors, human_bytes, parse_size
+from ._common import console, examples, handle_errors, human_bytes, note, parse_size
 
 app = typer.Typer()
 
@@ -42,7 +41,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
 @app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors -o bundle", "sambar init ckpt-dir --tasks tasks.yaml --family mlp-gaussian -o bundle"))
 @handle_errors
 def init(
-    checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, a directory with model.safetensors or a sharded index, or a Hub repo ORG/NAME[@REV].")],
+    checkpoint: Annotated[str, typer.Argument(metavar="CHECKPOINT", help="A .safetensors file, a directory with model.safetensors or a sharded index, or a Hub repo ORG/NAME[@REV].")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The bundle directory to write.")],
     importance: Annotated[Optional[Path], typer.Option(help="Ω̄ as a safetensors file keyed like the weights (float32).")] = None,
     tasks: Annotated[Optional[Path], typer.Option(help="Task list (JSON/YAML): [{name, instruction, role}] or {name: instruction}.")] = None,
@@ -62,15 +61,24 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
     source = None
-    if not checkpoint.exists() and re.fullmatch(r"[\w.-]+/[\w.-]+(@[\w./-]+)?", str(checkpoint)):
-        from sambar_artifacts import hub
+    from sambar_artifacts import hub
 
-        source = str(checkpoint)
-        checkpoint = hub.fetch_checkpoint(source)  # configs and safetensors only, at one commit
-    weights = open_checkpoint(checkpoint)
-    cfg = _read_json_arg(config, "--config")
+    if hub.names_hub_repo(checkpoint):
+        source = checkpoint
+        try:
+            checkpoint = hub.fetch_checkpoint(source)  # configs and safetensors only, at one commit
+        except HubError as exc:
+            raise BundleError(f"{source}: no such file or folder; as a Hub repo ORG/NAME: {exc}") from None
+    else:
+        checkpoint = Path(checkpoint)
+        if not (checkpoint.exists() or checkpoint.is_symlink()):
+            raise BundleError(f"{checkpoint}: no such file or folder")
     from sambar_artifacts.policies import lerobot as lerobot_family
 
+    if family == "generic" and config is None:
+        lerobot_family.refuse_incomplete_checkpoint(checkpoint)  # half a LeRobot folder is not a generic bundle
+    weights = open_checkpoint(checkpoint)
+    cfg = _read_json_arg(config, "--config")
     if family == "generic" and config is None and lerobot_family.looks_like_checkpoint(checkpoint):
         family = lerobot_family.FAMILY  # a LeRobot save_pretrained folder: keep its config and processors
     if family == lerobot_family.FAMILY:
@@ -90,6 +98,14 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
         if pretrain_tasks < m:
             raise BundleError(f"--pretrain-tasks: {pretrain_tasks} is fewer than the {m} pretraining tasks in {tasks}")
         m = pretrain_tasks
+    elif importance is not None and tasks is None:
+        # No ledger: the count Ω̄ was written with is the only one there is. A count of 0 would
+        # make the next finetune weight Ω̄ by nothing in eq. (11): the old tasks' importance lost.
+        k = prov.get("task_count")
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise BundleError(f"--importance {importance}: does not record how many tasks Ω̄ averages; pass --tasks FILE (the tasks it covers) or --pretrain-tasks M")
+        m = k
+        note(f"Ω̄ averages {k} task(s), as {importance} records (unnamed: pass --tasks FILE to name them, --pretrain-tasks M to say another count)")
     # Ω̄ averages over every task the bundle has learned; a stale count would skew eq. (11).
     prov["task_count"] = m + n
     bundle = Bundle.create(

@@ -74,6 +74,19 @@ def check_repo_id(repo_id: str) -> str:
     return repo_id
 
 
+def names_hub_repo(text: str | os.PathLike[str]) -> bool:
+    """Whether an argument that may be a local path or ``ORG/NAME[@REVISION]`` names a Hub repo.
+
+    Local comes first: a path that exists, or is spelled as a path (``./``, ``../``, ``/``,
+    ``~``), is local, so a mistyped local path is never sent to the Hub.
+    """
+    t = os.fspath(text)
+    if t.startswith(("./", "../", "/", "~", ".\\")) or t in (".", "..") or os.path.lexists(t):
+        return False
+    repo, sep, rev = t.partition("@")
+    return bool(_REPO_ID.match(repo)) and "--" not in repo and ".." not in repo and (not sep or bool(rev))
+
+
 def parse_repo_ref(ref: str) -> tuple[str, str | None]:
     """Split ``ORG/NAME[@REVISION]`` into the repo id and the revision (None when absent)."""
     repo_id, sep, revision = ref.partition("@")
@@ -631,6 +644,6 @@ def from_pretrained(
     text = str(name_or_path)
     if path.exists():
         raise HubError(f"{text}: is a file; expected a bundle directory or a Hub repo id ORG/NAME")
-    if not _REPO_ID.match(text.partition("@")[0]):
+    if not names_hub_repo(text):
         raise HubError(f"{text}: no such bundle directory, and not a Hub repo id ORG/NAME")
     return pull(text, revision=revision, local_dir=local_dir, token=token, endpoint=endpoint, cache_dir=cache_dir)

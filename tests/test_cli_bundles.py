@@ -22,7 +22,7 @@ runner = CliRunner()
 def _ckpt(tmp_path: Path) -> tuple[Path, Path]:
     sd = tiny_state_dict()
     save_file(sd, tmp_path / "ckpt.safetensors")
-    save_file(tiny_importance(sd), tmp_path / "imp.safetensors", metadata={"sambar_provenance": json.dumps({"granularity": "sample", "batch_size": 8, "num_batches": 3})})
+    save_file(tiny_importance(sd), tmp_path / "imp.safetensors", metadata={"sambar_provenance": json.dumps({"granularity": "sample", "batch_size": 8, "num_batches": 3, "task_count": 1})})
     return tmp_path / "ckpt.safetensors", tmp_path / "imp.safetensors"
 
 
@@ -65,7 +65,7 @@ def test_init_refusals_write_nothing(tmp_path):
     half = tmp_path / "half.safetensors"
     save_file({k: v.half() for k, v in tiny_importance(tiny_state_dict()).items()}, half)
     cases = [
-        (["--importance", str(half)], "must be stored as float32"),
+        (["--importance", str(half), "--pretrain-tasks", "1"], "must be stored as float32"),
         (["--importance", str(tmp_path / "missing.safetensors")], "missing.safetensors: file is missing"),
         (["--tasks", str(tmp_path / "nope.json")], "nope.json: no such task list"),
         (["--pretrain-tasks", "0", "--tasks", str(_tasks(tmp_path))], "--pretrain-tasks: 0 is fewer than the 1"),

@@ -59,7 +59,8 @@ def _ckpt(tmp_path: Path, name: str = "ckpt", mb: float = 0) -> tuple[Path, Path
     d.mkdir()
     save_file(sd, d / "model.safetensors", metadata={"format": "pt"})
     imp = tmp_path / f"{name}-imp.safetensors"
-    save_file(tiny_importance(sd), imp, metadata={"format": "pt"})
+    # the Ω file records the one task it covers, as `sambar fisher` writes it (init keeps that count)
+    save_file(tiny_importance(sd), imp, metadata={"format": "pt", "sambar_provenance": json.dumps({"task_count": 1})})
     return d, imp
 
 

@@ -397,6 +397,40 @@ def looks_like_checkpoint(folder: str | Path) -> bool:
         return False
 
 
+def _is_policy_config(file: Path) -> str | None:
+    """The policy type of a LeRobot ``config.json`` (a type and input/output features), else None."""
+    try:
+        cfg = json.loads(file.read_text())
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(cfg, dict) and isinstance(cfg.get("type"), str) and all(isinstance(cfg.get(k), dict) for k in ("input_features", "output_features"))
+    return cfg["type"] if ok else None
+
+
+def refuse_incomplete_checkpoint(folder: str | Path) -> None:
+    """Refuse a folder holding part of LeRobot's ``save_pretrained`` layout.
+
+    Without this, ``sambar init`` took it for a ``generic`` bundle, and the missing file only
+    showed at fisher/finetune/export ("unknown policy family 'generic'").
+
+    Raises:
+        SambarError: Naming the missing file.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    cfg_file = folder / CONFIG_NAME
+    procs = [n for n in PROCESSOR_NAMES if (folder / n).is_file()]
+    if procs and not cfg_file.is_file():
+        raise SambarError(f"{cfg_file}: missing; {folder} holds LeRobot's {procs[0]} but not the config.json that policy.save_pretrained(DIR) writes")
+    kind = _is_policy_config(cfg_file) if cfg_file.is_file() else None
+    if kind is not None and PROCESSOR_NAMES[0] not in procs:
+        raise SambarError(
+            f"{folder / PROCESSOR_NAMES[0]}: missing; {cfg_file} is a LeRobot {kind} policy config, whose processors "
+            "(normalizer statistics) preprocessor.save_pretrained(DIR) writes beside it"
+        )
+
+
 def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]:
     """``policy.config`` for a bundle made from a LeRobot folder, after checking every weight fits.
 
@@ -740,6 +774,6 @@ class LeRobotFamily(PolicyFamily):
 
 __all__ = [
     "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
-    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder", "refuse_incomplete_checkpoint",
     "require_lerobot", "write_checkpoint_folder",
 ]

@@ -1,0 +1,137 @@
+"""Issue #26, in the main lane: the traps a new user walked into, each refused or fixed.
+
+Built-in ``mlp-gaussian`` policies and demo sets written by the project's own writer (and
+LeRobot-format folders made by hand); the LeRobot-lane half is tests/test_lerobot_walk.py.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+from typer.testing import CliRunner
+
+from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.demos import write_demos
+from sambar_artifacts.finetune import TrainConfig, pretrain
+from sambar_cli.main import app
+from tests.factories import synthetic_demos, tiny_importance, tiny_state_dict
+
+runner = CliRunner()
+FAST = {"batch_size": 8, "fisher_batches": 2}
+
+
+def ok(*args) -> str:
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 0, f"sambar {' '.join(map(str, args))}: exit {r.exit_code}\n{r.output}"
+    return r.output
+
+
+def fails(*args) -> str:
+    r = runner.invoke(app, [str(a) for a in args])
+    assert r.exit_code == 1, f"sambar {' '.join(map(str, args))} should fail: exit {r.exit_code}\n{r.output}"
+    return " ".join(r.output.split())
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("userpath")
+    pre = synthetic_demos({"reach-v3": "reach the goal position", "push-v3": "push the puck"}, episodes=2, length=10)
+    write_demos(root / "reach", list(synthetic_demos({"reach-v3": "reach the goal position"}, episodes=2, length=10).episodes()))
+    write_demos(root / "faucet", list(synthetic_demos({"faucet-open-v3": "open the faucet"}, episodes=2, length=10, seed=3).episodes()))
+    pretrain(pre, out=root / "pre", config=TrainConfig(steps=10, lr=1e-3, **FAST), policy_config={"hidden": [16]})
+    return root
+
+
+# --------------------------------------------------------------------------- item 1
+
+
+def test_init_importance_without_tasks_keeps_the_files_task_count(world, tmp_path):
+    """Item 1: Ω from `sambar fisher` (over 1 task) stays over 1 task in a bundle made without --tasks,
+    so the next finetune weights the old Ω̄ by 1 (eq. 11) instead of dropping it."""
+    pre = Bundle.load(world / "pre")
+    pre.save(tmp_path / "ckpt-bundle")
+    fisher = ("--batches", 2, "--batch-size", 8, "--no-progress")
+    ok("fisher", world / "pre", "--data", world / "reach", "-o", tmp_path / "omega0.safetensors", *fisher)
+    ok("init", tmp_path / "ckpt-bundle" / "model.safetensors", "-o", tmp_path / "b", "--family", "mlp-gaussian",
+       "--config", json.dumps(pre.policy["config"]), "--importance", tmp_path / "omega0.safetensors")
+    b = Bundle.load(tmp_path / "b")
+    assert b.manifest.importance_provenance["task_count"] == 1 and b.task_count.total == 1
+    assert "over 1 tasks" in ok("inspect", tmp_path / "b")
+    assert "OK" in ok("verify", tmp_path / "b")
+    ok("finetune", tmp_path / "b", "--data", world / "faucet", "--task", "faucet-open-v3", "-o", tmp_path / "child",
+       "--steps", 2, "--batch-size", 8, "--fisher-batches", 2, "--no-progress")
+    child = Bundle.load(tmp_path / "child")
+    assert child.task_count.total == 2
+    # Ω̄₁ = (1·Ω̄₀ + Ω₁)/2, not Ω₁ alone (what a count of 0 made it); Ω₁ is Ω of the new data at θ*₀
+    ok("fisher", tmp_path / "b", "--data", world / "faucet", "-o", tmp_path / "omega1.safetensors", *fisher)
+    omega0, omega1 = load_file(str(tmp_path / "omega0.safetensors")), load_file(str(tmp_path / "omega1.safetensors"))
+    for k, v in child.importance.to_dict().items():
+        torch.testing.assert_close(v, (omega0[k] + omega1[k]) / 2, rtol=1e-6, atol=0)
+    assert any(not torch.equal(omega0[k], omega1[k]) for k in omega0)
+
+
+def test_init_importance_without_any_task_count_is_refused(tmp_path):
+    """Item 1: an Ω file that records no task count, and no --tasks / --pretrain-tasks: say what to pass."""
+    sd = tiny_state_dict()
+    save_file(sd, tmp_path / "ckpt.safetensors")
+    save_file(tiny_importance(sd), tmp_path / "imp.safetensors", metadata={"sambar_provenance": json.dumps({"granularity": "batch"})})
+    out = fails("init", tmp_path / "ckpt.safetensors", "-o", tmp_path / "b", "--importance", tmp_path / "imp.safetensors")
+    assert "does not record how many tasks" in out and "--tasks" in out and "--pretrain-tasks" in out
+    assert not (tmp_path / "b").exists()
+    ok("init", tmp_path / "ckpt.safetensors", "-o", tmp_path / "b", "--importance", tmp_path / "imp.safetensors", "--pretrain-tasks", 3)
+    assert Bundle.load(tmp_path / "b").manifest.importance_provenance["task_count"] == 3
+
+
+# --------------------------------------------------------------------------- item 5
+
+
+def _lerobot_like(folder: Path) -> Path:
+    folder.mkdir()
+    save_file(tiny_state_dict(), folder / "model.safetensors")
+    (folder / "config.json").write_text(json.dumps({"type": "act", "input_features": {}, "output_features": {}}))
+    (folder / "policy_preprocessor.json").write_text(json.dumps({"name": "policy_preprocessor", "steps": []}))
+    return folder
+
+
+def test_half_a_lerobot_folder_is_refused_at_init(tmp_path):
+    """Item 5: a LeRobot folder without config.json (or without its processors) is not a 'generic' bundle."""
+    folder = _lerobot_like(tmp_path / "act")
+    (folder / "config.json").unlink()
+    out = fails("init", folder, "-o", tmp_path / "b")
+    assert f"{folder / 'config.json'}: missing" in out and "save_pretrained" in out
+    assert not (tmp_path / "b").exists()
+    folder2 = _lerobot_like(tmp_path / "act2")
+    (folder2 / "policy_preprocessor.json").unlink()
+    out = fails("init", folder2, "-o", tmp_path / "b")
+    assert f"{folder2 / 'policy_preprocessor.json'}: missing" in out and "act policy config" in out
+    # a plain checkpoint folder with some other config.json is still a generic bundle
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    save_file(tiny_state_dict(), plain / "model.safetensors")
+    (plain / "config.json").write_text(json.dumps({"hidden": [8]}))
+    ok("init", plain, "-o", tmp_path / "g")
+    assert Bundle.load(tmp_path / "g").policy["family"] == "generic"
+
+
+# --------------------------------------------------------------------------- item 9
+
+
+def test_a_mistyped_local_path_is_not_sent_to_the_hub(tmp_path, monkeypatch):
+    """Item 9: ./x, ../x, /x are local; a missing ORG/NAME-looking path says so and names the Hub."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.chdir(tmp_path)
+    for arg in ("./pol/does-not-exist", "../pol/does-not-exist", str(tmp_path / "pol" / "nope"), "nope.safetensors"):
+        out = fails("init", arg, "-o", tmp_path / "b")
+        assert "no such file or folder" in out and "huggingface" not in out.lower() and "Hub" not in out, (arg, out)
+    out = fails("init", "pol/does-not-exist", "-o", tmp_path / "b")
+    assert out.startswith("error: pol/does-not-exist: no such file or folder; as a Hub repo ORG/NAME:"), out
+    # an existing local folder named like ORG/NAME is local
+    (tmp_path / "pol").mkdir()
+    save_file(tiny_state_dict(), tmp_path / "pol" / "x.safetensors")
+    ok("init", "pol/x.safetensors", "-o", tmp_path / "b")
+    assert not (tmp_path / "b" / "sambar.json").read_text().count("huggingface")
