@@ -13,7 +13,7 @@ from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.demos import concat_demos, load_demos, write_demos
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
-from sambar_artifacts.finetune import TrainConfig, pretrain as run_pretrain
+from sambar_artifacts.finetune import TrainConfig, check_pretrain, pretrain as run_pretrain
 from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
 from sambar_artifacts.sim import cached_demos, get_suite, record_demos
 
@@ -105,8 +105,11 @@ def pretrain(
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
     check_log_to(log_to)
+    # Every argument before any work (generating demos takes minutes): suite, tasks, family, config.
     s = get_suite(suite)
     wanted = s.resolve_tasks(tasks) if tasks is not None else None
+    cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, estimator=estimator, seed=seed)
+    check_pretrain(family, cfg, trust_remote_code=trust_remote_code)
     stage, close = _stage_bars(progress)
     logger = MetricsLogger(log_to, out, ctx.params)
     try:
@@ -120,7 +123,6 @@ def pretrain(
                 sets.append(cached_demos(s, t, cache / t, episodes, demo_seed, make_progress=lambda t=t: stage(f"demos {t}", episodes)))
             demos = concat_demos(sets)
         bar = stage("pretrain (multi-task BC)", steps)
-        cfg = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, fisher_batches=fisher_batches, estimator=estimator, seed=seed)
         bundle = run_pretrain(
             demos, out=out, config=cfg, overwrite=overwrite, tasks=wanted if data is not None else None,
             policy_config={"hidden": [int(h) for h in hidden.split(",")]} if hidden else None,

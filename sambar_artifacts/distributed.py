@@ -706,15 +706,13 @@ def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy:
     """
     from . import finetune as ft
     from .bundle import Bundle
-    from .demos import DemoSet, load_demos
 
     env = init(strategy, precision)
     try:
         cfg = config or ft.TrainConfig()
         b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-        demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
+        demo_set = ft.policy_demos(ft.get_family(b.policy["family"], trust_remote_code=trust_remote_code), b.policy["config"], demos)
         family, model = ft.load_policy(b, trust_remote_code=trust_remote_code)
-        ft.check_demos_fit(family, b.policy["config"], demo_set)
         data = family.batches(model, demo_set)
         if env.strategy == "fsdp" and cfg.granularity == "batch":
             omega = _fisher_on_wrapped(family, wrap(model, env), data, cfg, env)

@@ -89,6 +89,18 @@ def check_demos_fit(family: PolicyFamily, config: dict[str, Any], demos: DemoSet
     _check_features(family, config, demos)
 
 
+def policy_demos(family: PolicyFamily, config: dict[str, Any], demos: DemoSet | str | Path) -> DemoSet:
+    """A demo set as the policy reads it: only the features it uses are loaded, then checked to fit.
+
+    A camera (video, depth) the policy never reads is neither decoded nor refused.
+    """
+    if not isinstance(demos, DemoSet):
+        used = {*family.input_features(config), *family.output_features(config)}
+        demos = load_demos(demos, features=used)
+    check_demos_fit(family, config, demos)
+    return demos
+
+
 def demo_features(demos: DemoSet) -> dict[str, PolicyFeature]:
     """A demo set's data features as policy features (images as ``(C, H, W)``)."""
     out = {}
@@ -110,20 +122,34 @@ def _named_tasks(demos: DemoSet) -> list[str] | None:
     return None if demos.task_names == demos.instructions else names
 
 
-def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = False) -> None:
-    """Refuse a task name that the demo set's own task names contradict.
+def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = False, instruction: str | None = None) -> None:
+    """Refuse a task name that the demo set's own tasks contradict.
 
-    A LeRobot dataset written elsewhere carries only instructions, so nothing is checked there.
+    A set written by ``sambar`` names its tasks (``reach-v3``); one written by LeRobot names
+    them by their instruction (``"push the puck"``), so there ``task`` or ``instruction`` must be
+    one of them (the ledger name may then be a short label).
 
     Raises:
-        DemoError: ``task`` is not among the set's task names (unless ``allow_task_mismatch``).
+        DemoError: ``task`` is not among the set's tasks (unless ``allow_task_mismatch``).
     """
-    names = _named_tasks(demos)
-    if names is None or task in names or allow_task_mismatch:
+    if allow_task_mismatch:
         return
     import difflib
 
+    names = _named_tasks(demos)
     where = demos.path or "demos"
+    if names is None:
+        held = list(dict.fromkeys(demos.instructions))
+        if task in held or instruction in held:
+            return
+        close = difflib.get_close_matches(task, held, n=1)
+        pick = close[0] if close else held[0]
+        raise DemoError(
+            f"task {task!r} is not a task of {where} (it holds {', '.join(map(repr, held))}); pass --task {pick!r}, "
+            f"or --instruction {pick!r} to learn it under the name {task!r}, or --allow-task-mismatch if the data is right"
+        )
+    if task in names:
+        return
     close = difflib.get_close_matches(task, names, n=1)
     hint = f"did you mean {close[0]!r}? " if close else ""
     raise DemoError(
@@ -150,6 +176,7 @@ def _prepare(bundle, demos, *, task, out, instruction, method, method_params, co
     if resume and restart:
         raise TrainingError("resume and restart exclude each other (--resume continues OUT.ckpt, --restart discards it)")
     m = get_method(method, **dict(method_params or {}))  # unknown name → "did you mean"; bad values → their range
+    hardware.resolve_device(config.device)  # --device cuda without CUDA fails here, not after loading
     out = Path(out)
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
@@ -177,18 +204,16 @@ def _check_inputs(bundle, demos, m: Method, out: Path, ckpt: Path, *, task, inst
         raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {recorded!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
     if m.needs_replay and replay is None:
         raise TrainingError(f"--method {method} needs --replay DEMOS (earlier tasks' demonstrations)")
-    demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-    check_task_matches(task, demo_set, allow_task_mismatch)
+    family = get_family(parent.policy["family"], trust_remote_code=trust_remote_code)
+    demo_set = policy_demos(family, parent.policy["config"], demos)
+    check_task_matches(task, demo_set, allow_task_mismatch, instruction)
     if instruction is None:
         if len(set(demo_set.instructions)) != 1:
             raise SambarError("--instruction: the demo set holds several tasks; say which instruction the new task has")
         instruction = demo_set.instructions[0]
-    family = get_family(parent.policy["family"], trust_remote_code=trust_remote_code)
-    check_demos_fit(family, parent.policy["config"], demo_set)
     replay_set = None
     if m.needs_replay:
-        replay_set = replay if isinstance(replay, DemoSet) else load_demos(replay)
-        check_demos_fit(family, parent.policy["config"], replay_set)
+        replay_set = policy_demos(family, parent.policy["config"], replay)
     config_fields = dataclasses.asdict(config)
     hyper = m.hyperparameters()
     fields = {
@@ -376,15 +401,24 @@ def fisher(
         distributed.check_strategy(strategy, config.precision)
         return distributed.fisher_distributed(bundle, demos, config, strategy=strategy, precision=config.precision, trust_remote_code=trust_remote_code)
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-    demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-    family, model = load_policy(b, trust_remote_code=trust_remote_code)
-    check_demos_fit(family, b.policy["config"], demo_set)
     device = hardware.resolve_device(config.device)
+    # The data is checked before the policy is built (a LeRobot policy takes seconds to build).
+    demo_set = policy_demos(get_family(b.policy["family"], trust_remote_code=trust_remote_code), b.policy["config"], demos)
+    family, model = load_policy(b, trust_remote_code=trust_remote_code)
     model.to(device)
     torch.manual_seed(config.seed)  # policies whose loss samples (flow-matching noise, ACT's latent): Ω is reproducible
     data = family.batches(model, demo_set, device=device)
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
+
+
+def check_pretrain(family_name: str, config: TrainConfig, *, trust_remote_code: bool = False) -> PolicyFamily:
+    """What :func:`pretrain` can check before any demo exists: the device and the policy family.
+
+    ``sambar pretrain`` calls it before it generates demos (minutes of simulation).
+    """
+    hardware.resolve_device(config.device)
+    return get_family(family_name, trust_remote_code=trust_remote_code)
 
 
 @locks_output("out")
@@ -414,9 +448,9 @@ def pretrain(
     out = Path(out)
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    family = check_pretrain(family_name, config, trust_remote_code=trust_remote_code)
     if tasks is not None:
         demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks
-    family = get_family(family_name, trust_remote_code=trust_remote_code)
     cfg = family.default_config(demo_features(demos), **dict(policy_config or {}))
     torch.manual_seed(config.seed)
     model = build_policy(family, cfg)

@@ -135,3 +135,83 @@ def test_a_mistyped_local_path_is_not_sent_to_the_hub(tmp_path, monkeypatch):
     save_file(tiny_state_dict(), tmp_path / "pol" / "x.safetensors")
     ok("init", "pol/x.safetensors", "-o", tmp_path / "b")
     assert not (tmp_path / "b" / "sambar.json").read_text().count("huggingface")
+
+
+# --------------------------------------------------------------------------- item 7
+
+
+def _as_lerobot_wrote_it(root: Path) -> Path:
+    """A set as LeRobot's writer leaves it: its tasks named only by their instruction (no sambar task names)."""
+    info = json.loads((root / "meta/info.json").read_text())
+    info.pop("sambar", None)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    return root
+
+
+def test_task_is_checked_against_a_lerobot_written_sets_tasks(world, tmp_path):
+    """Item 7: --task open-drawer on a set holding only "push the puck" is refused before any work."""
+    demos = _as_lerobot_wrote_it(write_demos(tmp_path / "puck", list(synthetic_demos({"push-v3": "push the puck"}, episodes=2, length=6).episodes())))
+    base = ["finetune", world / "pre", "--data", demos, "-o", tmp_path / "x", "--dry-run"]
+    out = fails(*base, "--task", "open-drawer")
+    assert "'open-drawer' is not a task of" in out and "'push the puck'" in out and "--allow-task-mismatch" in out
+    assert "--task 'push the puck'" in out and "--instruction 'push the puck'" in out
+    assert not (tmp_path / "x").exists()
+    ok(*base, "--task", "push the puck")
+    ok(*base, "--task", "push", "--instruction", "push the puck")  # a short ledger name for the set's task
+    ok(*base, "--task", "open-drawer", "--allow-task-mismatch")
+
+
+# --------------------------------------------------------------------------- item 8
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_dry_run_checks_the_device(world, tmp_path):
+    """Item 8: `--dry-run --device cuda` without CUDA fails (it said every check passed); fisher too, before loading."""
+    out = fails("finetune", world / "pre", "--data", world / "faucet", "--task", "faucet-open-v3", "-o", tmp_path / "x", "--dry-run", "--device", "cuda")
+    assert "device 'cuda': CUDA is not available" in out and "every check passed" not in out
+    out = fails("fisher", world / "pre", "--data", world / "faucet", "-o", tmp_path / "o.safetensors", "--device", "cuda:1")
+    assert "CUDA is not available" in out and not (tmp_path / "o.safetensors").exists()
+
+
+def test_pretrain_checks_the_family_before_generating_demos(tmp_path):
+    """Item 8: `sambar pretrain --family nope` refused before a single demo is simulated."""
+    import time
+
+    t0 = time.monotonic()
+    out = fails("pretrain", "--family", "nope", "--tasks", "reach-v3", "--episodes", 1, "-o", tmp_path / "p", "--no-progress")
+    assert "unknown policy family 'nope'" in out and time.monotonic() - t0 < 10
+    assert list(tmp_path.iterdir()) == []  # no p.demos/ cache was started
+    out = fails("pretrain", "--tasks", "reach-v3", "--estimator", "nope", "-o", tmp_path / "p", "--no-progress")
+    assert "estimator must be one of" in out and list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- item 6
+
+
+def test_features_the_policy_never_reads_are_not_read(world, tmp_path):
+    """Item 6: a camera the policy does not read (here a video and a depth video, unreadable in this
+    lane) no longer makes the whole set unusable; one it reads is still refused."""
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.errors import DemoError
+
+    root = write_demos(tmp_path / "d", list(synthetic_demos({"faucet-open-v3": "open the faucet"}, episodes=2, length=10, seed=3).episodes()))
+    info = json.loads((root / "meta/info.json").read_text())
+    cam = {"dtype": "video", "shape": [32, 32, 3], "names": ["height", "width", "channel"]}
+    info["features"]["observation.images.top"] = cam
+    info["features"]["observation.images.depth"] = {**cam, "shape": [32, 32, 1], "info": {"video.is_depth_map": True}}
+    info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    from sambar_artifacts.policies.lerobot import lerobot_available
+
+    if not lerobot_available():
+        with pytest.raises(DemoError, match="lerobot"):
+            load_demos(root)  # every feature: the videos cannot be read in this lane
+    only = load_demos(root, features={"observation.state", "action"})
+    assert only.feature_keys == ["observation.state", "action"] and only.num_frames == 20
+    ok("fisher", world / "pre", "--data", root, "-o", tmp_path / "o.safetensors", "--batches", 2, "--batch-size", 8, "--no-progress")
+    ok("finetune", world / "pre", "--data", root, "--task", "faucet-open-v3", "-o", tmp_path / "x", "--dry-run")
+    # the provenance pins what was read: the frames without the unused cameras
+    from sambar_artifacts.importance_file import load_importance
+
+    ref = load_importance(tmp_path / "o.safetensors")[1]["demos"]
+    assert ref["sha256"] == only.sha256 and "features" not in ref

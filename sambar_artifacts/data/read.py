@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -143,7 +144,7 @@ class _Info:
     task_names: list[str] | None
 
 
-def _read_info(root: Path) -> _Info:
+def _read_info(root: Path, wanted: Collection[str] | None = None) -> _Info:
     info_file = root / INFO_PATH
     info = _read_json(info_file)
     if not isinstance(info, dict):
@@ -159,7 +160,7 @@ def _read_info(root: Path) -> _Info:
         raise DemoError(f"{info_file}: features must be a JSON object")
     specs = {STATE_KEY: _feature_spec(info, STATE_KEY, info_file), ACTION_KEY: _feature_spec(info, ACTION_KEY, info_file)}
     for key in features:
-        if key not in specs and key not in BOOKKEEPING_FEATURES:
+        if key not in specs and key not in BOOKKEEPING_FEATURES and (wanted is None or key in wanted):
             specs[key] = _feature_spec(info, key, info_file)
     for key in (STATE_KEY, ACTION_KEY):
         if specs[key][0] not in ("float32", "float64"):
@@ -344,8 +345,10 @@ def read_task_table(file: str | Path) -> list[str]:
     return out
 
 
-def load_demos(path: str | Path, *, video_backend: str | None = None, video_cache_bytes: int = DEFAULT_CACHE_BYTES) -> DemoSet:
-    """Load and validate a LeRobotDataset v3 demo set with all its features.
+def load_demos(
+    path: str | Path, *, video_backend: str | None = None, video_cache_bytes: int = DEFAULT_CACHE_BYTES, features: Collection[str] | None = None,
+) -> DemoSet:
+    """Load and validate a LeRobotDataset v3 demo set with all its features (or those asked for).
 
     Checks: all metadata files present; ``codebase_version`` v3.x; every feature's width (or
     image size) agrees with info.json; the episodes table tiles the frames exactly
@@ -360,6 +363,9 @@ def load_demos(path: str | Path, *, video_backend: str | None = None, video_cach
         video_backend: Decoder of video features: ``"torchcodec"``, ``"pyav"`` or ``None``
             (torchcodec when it decodes here, else pyav).
         video_cache_bytes: Decoded video frames kept in memory per feature (whole episodes).
+        features: Read only these data features (and ``observation.state``, ``action``): the
+            others are not read, decoded, refused or hashed (a depth camera the policy never
+            reads). ``None`` reads every feature.
 
     Raises:
         DemoError: One line naming the file and the problem.
@@ -368,7 +374,7 @@ def load_demos(path: str | Path, *, video_backend: str | None = None, video_cach
     if not root.is_dir():
         raise DemoError(f"{root}: no such demo dataset directory")
     info_file = root / INFO_PATH
-    info = _read_info(root)
+    info = _read_info(root, features)
     if not (root / STATS_PATH).is_file():
         raise DemoError(f"{root / STATS_PATH}: missing")
     instructions = read_task_table(root / TASKS_PATH)
@@ -384,7 +390,8 @@ def load_demos(path: str | Path, *, video_backend: str | None = None, video_cach
             root, videos, frames.ts.astype(np.float32), np.stack([e_from, e_to], axis=1),
             backend=video_backend, cache_bytes=video_cache_bytes,
         ))
-    names = {k: v.get("names") for k, v in info.raw["features"].items() if isinstance(v, dict) and v.get("names") is not None}
+    kept = {*info.specs, *BOOKKEEPING_FEATURES}
+    names = {k: v.get("names") for k, v in info.raw["features"].items() if k in kept and isinstance(v, dict) and v.get("names") is not None}
     return DemoSet(
         values.pop(STATE_KEY), values.pop(ACTION_KEY), frames.ep, frames.ti, instructions, task_names,
         fps=info.fps, path=root, columns=values, feature_names=names,
