@@ -21,6 +21,7 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
+import sambar_artifacts
 from sambar_artifacts.errors import SambarError
 
 console = Console()
@@ -95,9 +96,17 @@ def handle_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+_OURS = tuple(str(Path(m).resolve().parent) for m in (__file__, sambar_artifacts.__file__ or ""))
+_API_NOTES = (DeprecationWarning, PendingDeprecationWarning, FutureWarning)
+
+
 def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
-    if state.verbosity >= 0:
-        err_console.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+    # A library's deprecation note to its own caller (httpx's "Use 'content=<...>'" under
+    # huggingface_hub) reads like an instruction to the user, who can do nothing about it: -v shows it.
+    third_party = not str(Path(filename).resolve()).startswith(_OURS)
+    if state.verbosity < 0 or (third_party and issubclass(category, _API_NOTES) and state.verbosity < 1):
+        return
+    err_console.print(Text.assemble(("warning:", "yellow"), f" {message}"), highlight=False, soft_wrap=True)
 
 
 def examples(*lines: str) -> str:

@@ -121,6 +121,16 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
     console.print(f"[green]wrote[/] {out} ({bundle.content_id})", soft_wrap=True, highlight=False)
 
 
+def _counts(b: Bundle, total: int) -> str:
+    """Parameters and buffers (batch-norm statistics, …) apart where the bundle names its buffers."""
+    names = ((b.policy.get("config") or {}).get("lerobot") or {}).get("buffers") if isinstance(b.policy.get("config"), dict) else None
+    if not isinstance(names, list) or not b.has_weights:
+        return f"{total:,} values (parameters and buffers)"
+    infos = b.weights.infos()
+    buffers = sum(infos[k].numel for k in names if k in infos)
+    return f"{total - buffers:,} parameters + {buffers:,} in buffers"
+
+
 @app.command("inspect", epilog=examples("sambar inspect faucet", "sambar inspect faucet --json"))
 @handle_errors
 def inspect(
@@ -137,7 +147,7 @@ def inspect(
     head = Table.grid(padding=(0, 2))
     head.add_row("content id", s["content_id"])
     head.add_row("format", f"{s['spec_version']} (written by {s['tool']['name']} {s['tool']['version']}, {s['created_at']})")
-    head.add_row("policy", f"{s['policy']['family']}, {s['policy']['num_parameters']:,} parameters {s['policy']['dtypes']}")
+    head.add_row("policy", f"{s['policy']['family']}, {_counts(b, s['policy']['num_parameters'])} {s['policy']['dtypes']}")
     head.add_row("tasks", f"m = {tc['pretrain']} pretraining, n = {tc['finetune']} finetuned")
     w = s["weights"]
     if w["ref"]:

@@ -119,7 +119,9 @@ def merge(
     stats = b.lineage["operation"]["params"].get("statistics")
     if stats:
         terms = " ".join(f"{'+' if t['sign'] > 0 else '−'}{t['task_count']}·Ω̄[{t['content_id'][7:19]}]" for t in stats["terms"])
-        console.print(f"  Ω̄ = ({terms}) / {tc.total}" + (f"; {result.clamped} value(s) clamped to 0" if result.clamped else ""), highlight=False)
+        # markup=False: "[3f2a…]" is text, not a rich tag (a label starting with a letter vanished)
+        console.print(f"  Ω̄ = ({terms}) / {tc.total}" + (f"; {result.clamped} value(s) clamped to 0" if result.clamped else ""),
+                      highlight=False, soft_wrap=True, markup=False)
 
 
 def _print_plan(merge_config: MergeConfig, out: Path, overwrite: bool) -> None:

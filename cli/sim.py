@@ -15,11 +15,12 @@ from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
 from sambar_artifacts.finetune import TrainConfig, check_pretrain, pretrain as run_pretrain
 from sambar_artifacts.retention import check_retention, evaluate_bundle, latest_evaluation
-from sambar_artifacts.sim import cached_demos, get_suite, record_demos
+from sambar_artifacts.sim import cached_demos, get_suite, list_suites, record_demos
 
 from ._common import MetricsLogger, StepProgress, check_log_to, config_callback, console, err_console, examples, handle_errors, note, percent, save_resolved_config
 
 app = typer.Typer()
+_SUITE_HELP = f"Simulator suite: {', '.join(list_suites())}."
 demos_app = typer.Typer(help="Make demonstration sets.", no_args_is_help=True)
 
 
@@ -47,7 +48,7 @@ def _stage_bars(enabled: bool):
 def demos_generate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (LeRobotDataset v3).")],
     task: Annotated[list[str], typer.Option("--tasks", "--task", help="Comma-separated task names or a set (mt10); repeatable.")],
-    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    suite: Annotated[str, typer.Option(help=_SUITE_HELP)] = "metaworld",
     episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 50,
     seed: Annotated[int, typer.Option(help="Demo seed (demo goals never overlap evaluation goals).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing dataset.")] = False,
@@ -84,7 +85,7 @@ def pretrain(
     out: Annotated[Path, typer.Option("--out", "-o", help="The pretrained bundle's directory.")],
     config: Annotated[Optional[Path], typer.Option("--config", "-c", is_eager=True, callback=config_callback(), help="YAML file of options (any flag by name); the command line overrides it.")] = None,
     tasks: Annotated[Optional[str], typer.Option(help="mt10, all, or comma-separated task names [mt10; with --data: every task in it].")] = None,
-    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    suite: Annotated[str, typer.Option(help=_SUITE_HELP)] = "metaworld",
     data: Annotated[Optional[Path], typer.Option(help="Use this demo set instead of generating demos.")] = None,
     episodes: Annotated[int, typer.Option(help="Demo episodes per task to generate.")] = 50,
     demo_seed: Annotated[int, typer.Option(help="Demo seed.")] = 0,
@@ -150,7 +151,7 @@ def _pct(m: dict | None) -> str:
 @handle_errors
 def eval_(
     bundle: Annotated[Path, typer.Argument(help="Bundle to evaluate.")],
-    suite: Annotated[str, typer.Option(help="Simulator suite.")] = "metaworld",
+    suite: Annotated[str, typer.Option(help=_SUITE_HELP)] = "metaworld",
     tasks: Annotated[str, typer.Option(help="all | pretrain | finetune | comma-separated names.")] = "all",
     episodes: Annotated[int, typer.Option(help="Episodes per task and seed.")] = 10,
     seeds: Annotated[int, typer.Option(help="Evaluation seeds (0..N-1).")] = 5,

@@ -17,7 +17,7 @@ from ._params import finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "Finetuning method (see `sambar methods`)."
+_METHOD_HELP = "Method (`sambar methods`)."
 _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
@@ -112,7 +112,7 @@ def finetune(
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a 'module:factory' policy family.")] = False,
     method_params: dict | None = None,
 ) -> None:
-    """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
+    """Learn one new task into a bundle: new θ*, Ω̄ by eq. (11), task appended."""
     from sambar_artifacts.finetune import TrainConfig, checkpoint_path, checkpoint_step, finetune as run_finetune, plan_finetune
     from sambar_artifacts.methods import get_method_class
     from sambar_artifacts.params import split_known

@@ -215,3 +215,78 @@ def test_features_the_policy_never_reads_are_not_read(world, tmp_path):
 
     ref = load_importance(tmp_path / "o.safetensors")[1]["demos"]
     assert ref["sha256"] == only.sha256 and "features" not in ref
+
+
+# --------------------------------------------------------------------------- item 10
+
+
+def test_third_party_deprecation_notes_are_not_shown_as_instructions(capsys):
+    """Item 10: push printed httpx's "Use 'content=<...>'" (a note to huggingface_hub) as a warning; -v still shows it."""
+    import warnings
+
+    from cli import _common
+
+    def emit():
+        warnings.warn_explicit("Use 'content=<...>' to upload raw bytes/text content.", DeprecationWarning, "/site-packages/httpx/_models.py", 438)
+        warnings.warn_explicit("statistics: writing the merge without Ω̄ [x]", UserWarning, "/site-packages/other.py", 1)
+        warnings.warn_explicit("old spelling", DeprecationWarning, _common.__file__, 1)
+
+    @_common.handle_errors
+    def cmd() -> None:
+        emit()
+
+    cmd()
+    err = capsys.readouterr().err
+    assert "content=<" not in err and "warning: statistics: writing the merge without Ω̄ [x]" in err and "warning: old spelling" in err
+    cmd(_verbose=1)
+    assert "warning: Use 'content=<...>'" in capsys.readouterr().err
+
+
+def test_cli_push_prints_no_third_party_warning(hub, hub_repo_id, tmp_path, monkeypatch):
+    """Item 10: `sambar push` on the local Hub prints its result and nothing that reads like an instruction."""
+    from tests.test_hub import make_bundle
+
+    make_bundle(tmp_path / "b")
+    monkeypatch.setenv("HF_TOKEN", hub.token)
+    r = CliRunner().invoke(app, ["push", str(tmp_path / "b"), hub_repo_id])
+    assert r.exit_code == 0, r.output
+    assert "warning:" not in r.output and "content=<" not in r.output and "pushed" in r.output
+
+
+def test_inspect_says_parameters_and_buffers(tmp_path):
+    """Item 10: inspect counted buffers as parameters (11,234,868 vs LeRobot's 11,215,284)."""
+    sd = tiny_state_dict()
+    sd["bn.running_mean"], sd["bn.num_batches_tracked"] = torch.zeros(7), torch.zeros((), dtype=torch.int64)
+    blob = {"lerobot": {"type": "act", "buffers": ["bn.num_batches_tracked", "bn.running_mean"]}, "config": {"type": "act"}, "processors": {}}
+    Bundle.create(sd, policy={"family": "lerobot", "config": blob}).save(tmp_path / "b")
+    total = sum(v.numel() for v in sd.values())
+    assert f"{total - 8:,} parameters + 8 in buffers" in ok("inspect", tmp_path / "b")
+    Bundle.create(tiny_state_dict(), policy={"family": "generic", "config": {}}).save(tmp_path / "g")
+    assert "values (parameters and buffers)" in ok("inspect", tmp_path / "g")
+
+
+def test_merge_summary_labels_every_term(world, tmp_path):
+    """Item 10: the merge summary printed `+2·Ω̄ ` for an input whose id starts with a letter (rich ate it as a tag)."""
+    import re
+
+    kids = []
+    for name, data in (("a", "faucet"), ("b", "reach")):
+        ok("finetune", world / "pre", "--data", world / data, "--task", f"{name}-task", "--allow-task-mismatch", "-o", tmp_path / name,
+           "--steps", 2, "--batch-size", 8, "--fisher-batches", 2, "--no-progress")
+        kids.append(Bundle.load(tmp_path / name))
+    out = ok("merge", tmp_path / "a", tmp_path / "b", "-m", "linear", "--ancestor", world / "pre", "-o", tmp_path / "m", "--no-progress")
+    line = next(x for x in out.splitlines() if "Ω̄ = (" in x)
+    labels = re.findall(r"·Ω̄\[([0-9a-f]{12})\]", line)
+    terms = re.findall(r"[+−]\d+·Ω̄", line)
+    ids = {b.content_id[7:19] for b in (*kids, Bundle.load(world / "pre"))}
+    assert len(labels) == len(terms) == 3 and set(labels) == ids, line
+
+
+def test_small_help_and_ignore_items():
+    """Item 10: eval --help lists the suites, finetune --help is at most 60 lines at 80 columns, .venv312/ is ignored."""
+    r = runner.invoke(app, ["eval", "--help"], terminal_width=80)
+    assert "metaworld" in r.output and "libero" in r.output
+    r = runner.invoke(app, ["finetune", "--help"], terminal_width=80)
+    assert len(r.output.splitlines()) <= 60, len(r.output.splitlines())
+    ignore = (Path(__file__).parent.parent / ".gitignore").read_text().splitlines()
+    assert ".venv312/" in ignore

@@ -449,6 +449,8 @@ def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]
     dtypes = frozen_dtypes(model, infos)
     if dtypes:
         blob["lerobot"]["frozen_dtypes"] = dtypes
+    # `sambar inspect` counts parameters as LeRobot does, without building the policy.
+    blob["lerobot"]["buffers"] = sorted(k for k, _ in model.named_buffers() if k in infos)
     return blob
 
 
