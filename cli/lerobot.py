@@ -9,7 +9,7 @@ import typer
 
 from sambar_artifacts.bundle import Bundle
 
-from ._common import console, examples, handle_errors
+from ._common import console, examples, handle_errors, note
 
 app = typer.Typer()
 
@@ -26,11 +26,13 @@ def export(
 
     The folder holds config.json, model.safetensors and the pre/post-processors.
     """
-    from sambar_artifacts.policies.lerobot import export_checkpoint
+    from sambar_artifacts.policies.lerobot import export_checkpoint, offline_overrides
 
     b = Bundle.load(bundle)
     export_checkpoint(b, out, overwrite=overwrite, device=device)
     console.print(f"[green]wrote[/] {out} ({b.policy['config']['config']['type']} policy of {b.content_id})", highlight=False, soft_wrap=True)
+    for key, (old, new) in offline_overrides(b.policy["config"]["config"]).items():
+        note(f"config.json {key}: {old!r} → {new!r} (the exported weights replace it; from_pretrained would download it)")
 
 
 @app.command("import-lerobot-checkpoint", epilog=examples(

@@ -290,3 +290,16 @@ def test_small_help_and_ignore_items():
     assert len(r.output.splitlines()) <= 60, len(r.output.splitlines())
     ignore = (Path(__file__).parent.parent / ".gitignore").read_text().splitlines()
     assert ".venv312/" in ignore
+
+
+def test_export_writes_a_config_that_loads_offline(tmp_path):
+    """Item 10: an ACT config with pretrained_backbone_weights made from_pretrained of the export download
+    the ResNet offline; the export switches it off (its weights replace the backbone) and says so."""
+    blob = {"lerobot": {"type": "act"}, "processors": {},
+            "config": {"type": "act", "pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1", "chunk_size": 4}}
+    Bundle.create(tiny_state_dict(), policy={"family": "lerobot", "config": blob}).save(tmp_path / "b")
+    out = ok("export", tmp_path / "b", "-o", tmp_path / "exported")
+    assert "pretrained_backbone_weights: 'ResNet18_Weights.IMAGENET1K_V1' → None" in " ".join(out.split())
+    cfg = json.loads((tmp_path / "exported" / "config.json").read_text())
+    assert cfg["pretrained_backbone_weights"] is None and cfg["chunk_size"] == 4
+    assert set(load_file(str(tmp_path / "exported" / "model.safetensors"))) == set(tiny_state_dict())

@@ -466,10 +466,22 @@ def export_checkpoint(bundle: Any, out: str | Path, *, overwrite: bool = False, 
     if bundle.policy.get("family") != FAMILY:
         raise SambarError(f"{bundle.path}: policy family is {bundle.policy.get('family')!r}; only {FAMILY!r} bundles export to a LeRobot folder")
     _check_blob(bundle.policy["config"])
+    blob = dict(bundle.policy["config"])
+    blob["config"] = {**blob["config"], **{k: new for k, (_, new) in offline_overrides(blob["config"]).items()}}
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite, what="LeRobot checkpoint folder") as tmp:
-        write_checkpoint_folder(bundle.policy["config"], tmp, bundle.state_dict(), device=device)
+        write_checkpoint_folder(blob, tmp, bundle.state_dict(), device=device)
     return out
+
+
+def offline_overrides(config_json: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """``config.json`` fields :func:`export_checkpoint` rewrites, as ``{key: (old, new)}``.
+
+    ``pretrained_backbone_weights`` (ACT, Diffusion) and ``load_vlm_weights`` (SmolVLA) make
+    ``from_pretrained`` download a sub-model at construction, which the exported weights then
+    replace: offline it fails. The exported folder switches them off, so it loads anywhere.
+    """
+    return {k: (config_json[k], v) for k, v in _OFFLINE_OVERRIDES.items() if k in config_json and config_json[k] != v}
 
 
 def import_training_checkpoint(
@@ -776,6 +788,6 @@ class LeRobotFamily(PolicyFamily):
 
 __all__ = [
     "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
-    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder", "refuse_incomplete_checkpoint",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "offline_overrides", "read_checkpoint_folder", "refuse_incomplete_checkpoint",
     "require_lerobot", "write_checkpoint_folder",
 ]
