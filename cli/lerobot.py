@@ -48,12 +48,14 @@ def import_checkpoint(
     instruction: Annotated[Optional[str], typer.Option(help="The task's instruction (default: the task name).")] = None,
     allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
+    allow_other_anchor: Annotated[bool, typer.Option(help="Import although the optimizer read another bundle or Ω file (compared by content).")] = False,
 ) -> None:
     """Turn the checkpoint of `lerobot-train --optimizer.type=sambar` into the child bundle (Ω̄ by eq. 11)."""
     from sambar_artifacts.policies.lerobot import import_training_checkpoint
 
     child, notes = import_training_checkpoint(
-        checkpoint, parent, importance, task=task, out=out, instruction=instruction, allow_repeat=allow_repeat, overwrite=overwrite
+        checkpoint, parent, importance, task=task, out=out, instruction=instruction, allow_repeat=allow_repeat, overwrite=overwrite,
+        allow_other_anchor=allow_other_anchor,
     )
     for note in notes:
         console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)

@@ -494,6 +494,7 @@ def import_training_checkpoint(
     instruction: str | None = None,
     allow_repeat: bool = False,
     overwrite: bool = False,
+    allow_other_anchor: bool = False,
 ) -> tuple[Any, list[str]]:
     """The child bundle of a ``lerobot-train --optimizer.type=sambar`` run: θ*ᵢ, Ω̄ᵢ by eq. (11), task appended.
 
@@ -503,6 +504,8 @@ def import_training_checkpoint(
         importance: Ωᵢ, the file the optimizer read.
         task, instruction: The new ledger entry.
         out: Where to save the child bundle.
+        allow_other_anchor: Import even when the optimizer read another bundle or importance
+            file than ``parent`` / ``importance`` (by content; eq. 11 then mixes anchors).
 
     Returns:
         (the saved child bundle, notes for the user).
@@ -535,16 +538,14 @@ def import_training_checkpoint(
     opt = (blob.get("train_config") or {}).get("optimizer") or {}
     if opt.get("type") != "sambar":
         raise SambarError(f"{folder}: trained with optimizer {opt.get('type')!r}, not 'sambar' (lerobot-train --optimizer.type=sambar); its bundle would claim SAMBAR")
-    if opt.get("bundle") and Path(opt["bundle"]).resolve() != Path(p.path).resolve():
-        raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, not {p.path}")
+    if not allow_other_anchor:
+        _check_anchor(folder, opt, p, Path(importance))
     try:
         omega = load_file(str(importance))
     except (OSError, RuntimeError) as exc:
         raise SambarError(f"{importance}: cannot read importance ({exc})") from None
     if set(omega) != set(p.importance):
         raise SambarError(f"{importance}: covers {len(omega)} tensors, the parent's Ω̄ {len(p.importance)}; use the Ω `sambar fisher` wrote for this bundle")
-    if opt.get("importance") and Path(opt["importance"]).resolve() != Path(importance).resolve():
-        raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, not {importance}")
     notes = []
     if blob["processor_state"] != p.policy["config"].get("processor_state"):
         notes.append(
@@ -573,6 +574,36 @@ def import_training_checkpoint(
     )
     child.save(out, overwrite=overwrite)
     return child, notes
+
+
+def _check_anchor(folder: Path, opt: Mapping[str, Any], parent: Any, importance: Path) -> None:
+    """Refuse a checkpoint whose optimizer read another bundle or Ω file, compared by content.
+
+    The plug-in records the bundle's content id and the file's sha256 in ``train_config.json``;
+    a checkpoint without them is compared through the paths it names, by content too.
+    """
+    from ..bundle import Bundle
+    from ..tensorio import sha256_file
+
+    hint = "pass the bundle and file lerobot-train read, or --allow-other-anchor to import anyway"
+    anchored = opt.get("bundle_content_id")
+    if not anchored and opt.get("bundle"):
+        at = Path(opt["bundle"])
+        if Path(parent.path).resolve() == at.resolve():
+            anchored = parent.content_id
+        elif (at / "sambar.json").is_file():
+            anchored = Bundle.load(at).content_id
+        else:
+            raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, which is not here to compare with {parent.path}; {hint}")
+    if anchored and anchored != parent.content_id:
+        raise SambarError(f"{folder}: the optimizer was anchored at bundle {anchored} ({opt.get('bundle')}), {parent.path} is {parent.content_id}; {hint}")
+    read = opt.get("importance_sha256")
+    if not read and opt.get("importance") and Path(opt["importance"]).resolve() != importance.resolve():
+        if not Path(opt["importance"]).is_file():
+            raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, which is not here to compare with {importance}; {hint}")
+        read = sha256_file(Path(opt["importance"]))
+    if read and importance.is_file() and read != sha256_file(importance):
+        raise SambarError(f"{folder}: the optimizer read importance {opt.get('importance')} (sha256 {read[:12]}…), not {importance}; {hint}")
 
 
 # --------------------------------------------------------------------------- training samples

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lerobot.optim.optimizers import OptimizerConfig
+from sambar_artifacts.errors import SambarError
 
 from .optimizer import SambarAdamW
 
@@ -39,6 +40,10 @@ class SambarOptimizerConfig(OptimizerConfig):
         importance: Ωᵢ as a safetensors file (``sambar fisher BUNDLE --data NEW --out FILE``).
         rho: SAMBAR's penalty ρ and dual step.
         sambar_eps: SAMBAR's stabilizer ε (``eps`` is AdamW's).
+        bundle_content_id, importance_sha256: What the optimizer was anchored at, by content;
+            ``build`` fills them in (or refuses a bundle or file that differs from the ones
+            given), so ``lerobot-train`` saves them in the checkpoint's ``train_config.json`` and
+            ``sambar import-lerobot-checkpoint`` matches the parent by content, not by path.
     """
 
     lr: float = 1e-4
@@ -50,9 +55,17 @@ class SambarOptimizerConfig(OptimizerConfig):
     importance: str = ""
     rho: float = 0.02
     sambar_eps: float = 1e-8
+    bundle_content_id: str = ""
+    importance_sha256: str = ""
 
     def build(self, params):  # noqa: ANN001 - LeRobot's OptimizerParams
-        return SambarAdamW(
+        opt = SambarAdamW(
             params, bundle=self.bundle, importance=self.importance, rho=self.rho, sambar_eps=self.sambar_eps,
             lr=self.lr, betas=self.betas, eps=self.eps, weight_decay=self.weight_decay,
         )
+        for field, key in (("bundle_content_id", "content_id"), ("importance_sha256", "importance_sha256")):
+            given, actual = getattr(self, field), opt.source[key]
+            if given and given != actual:
+                raise SambarError(f"--optimizer.{field}={given}: the files read have {actual} (a resumed run must read the same bundle and importance)")
+            setattr(self, field, actual)  # saved with the checkpoint's train_config.json
+        return opt

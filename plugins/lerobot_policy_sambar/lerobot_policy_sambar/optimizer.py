@@ -13,6 +13,7 @@ from sambar_artifacts.bundle import Bundle
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.policies.lerobot import FAMILY, lerobot_config
 from sambar_artifacts.sambar import Sambar
+from sambar_artifacts.tensorio import sha256_file
 
 U_KEY = "sambar_u"
 
@@ -119,7 +120,8 @@ class SambarAdamW(torch.optim.AdamW):
             task_importance={k: omega[k].to(dev) for k in named},
             rho=rho, eps=sambar_eps,
         )
-        self.source = {"bundle": str(bundle), "content_id": parent.content_id, "importance": str(importance), "rho": rho, "eps": sambar_eps}
+        self.source = {"bundle": str(bundle), "content_id": parent.content_id, "importance": str(importance),
+                       "importance_sha256": sha256_file(Path(importance)), "rho": rho, "eps": sambar_eps}
 
     @torch.no_grad()
     def step(self, closure: Any = None) -> Any:
