@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -31,8 +32,8 @@ def export(
     b = Bundle.load(bundle)
     export_checkpoint(b, out, overwrite=overwrite, device=device)
     console.print(f"[green]wrote[/] {out} ({b.policy['config']['config']['type']} policy of {b.content_id})", highlight=False, soft_wrap=True)
-    for key, (old, new) in offline_overrides(b.policy["config"]["config"]).items():
-        note(f"config.json {key}: {old!r} → {new!r} (the exported weights replace it; from_pretrained would download it)")
+    for key, (old, new, why) in offline_overrides(b.policy["config"]["config"]).items():
+        note(f"config.json {key}: {json.dumps(old)} → {json.dumps(new)} ({why})")
 
 
 @app.command("import-lerobot-checkpoint", epilog=examples(

@@ -296,10 +296,11 @@ def test_export_writes_a_config_that_loads_offline(tmp_path):
     """Item 10: an ACT config with pretrained_backbone_weights made from_pretrained of the export download
     the ResNet offline; the export switches it off (its weights replace the backbone) and says so."""
     blob = {"lerobot": {"type": "act"}, "processors": {},
-            "config": {"type": "act", "pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1", "chunk_size": 4}}
+            "config": {"type": "act", "pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1", "push_to_hub": True, "chunk_size": 4}}
     Bundle.create(tiny_state_dict(), policy={"family": "lerobot", "config": blob}).save(tmp_path / "b")
     out = ok("export", tmp_path / "b", "-o", tmp_path / "exported")
-    assert "pretrained_backbone_weights: 'ResNet18_Weights.IMAGENET1K_V1' → None" in " ".join(out.split())
+    assert 'pretrained_backbone_weights: "ResNet18_Weights.IMAGENET1K_V1" → null' in " ".join(out.split())
+    assert "push_to_hub: true → false" in " ".join(out.split())  # item 4: lerobot-train --policy.path=EXPORT needs no repo id
     cfg = json.loads((tmp_path / "exported" / "config.json").read_text())
-    assert cfg["pretrained_backbone_weights"] is None and cfg["chunk_size"] == 4
+    assert cfg["pretrained_backbone_weights"] is None and cfg["push_to_hub"] is False and cfg["chunk_size"] == 4
     assert set(load_file(str(tmp_path / "exported" / "model.safetensors"))) == set(tiny_state_dict())

@@ -467,21 +467,30 @@ def export_checkpoint(bundle: Any, out: str | Path, *, overwrite: bool = False, 
         raise SambarError(f"{bundle.path}: policy family is {bundle.policy.get('family')!r}; only {FAMILY!r} bundles export to a LeRobot folder")
     _check_blob(bundle.policy["config"])
     blob = dict(bundle.policy["config"])
-    blob["config"] = {**blob["config"], **{k: new for k, (_, new) in offline_overrides(blob["config"]).items()}}
+    blob["config"] = {**blob["config"], **{k: new for k, (_, new, _) in offline_overrides(blob["config"]).items()}}
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite, what="LeRobot checkpoint folder") as tmp:
         write_checkpoint_folder(blob, tmp, bundle.state_dict(), device=device)
     return out
 
 
-def offline_overrides(config_json: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """``config.json`` fields :func:`export_checkpoint` rewrites, as ``{key: (old, new)}``.
+# What an exported folder switches off, and why: it must load and train as it is, offline.
+EXPORT_OVERRIDES = {
+    "pretrained_backbone_weights": (None, "the exported weights replace the backbone; from_pretrained would download it"),
+    "load_vlm_weights": (False, "the exported weights replace the VLM; from_pretrained would download it"),
+    "push_to_hub": (False, "lerobot-train would need --policy.repo_id; publish with `sambar push`"),
+}
+
+
+def offline_overrides(config_json: Mapping[str, Any]) -> dict[str, tuple[Any, Any, str]]:
+    """``config.json`` fields :func:`export_checkpoint` rewrites, as ``{key: (old, new, why)}``.
 
     ``pretrained_backbone_weights`` (ACT, Diffusion) and ``load_vlm_weights`` (SmolVLA) make
     ``from_pretrained`` download a sub-model at construction, which the exported weights then
-    replace: offline it fails. The exported folder switches them off, so it loads anywhere.
+    replace: offline it fails. ``push_to_hub: true`` makes ``lerobot-train --policy.path=EXPORT``
+    stop at "policy.repo_id argument missing". The exported folder switches them off.
     """
-    return {k: (config_json[k], v) for k, v in _OFFLINE_OVERRIDES.items() if k in config_json and config_json[k] != v}
+    return {k: (config_json[k], v, why) for k, (v, why) in EXPORT_OVERRIDES.items() if k in config_json and config_json[k] != v}
 
 
 def import_training_checkpoint(
