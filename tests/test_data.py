@@ -66,7 +66,7 @@ def test_video_features_refused_with_an_install_hint(tmp_path: Path):
     info = json.loads((root / INFO_PATH).read_text())
     info["features"]["observation.images.wrist"] = {"dtype": "video", "shape": [6, 8, 3], "names": ["height", "width", "channels"]}
     (root / INFO_PATH).write_text(json.dumps(info))
-    with pytest.raises(DemoError, match=r"info\.json: feature\(s\) observation.images.wrist are stored as video; reading video features needs lerobot \(pip install lerobot\)"):
+    with pytest.raises(DemoError, match=r"info\.json: feature\(s\) observation.images.wrist are stored as video; reading video features needs lerobot \(in a sambar-artifacts checkout: pip install -e '.\[lerobot\]'"):
         load_demos(root)
 
 

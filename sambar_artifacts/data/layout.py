@@ -33,4 +33,4 @@ INDEX_FEATURES = ("frame_index", "episode_index", "index", "task_index")
 BOOKKEEPING_FEATURES = ("timestamp", *INDEX_FEATURES)
 IMAGE_DTYPES = ("image", "video")
 IMAGE_NAMES = ["height", "width", "channels"]
-VIDEO_HINT = "reading video features needs lerobot (pip install lerobot); or store the images in parquet (dtype 'image')"
+VIDEO_HINT = "reading video features needs lerobot (in a sambar-artifacts checkout: pip install -e '.[lerobot]', Python >= 3.12); or store the images in parquet (dtype 'image')"

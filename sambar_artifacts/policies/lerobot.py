@@ -52,7 +52,7 @@ if TYPE_CHECKING:
     from ..data import DemoSet
 
 FAMILY = "lerobot"
-INSTALL_HINT = "pip install 'sambar-artifacts[lerobot]' (LeRobot 0.6.1 needs Python >= 3.12)"
+INSTALL_HINT = "in a sambar-artifacts checkout: pip install -e '.[lerobot]' (LeRobot 0.6.1 needs Python >= 3.12; docs/lerobot.md)"
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 TRAIN_CONFIG_NAME = "train_config.json"
