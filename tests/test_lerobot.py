@@ -344,6 +344,12 @@ def test_lerobot_train_with_sambar_optimizer(tmp_path: Path) -> None:
     trained = load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
     assert all(torch.equal(child.weights[k], trained[k]) for k in trained)
     assert any(not torch.equal(trained[k], parent.weights[k]) for k in trained)
+    # issue 26 item 3: the anchor is matched by content: a copy of the parent elsewhere is the parent
+    shutil.copytree(tmp_path / "parent", tmp_path / "elsewhere" / "parent")
+    sambar("import-lerobot-checkpoint", ckpt, "--bundle", tmp_path / "elsewhere" / "parent", "--importance", tmp_path / "omega.safetensors",
+           "--task", "new", "--instruction", "do task 1", "--out", tmp_path / "child-of-copy")
+    assert Bundle.load(tmp_path / "child-of-copy").content_id == child.content_id
+    assert json.loads((ckpt / "pretrained_model" / "train_config.json").read_text())["optimizer"]["bundle_content_id"] == parent.content_id
     # an AdamW checkpoint is not passed off as a SAMBAR child
     cfg = json.loads((ckpt / "pretrained_model" / "train_config.json").read_text())
     cfg["optimizer"]["type"] = "adamw"

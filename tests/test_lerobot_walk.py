@@ -96,3 +96,57 @@ def test_the_docs_walk_runs_as_written(tmp_path, hub):
     ours = Bundle.load(work / "child").weights
     assert all(torch.equal(v, ours[k]) for k, v in loaded.state_dict().items() if k in ours)
     assert Bundle.load(work / "pulled-child").content_id == Bundle.load(work / "child").content_id
+
+
+def _lerobot_lane() -> bool:
+    return lerobot_available() or os.environ.get("SAMBAR_LEROBOT_LANE") == "1"
+
+
+@pytest.mark.lerobot
+@pytest.mark.skipif(not _lerobot_lane(), reason="lerobot is not installed (LeRobot lane only)")
+def test_a_depth_camera_the_policy_never_reads_is_not_read(tmp_path):
+    """Item 6: a LeRobot-written video set with an RGB camera the ACT reads and a depth camera it does not:
+    fisher and finetune work (the depth video is never opened); reading every feature still refuses it."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from typer.testing import CliRunner
+
+    from sambar_artifacts.data import load_demos
+    from sambar_artifacts.errors import DemoError
+    from sambar_cli.main import app
+    from tests.test_lerobot import tiny_act_folder
+
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+        "observation.images.top": {"dtype": "video", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+        "observation.images.depth": {"dtype": "video", "shape": (32, 32, 1), "names": ["height", "width", "channels"], "info": {"is_depth_map": True}},
+    }
+    root = tmp_path / "demos"
+    ds = LeRobotDataset.create(repo_id="local/depth", fps=10, features=feats, root=root, use_videos=True)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        for _ in range(6):
+            ds.add_frame({"observation.state": rng.normal(size=4).astype(np.float32), "action": rng.uniform(-1, 1, 2).astype(np.float32),
+                          "observation.images.top": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                          "observation.images.depth": rng.integers(200, 2000, (32, 32, 1), dtype=np.uint16), "task": "push the puck"})
+        ds.save_episode()
+    ds.finalize()
+    with pytest.raises(DemoError, match="depth-map video"):
+        load_demos(root)  # every feature: the depth camera is refused (only RGB video decodes)
+    # an ACT that reads the RGB camera only (tiny_act_folder takes every camera: hide the depth one while it looks)
+    info_file = root / "meta/info.json"
+    info = info_file.read_text()
+    import json
+
+    slim = json.loads(info)
+    del slim["features"]["observation.images.depth"]
+    info_file.write_text(json.dumps(slim))
+    folder = tiny_act_folder(tmp_path / "act", root, image=True, chunk=3)
+    info_file.write_text(info)
+    runner = CliRunner()
+    for args in (["init", folder, "-o", tmp_path / "b"],
+                 ["fisher", tmp_path / "b", "--data", root, "-o", tmp_path / "o.safetensors", "--batches", 1, "--batch-size", 4],
+                 ["finetune", tmp_path / "b", "--data", root, "--task", "push", "--instruction", "push the puck", "-o", tmp_path / "c", "--dry-run"]):
+        r = runner.invoke(app, [str(a) for a in args])
+        assert r.exit_code == 0, (args[0], r.output)

@@ -304,3 +304,35 @@ def test_export_writes_a_config_that_loads_offline(tmp_path):
     cfg = json.loads((tmp_path / "exported" / "config.json").read_text())
     assert cfg["pretrained_backbone_weights"] is None and cfg["push_to_hub"] is False and cfg["chunk_size"] == 4
     assert set(load_file(str(tmp_path / "exported" / "model.safetensors"))) == set(tiny_state_dict())
+
+
+# --------------------------------------------------------------------------- item 3
+
+
+def test_the_lerobot_train_anchor_is_matched_by_content(world, tmp_path):
+    """Item 3: a byte-identical copy of the parent, or the parent reached by another path, is the anchor;
+    another bundle or Ω file is refused with the override named. (The lane runs it through lerobot-train.)"""
+    from sambar_artifacts.errors import SambarError
+    from sambar_artifacts.policies.lerobot import _check_anchor
+    from sambar_artifacts.tensorio import sha256_file
+
+    shutil.copytree(world / "pre", tmp_path / "copy")
+    ok("fisher", world / "pre", "--data", world / "faucet", "-o", tmp_path / "omega.safetensors", "--batches", 2, "--batch-size", 8, "--no-progress")
+    shutil.copy(tmp_path / "omega.safetensors", tmp_path / "omega-copy.safetensors")
+    pre, copy = Bundle.load(world / "pre"), Bundle.load(tmp_path / "copy")
+    recorded = {"bundle": str(world / "pre"), "importance": str(tmp_path / "omega.safetensors"),
+                "bundle_content_id": pre.content_id, "importance_sha256": sha256_file(tmp_path / "omega.safetensors")}
+    legacy = {"bundle": str(world / "pre"), "importance": str(tmp_path / "omega.safetensors")}  # a checkpoint without the ids
+    for opt in (recorded, legacy):
+        _check_anchor(tmp_path, opt, copy, tmp_path / "omega-copy.safetensors")  # the copy at another path: accepted
+    other_id = {**recorded, "bundle_content_id": "sha256:" + "0" * 64}
+    with pytest.raises(SambarError, match=r"anchored at bundle sha256:0+ .*--allow-other-anchor"):
+        _check_anchor(tmp_path, other_id, copy, tmp_path / "omega-copy.safetensors")
+    raw = bytearray((tmp_path / "omega.safetensors").read_bytes())
+    raw[-1] ^= 1  # another Ω file: one value differs
+    (tmp_path / "omega-other.safetensors").write_bytes(bytes(raw))
+    for opt in (recorded, legacy):
+        with pytest.raises(SambarError, match=r"read importance .*--allow-other-anchor"):
+            _check_anchor(tmp_path, opt, copy, tmp_path / "omega-other.safetensors")
+    with pytest.raises(SambarError, match=r"not here to compare"):
+        _check_anchor(tmp_path, {"bundle": str(tmp_path / "gone")}, copy, tmp_path / "omega.safetensors")
