@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "verify": ("bundles", "app", "Check every file, hash and invariant of a bundle; exit 1 with a report if anything is wrong."),
     "methods": ("training", "app", "List the finetuning methods, what each does, and its parameters with defaults and ranges."),
     "fisher": ("training", "app", "Compute the importance Ω (diagonal empirical Fisher) of a demo set for a bundle's policy."),
-    "finetune": ("training", "app", "Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."),
+    "finetune": ("training", "app", "Learn one new task into a bundle: new θ*, Ω̄ by eq. (11), task appended."),
     "pretrain": ("sim", "app", "Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."),
     "eval": ("sim", "app", "Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."),
     "quickstart": ("sim", "app", "The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."),

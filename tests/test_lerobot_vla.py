@@ -387,7 +387,8 @@ def test_shrunk_pi_through_cli(tmp_path: Path, shrunk_pi, policy: str, overrides
     import time
 
     t0 = time.perf_counter()
-    child = smolvla_through_cli(tmp_path, folder, demos, granularity=granularity)
+    # the set holds neither "do task 0" nor "do task 1": the task check (issue 26 item 7) says so, on purpose here
+    child = smolvla_through_cli(tmp_path, folder, demos, granularity=granularity, extra=("--allow-task-mismatch",))
     print(f"{policy}: {sum(p.numel() for p in get_policy_class(policy).from_pretrained(folder).parameters())} parameters, CLI {time.perf_counter() - t0:.1f} s")
     b = Bundle.load(child)
     assert b.manifest.importance_provenance["loss"] == f"lerobot-{policy}:flow-matching"

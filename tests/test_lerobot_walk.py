@@ -147,6 +147,7 @@ def test_a_depth_camera_the_policy_never_reads_is_not_read(tmp_path):
     runner = CliRunner()
     for args in (["init", folder, "-o", tmp_path / "b"],
                  ["fisher", tmp_path / "b", "--data", root, "-o", tmp_path / "o.safetensors", "--batches", 1, "--batch-size", 4],
-                 ["finetune", tmp_path / "b", "--data", root, "--task", "push", "--instruction", "push the puck", "-o", tmp_path / "c", "--dry-run"]):
+                 ["finetune", tmp_path / "b", "--data", root, "--task", "push", "--instruction", "push the puck", "-o", tmp_path / "c",
+                  "--method", "sft", "--steps", 1, "--batch-size", 4, "--no-progress"]):
         r = runner.invoke(app, [str(a) for a in args])
         assert r.exit_code == 0, (args[0], r.output)
