@@ -336,3 +336,27 @@ def test_the_lerobot_train_anchor_is_matched_by_content(world, tmp_path):
             _check_anchor(tmp_path, opt, copy, tmp_path / "omega-other.safetensors")
     with pytest.raises(SambarError, match=r"not here to compare"):
         _check_anchor(tmp_path, {"bundle": str(tmp_path / "gone")}, copy, tmp_path / "omega.safetensors")
+
+
+def test_fisher_checks_the_data_before_building_the_policy(world, tmp_path):
+    """Item 10: fisher reached a data error only after building the policy (~19 s for a LeRobot one);
+    now the data is checked first. Here the policy cannot even be built (no lerobot in this lane,
+    or a config LeRobot would not parse), so the data error shows that nothing was built before it."""
+    feats = {"observation.state": {"type": "STATE", "shape": [6]}}
+    blob = {"lerobot": {"type": "act"}, "processors": {},
+            "config": {"type": "act", "input_features": feats, "output_features": {"action": {"type": "ACTION", "shape": [4]}}}}
+    Bundle.create(tiny_state_dict(), policy={"family": "lerobot", "config": blob}).save(tmp_path / "b")
+    out = fails("fisher", tmp_path / "b", "--data", world / "faucet", "-o", tmp_path / "o.safetensors", "--no-progress")
+    assert "observation size 39 does not match the policy's 6" in out, out
+    assert not (tmp_path / "o.safetensors").exists()
+
+
+@pytest.mark.skipif(__import__("sambar_artifacts.policies.lerobot", fromlist=["x"]).lerobot_available(), reason="the main lane's install hint")
+def test_the_install_hint_keeps_its_brackets(world, tmp_path):
+    """Item 2: errors are text, not rich markup: the hint printed "pip install -e '.'" (it ate "[lerobot]")."""
+    blob = {"lerobot": {"type": "act"}, "processors": {},
+            "config": {"type": "act", "input_features": {"observation.state": {"type": "STATE", "shape": [39]}},
+                       "output_features": {"action": {"type": "ACTION", "shape": [4]}}}}
+    Bundle.create(tiny_state_dict(), policy={"family": "lerobot", "config": blob}).save(tmp_path / "b")
+    out = fails("fisher", tmp_path / "b", "--data", world / "faucet", "-o", tmp_path / "o.safetensors", "--no-progress")
+    assert "needs LeRobot" in out and "pip install -e '.[lerobot]'" in out, out
