@@ -18,7 +18,7 @@ from ._params import config_options, finetuning_sources, method_options
 
 app = typer.Typer()
 
-_METHOD_HELP = "Method: `sambar methods`."
+_METHOD_HELP = "Method (`sambar methods`)."
 _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
@@ -98,7 +98,7 @@ def finetune(
     method_params: dict | None = None,
     train: TrainConfig | None = None,
 ) -> None:
-    """Learn one new task into a bundle: finetuned θ*, Ω̄ updated with eq. (11), task appended."""
+    """Learn one new task into a bundle: new θ*, Ω̄ by eq. (11), task appended."""
     from sambar_artifacts.atomic import output_lock
     from sambar_artifacts.training.checkpoint import checkpoint_path, checkpoint_step
     from sambar_artifacts.methods import get_method_class

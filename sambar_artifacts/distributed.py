@@ -55,11 +55,11 @@ from torch import nn
 
 from .atomic import atomic_dir
 from .bundle import Bundle
-from .data import DemoSet, load_demos
+from .data import DemoSet
 from .errors import TrainingError
 from .importance import batch_fisher_sums, sample_fisher_sums
 from .methods import Method
-from .policies import FrameBatches, PolicyFamily, check_demos_fit, load_policy, threads_for
+from .policies import FrameBatches, PolicyFamily, get_family, load_policy, policy_demos, threads_for
 from .training.checkpoint import fingerprint_differences, fingerprint_fields
 from .training.config import TrainConfig
 from .training.importance import importance_losses, provenance
@@ -585,9 +585,8 @@ def fisher_distributed(bundle: Bundle | str | Path, demos: DemoSet | str | Path,
     try:
         cfg = config or TrainConfig()
         b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-        demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
+        demo_set = policy_demos(get_family(b.policy["family"], trust_remote_code=trust_remote_code), b.policy["config"], demos)
         family, model = load_policy(b, trust_remote_code=trust_remote_code)
-        check_demos_fit(family, b.policy["config"], demo_set)
         data = family.batches(model, demo_set)
         if env.strategy == "fsdp" and cfg.granularity == "batch":
             omega = _fisher_on_wrapped(family, wrap(model, env), data, cfg, env)

@@ -18,11 +18,11 @@ import torch
 from . import hardware
 from .atomic import locks_output
 from .bundle import Bundle, TaskCount, task_entry
-from .data import DemoSet, load_demos
+from .data import DemoSet
 from .errors import SambarError
 from .importance import accumulate_importance
 from .methods import get_method
-from .policies import PolicyFamily, PolicyFeature, build_policy, get_family, load_policy
+from .policies import PolicyFamily, PolicyFeature, build_policy, get_family, load_policy, policy_demos
 from .policies import check_demos_fit as _check_features
 from .policies.base import feature_type_of
 from .stage import StageRequest, check_task_matches, prepare_stage, run
@@ -36,9 +36,9 @@ ProgressFn = Callable[[int, int, dict[str, float]], None]
 
 # Re-exported: the pieces, for a training loop of one's own (examples/, benchmarks/).
 __all__ = [
-    "Sampler", "StageRequest", "StageResult", "TrainConfig", "check_demos_fit", "check_task_matches", "checkpoint_path", "checkpoint_step",
+    "Sampler", "StageRequest", "StageResult", "TrainConfig", "check_demos_fit", "check_pretrain", "check_task_matches", "checkpoint_path", "checkpoint_step",
     "demo_features", "fingerprint_differences", "finetune", "fisher", "importance_batches", "importance_losses", "load_policy",
-    "plan_finetune", "pretrain", "provenance", "task_importance", "train_stage",
+    "plan_finetune", "policy_demos", "pretrain", "provenance", "task_importance", "train_stage",
 ]
 
 
@@ -166,15 +166,24 @@ def fisher(
         distributed.check_strategy(strategy, config.precision)
         return distributed.fisher_distributed(bundle, demos, config, strategy=strategy, precision=config.precision, trust_remote_code=trust_remote_code)
     b = bundle if isinstance(bundle, Bundle) else Bundle.load(bundle)
-    demo_set = demos if isinstance(demos, DemoSet) else load_demos(demos)
-    family, model = load_policy(b, trust_remote_code=trust_remote_code)
-    check_demos_fit(family, b.policy["config"], demo_set)
     device = hardware.resolve_device(config.device)
+    # The data is checked before the policy is built (a LeRobot policy takes seconds to build).
+    demo_set = policy_demos(get_family(b.policy["family"], trust_remote_code=trust_remote_code), b.policy["config"], demos)
+    family, model = load_policy(b, trust_remote_code=trust_remote_code)
     model.to(device)
     torch.manual_seed(config.seed)  # policies whose loss samples (flow-matching noise, ACT's latent): Ω is reproducible
     data = family.batches(model, demo_set, device=device)
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
     return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
+
+
+def check_pretrain(family_name: str, config: TrainConfig, *, trust_remote_code: bool = False) -> PolicyFamily:
+    """What :func:`pretrain` can check before any demo exists: the device and the policy family.
+
+    ``sambar pretrain`` calls it before it generates demos (minutes of simulation).
+    """
+    hardware.resolve_device(config.device)
+    return get_family(family_name, trust_remote_code=trust_remote_code)
 
 
 @locks_output("out")
@@ -204,9 +213,9 @@ def pretrain(
     out = Path(out)
     if out.exists() and not overwrite:
         raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
+    family = check_pretrain(family_name, config, trust_remote_code=trust_remote_code)
     if tasks is not None:
         demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks
-    family = get_family(family_name, trust_remote_code=trust_remote_code)
     cfg = family.default_config(demo_features(demos), **dict(policy_config or {}))
     torch.manual_seed(config.seed)
     model = build_policy(family, cfg)

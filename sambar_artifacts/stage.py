@@ -23,13 +23,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from . import hardware
 from .atomic import locks_output, output_lock
 from .bundle import Bundle, TaskCount, task_entry
 from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
 from .estimators import estimator_of
 from .methods import Method, get_method
-from .policies import PolicyFamily, check_demos_fit, get_family, load_policy
+from .policies import PolicyFamily, get_family, load_policy, policy_demos
 from .training.checkpoint import checkpoint_path, checkpoint_step, jsonable
 from .training.config import TrainConfig
 from .training.importance import provenance
@@ -131,20 +132,34 @@ def _named_tasks(demos: DemoSet) -> list[str] | None:
     return None if demos.task_names == demos.instructions else names
 
 
-def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = False) -> None:
-    """Refuse a task name that the demo set's own task names contradict.
+def check_task_matches(task: str, demos: DemoSet, allow_task_mismatch: bool = False, instruction: str | None = None) -> None:
+    """Refuse a task name that the demo set's own tasks contradict.
 
-    A LeRobot dataset written elsewhere carries only instructions, so nothing is checked there.
+    A set written by ``sambar`` names its tasks (``reach-v3``); one written by LeRobot names
+    them by their instruction (``"push the puck"``), so there ``task`` or ``instruction`` must be
+    one of them (the ledger name may then be a short label).
 
     Raises:
-        DemoError: ``task`` is not among the set's task names (unless ``allow_task_mismatch``).
+        DemoError: ``task`` is not among the set's tasks (unless ``allow_task_mismatch``).
     """
-    names = _named_tasks(demos)
-    if names is None or task in names or allow_task_mismatch:
+    if allow_task_mismatch:
         return
     import difflib
 
+    names = _named_tasks(demos)
     where = demos.path or "demos"
+    if names is None:
+        held = list(dict.fromkeys(demos.instructions))
+        if task in held or instruction in held:
+            return
+        close = difflib.get_close_matches(task, held, n=1)
+        pick = close[0] if close else held[0]
+        raise DemoError(
+            f"task {task!r} is not a task of {where} (it holds {', '.join(map(repr, held))}); pass --task {pick!r}, "
+            f"or --instruction {pick!r} to learn it under the name {task!r}, or --allow-task-mismatch if the data is right"
+        )
+    if task in names:
+        return
     close = difflib.get_close_matches(task, names, n=1)
     hint = f"did you mean {close[0]!r}? " if close else ""
     raise DemoError(
@@ -161,6 +176,8 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
     """
     r = request
     m = get_method(r.method, **dict(r.method_params))  # unknown name → "did you mean"; bad values → their range
+    if r.strategy == "none":
+        hardware.resolve_device(r.config.device)  # --device cuda without CUDA fails here, not after loading
     if r.out.exists() and not r.overwrite:
         raise SambarError(f"{r.out}: bundle directory already exists (pass overwrite=True to replace it)")
     ckpt = checkpoint_path(r.out)
@@ -182,19 +199,15 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
         raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {recorded!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
     if m.needs_replay and r.replay is None:
         raise TrainingError(f"method: {r.method} needs replay=DEMOS (earlier tasks' demonstrations)")
-    demo_set = r.demos if isinstance(r.demos, DemoSet) else load_demos(r.demos)
-    check_task_matches(r.task, demo_set, r.allow_task_mismatch)
+    family = get_family(parent.policy["family"], trust_remote_code=r.trust_remote_code)
+    demo_set = policy_demos(family, parent.policy["config"], r.demos)  # only the features the policy reads
+    check_task_matches(r.task, demo_set, r.allow_task_mismatch, r.instruction)
     instruction = r.instruction
     if instruction is None:
         if len(set(demo_set.instructions)) != 1:
             raise SambarError("instruction: the demo set holds several tasks; say which instruction the new task has")
         instruction = demo_set.instructions[0]
-    family = get_family(parent.policy["family"], trust_remote_code=r.trust_remote_code)
-    check_demos_fit(family, parent.policy["config"], demo_set)
-    replay_set = None
-    if m.needs_replay:
-        replay_set = r.replay if isinstance(r.replay, DemoSet) else load_demos(r.replay)
-        check_demos_fit(family, parent.policy["config"], replay_set)
+    replay_set = policy_demos(family, parent.policy["config"], r.replay) if m.needs_replay else None
     config_fields = dataclasses.asdict(config)
     fields = {
         "bundle": parent.content_id, "demos": demo_set.sha256, "task": r.task, "instruction": instruction, "method": r.method,
@@ -399,6 +412,7 @@ def import_lerobot_checkpoint(
     instruction: str | None = None,
     allow_repeat: bool = False,
     overwrite: bool = False,
+    allow_other_anchor: bool = False,
 ) -> tuple[Bundle, list[str]]:
     """The child bundle of a ``lerobot-train --optimizer.type=sambar`` run: θ*ᵢ, Ω̄ᵢ by eq. (11), task appended.
 
@@ -408,6 +422,8 @@ def import_lerobot_checkpoint(
         importance: Ωᵢ, the file the optimizer read.
         task, instruction: The new ledger entry.
         out: Where to save the child bundle.
+        allow_other_anchor: Import even when the optimizer read another bundle or importance
+            file than ``parent`` / ``importance`` (by content; eq. 11 then mixes anchors).
 
     Returns:
         (the saved child bundle, notes for the user).
@@ -418,7 +434,7 @@ def import_lerobot_checkpoint(
     """
     from safetensors.torch import load_file
 
-    from .policies.lerobot import FAMILY, checkpoint_policy_config
+    from .policies.lerobot import FAMILY, check_anchor, checkpoint_policy_config
     from .tensorio import open_checkpoint
 
     folder = Path(checkpoint)
@@ -439,16 +455,14 @@ def import_lerobot_checkpoint(
     opt = (blob.get("train_config") or {}).get("optimizer") or {}
     if opt.get("type") != "sambar":
         raise SambarError(f"{folder}: trained with optimizer {opt.get('type')!r}, not 'sambar' (lerobot-train --optimizer.type=sambar); its bundle would claim SAMBAR")
-    if opt.get("bundle") and Path(opt["bundle"]).resolve() != Path(p.path).resolve():
-        raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, not {p.path}")
+    if not allow_other_anchor:
+        check_anchor(folder, opt, p, Path(importance))
     try:
         omega = load_file(str(importance))
     except (OSError, RuntimeError) as exc:
         raise SambarError(f"{importance}: cannot read importance ({exc})") from None
     if set(omega) != set(p.importance):
         raise SambarError(f"{importance}: covers {len(omega)} tensors, the parent's Ω̄ {len(p.importance)}; use the Ω `sambar fisher` wrote for this bundle")
-    if opt.get("importance") and Path(opt["importance"]).resolve() != Path(importance).resolve():
-        raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, not {importance}")
     notes = []
     if blob["processor_state"] != p.policy["config"].get("processor_state"):
         notes.append(

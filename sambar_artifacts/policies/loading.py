@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from ..errors import SambarError
 from .base import PolicyFamily
@@ -14,6 +15,7 @@ if TYPE_CHECKING:
     from torch import nn
 
     from ..bundle import Bundle
+    from ..data import DemoSet
 
 
 def load_policy(bundle: Bundle, *, trust_remote_code: bool = False) -> tuple[PolicyFamily, nn.Module]:
@@ -60,3 +62,18 @@ def threads_for(model: nn.Module, threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def policy_demos(family: PolicyFamily, config: dict[str, Any], demos: DemoSet | str | Path) -> DemoSet:
+    """A demo set as the policy reads it: only the features it uses are loaded, then checked to fit.
+
+    A camera (video, depth) the policy never reads is neither decoded nor refused.
+    """
+    from ..data import DemoSet, load_demos
+    from .base import check_demos_fit
+
+    if not isinstance(demos, DemoSet):
+        used = {*family.input_features(config), *family.output_features(config)}
+        demos = load_demos(demos, features=used)
+    check_demos_fit(family, config, demos)
+    return demos
