@@ -23,7 +23,7 @@ _FINETUNE_EXAMPLES = examples(
     "sambar finetune pre --data demos/faucet --task faucet-open-v3 -o faucet",
     "sambar finetune pre --config faucet.yaml --lr 3e-4   # flags override",
     "sambar finetune pre --data D --task T -o OUT --checkpoint-every 500",
-) + "\n\n  Method parameters: `sambar methods`. Every flag can be set in --config."
+)
 _STRATEGY_HELP = "none; torchrun: ddp, fsdp."
 
 

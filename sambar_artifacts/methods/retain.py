@@ -19,7 +19,7 @@ class Retain(Method):
 
     name: ClassVar[str] = "retain"
     description: ClassVar[str] = "SFT, then interpolate θ = (1 − α) θ* + α θ_ft"
-    alpha: float = param(0.9, "interpolation α toward the finetuned θ", ge=0, le=1)
+    alpha: float = param(0.9, "interpolation α toward θ_ft", ge=0, le=1)
 
     def __post_init__(self) -> None:
         super().__post_init__()

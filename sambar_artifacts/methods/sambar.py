@@ -24,7 +24,7 @@ class SambarMethod(Method):
     description: ClassVar[str] = "Algorithm 1: importance-weighted anchor enforced by the method of multipliers"
     use_importance: ClassVar[bool] = True
     rho: float = param(0.02, "penalty ρ and dual step size (picked on validation seeds, docs/results.md)", gt=0)
-    eps: float = param(1e-8, "stabilizer ε in w = Ω̄/(Ω̄ + Ω + ε)", gt=0)
+    eps: float = param(1e-8, "stabilizer ε of w = Ω̄/(Ω̄+Ω+ε)", gt=0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
