@@ -19,12 +19,26 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.errors import MarkupError
+from rich.markup import escape
 from rich.text import Text
 
 from sambar_artifacts.errors import SambarError
 
-console = Console()
-err_console = Console(stderr=True)
+
+class _Console(Console):
+    """A console whose strings that are not valid markup print as they are: names from the
+    user (a task called ``[/x]``, an output path) must never crash a command after its work."""
+
+    def render_str(self, text: str, **kwargs: Any) -> Text:
+        try:
+            return super().render_str(text, **kwargs)
+        except MarkupError:
+            return super().render_str(text, **{**kwargs, "markup": False})
+
+
+console = _Console()
+err_console = _Console(stderr=True)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -40,14 +54,14 @@ state = _State()
 
 def fail(message: str, code: int = 1) -> typer.Exit:
     """Print ``error: message`` on one line to stderr and return the exit to raise."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
 def note(message: str) -> None:
     """An informational line on stderr (hidden by -q)."""
     if state.verbosity >= 0:
-        err_console.print(message, highlight=False, soft_wrap=True)
+        err_console.print(message, highlight=False, soft_wrap=True, markup=False)
 
 
 def set_verbosity(verbose: int, quiet: bool) -> None:
@@ -97,7 +111,7 @@ def handle_errors(fn: F) -> F:
 
 def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
     if state.verbosity >= 0:
-        err_console.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+        err_console.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False, soft_wrap=True)
 
 
 def examples(*lines: str) -> str:
@@ -165,11 +179,15 @@ def read_config_file(path: Path) -> dict[str, Any]:
     """A YAML (or JSON) mapping from a ``--config`` file."""
     import yaml
 
+    from sambar_artifacts.bounded import read_text_limited, yaml_loads_bounded
+
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml_loads_bounded(read_text_limited(path))
     except OSError as exc:
-        raise SambarError(f"--config: cannot read {path} ({exc.strerror or exc})") from None
-    except yaml.YAMLError as exc:
+        raise SambarError(f"--config: cannot read {path} ({(exc.strerror or str(exc)).lower()})") from None
+    except UnicodeDecodeError:
+        raise SambarError(f"--config {path}: not UTF-8 text") from None
+    except (yaml.YAMLError, ValueError) as exc:
         raise SambarError(f"--config {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if data is None:
         return {}

@@ -12,7 +12,8 @@ from rich.panel import Panel
 from rich.table import Table
 
 from sambar_artifacts.atomic import output_lock
-from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
+from sambar_artifacts.bounded import read_text_limited
+from sambar_artifacts.bundle import Bundle, TaskCount, check_bundle_output, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import BundleError
 from sambar_artifacts.importance_file import load_importance
@@ -28,7 +29,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
         return {}
     p = Path(text)
     try:
-        raw = p.read_text() if p.is_file() else text
+        raw = read_text_limited(p) if p.is_file() else text
         value = json_loads_bounded(raw)
     except OSError as exc:
         raise BundleError(f"{option}: cannot read {p} ({os_reason(exc)})") from None
@@ -59,8 +60,7 @@ def init(
 
 
 def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite) -> None:
-    if (out.exists() or out.is_symlink()) and not overwrite:
-        raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     source = None
     if not checkpoint.exists() and re.fullmatch(r"[\w.-]+/[\w.-]+(@[\w./-]+)?", str(checkpoint)):
         from sambar_artifacts import hub

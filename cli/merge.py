@@ -7,6 +7,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from sambar_artifacts.bundle import check_bundle_output
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.merge import METHODS, MergeConfig, merge as run_merge, read_config
@@ -126,8 +127,7 @@ def _print_plan(merge_config: MergeConfig, out: Path, overwrite: bool) -> None:
     """What the merge would write, from :func:`plan_merge`, without writing it."""
     from sambar_artifacts.merge import plan_merge
 
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     plan = plan_merge(merge_config)
     b = plan.bundle
     tc = b.task_count

@@ -7,9 +7,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from sambar_artifacts.bundle import Bundle
+from sambar_artifacts.bundle import Bundle, check_bundle_output
 from sambar_artifacts.demos import concat_demos, load_demos, write_demos
 from sambar_artifacts.errors import SambarError
 from sambar_artifacts.evaluate import plot_task_success
@@ -102,8 +103,7 @@ def pretrain(
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
     """Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."""
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     check_log_to(log_to)
     s = get_suite(suite)
     wanted = s.resolve_tasks(tasks) if tasks is not None else None
@@ -160,6 +160,7 @@ def eval_(
     as_json: Annotated[bool, typer.Option("--json", help="Print the evaluation record (and gate) as JSON.")] = False,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG bar chart of per-task SR.")] = None,
     record: Annotated[bool, typer.Option(help="Record the evaluation in the bundle's manifest (the --against parent is never changed).")] = False,
+    use_recorded: Annotated[bool, typer.Option(help="Gate against the parent's recorded evaluation (bound to its content id) instead of evaluating it afresh.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     trust_remote_code: Annotated[bool, typer.Option(help="Allow a policy family given as 'package.module:factory' that is not built in or installed (importing it runs its code).")] = False,
 ) -> None:
@@ -175,15 +176,21 @@ def eval_(
     if tasks not in ("all", "pretrain", "finetune"):
         get_suite(suite).resolve_tasks(tasks)  # a typo fails now, not after the simulator started
     stage, close = _stage_bars(progress and not as_json)
-    parent_rec = None
+    parent_rec, parent_source = None, None
     try:
         rec = evaluate_bundle(b, suite=suite, tasks=tasks, episodes=episodes, seeds=seeds, workers=workers, record=record,
                               progress=stage(f"evaluate {bundle.name}", 1), trust_remote_code=trust_remote_code)
         if parent_bundle is not None:
             parent = parent_bundle
             parent_tasks = [t["name"] for t in parent.tasks if t["name"] in rec["per_task"]] or None
-            parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes)
+            # A recorded evaluation is only as trustworthy as whoever wrote the parent's manifest:
+            # the gate evaluates the parent afresh unless asked to use the record, and says which.
+            parent_rec = latest_evaluation(parent, suite, parent_tasks, episodes) if use_recorded else None
+            parent_source = "recorded"
+            if use_recorded and parent_rec is None:
+                note(f"{against}: no recorded evaluation bound to {parent.content_id} covers these tasks; evaluating it afresh")
             if parent_rec is None:
+                parent_source = "fresh"
                 # Evaluated fresh and not recorded: an evaluation never modifies the parent.
                 parent_rec = evaluate_bundle(parent, suite=suite, tasks=parent_tasks or tasks, episodes=episodes, seeds=seeds,
                                              workers=workers, record=False, progress=stage(f"evaluate {against.name}", 1),
@@ -195,7 +202,8 @@ def eval_(
         plot_task_success(rec, plot, title=f"{bundle.name} ({suite}, {episodes} episodes × {len(rec['seeds'])} seeds)",
                           parent=parent_rec, parent_label=against.name if against is not None else "parent")
     if as_json:
-        typer.echo(json.dumps({"evaluation": rec, "parent": parent_rec, "gate": {"passed": not broken, "violations": broken}}, indent=2))
+        typer.echo(json.dumps({"evaluation": rec, "parent": parent_rec, "parent_source": parent_source,
+                               "gate": {"passed": not broken, "violations": broken}}, indent=2))
     else:
         t = Table(title=f"{bundle} on {suite}: {episodes} episodes × {len(rec['seeds'])} seeds, SR % (mean ± 95% CI)")
         for col in ("task", "role", "SR"):
@@ -213,9 +221,12 @@ def eval_(
         console.print(t)
         m = rec["metrics"]
         console.print(f"Pretrain SR {_pct(m['pretrain_sr'])}   Finetune SR {_pct(m['finetune_sr'])}   Weighted Avg SR {_pct(m['weighted_avg_sr'])}", highlight=False)
+        if parent_rec is not None:
+            console.print(f"parent {against}: {'its recorded evaluation' if parent_source == 'recorded' else 'evaluated afresh (pass --use-recorded to use its recorded evaluation)'}",
+                          highlight=False, markup=False)
     if broken:
         for msg in broken:
-            err_console.print(f"[bold red]gate:[/] {msg}", highlight=False, soft_wrap=True)
+            err_console.print(f"[bold red]gate:[/] {escape(msg)}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
 
 

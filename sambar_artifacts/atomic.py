@@ -31,7 +31,9 @@ import json
 import os
 import shutil
 import socket
+import stat
 import sys
+import time
 import threading
 import uuid
 import warnings
@@ -150,6 +152,118 @@ def _tmp_sibling(path: Path, tag: str) -> Path:
 
 
 # --------------------------------------------------------------------------------------------
+# no-follow opens: what the tool writes is never reached through a symlink or a hard link
+
+
+_OPEN_MODES = {
+    "r": os.O_RDONLY,
+    "w": os.O_WRONLY | os.O_CREAT | os.O_TRUNC,
+    "a": os.O_WRONLY | os.O_CREAT | os.O_APPEND,
+    "x": os.O_WRONLY | os.O_CREAT | os.O_EXCL,
+    "rw": os.O_RDWR | os.O_CREAT,
+}
+
+
+def open_nofollow(path: str | Path, mode: str = "w", perm: int = 0o644) -> int:
+    """Open a file the tool writes, relative to its parent directory, never through a symlink.
+
+    ``mode`` is ``r``, ``w`` (truncate), ``a`` (append), ``x`` (create, must not exist) or
+    ``rw`` (read-write, created if absent). The last component is opened with ``O_NOFOLLOW``
+    (a symlink planted there is refused, not followed) and ``O_NONBLOCK`` (a FIFO does not
+    hang the open); anything but a regular file with one link is refused before a byte is
+    written, so a planted FIFO, device or hard link to another file is never truncated.
+
+    Returns:
+        The file descriptor (blocking mode restored).
+
+    Raises:
+        SambarError: A symlink or another kind of file is in the way.
+        OSError: Any other failure of the open (permissions, a missing parent, a full disk).
+    """
+    path = Path(path)
+    flags = _OPEN_MODES[mode] | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+    # O_TRUNC would cut a file before it is checked: truncate only once it is known to be ours.
+    trunc = bool(flags & os.O_TRUNC)
+    flags &= ~os.O_TRUNC
+    dfd = os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path.name, flags, perm, dir_fd=dfd)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise SambarError(f"{path}: is a symbolic link; refusing to write through it (remove it, or choose another output)") from None
+        if exc.errno == errno.ENXIO:  # a FIFO without a reader, opened for writing
+            raise SambarError(f"{path}: is not a regular file (a FIFO); refusing to write to it") from None
+        raise
+    finally:
+        os.close(dfd)
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise SambarError(f"{path}: is not a regular file ({_kind(st.st_mode)}); refusing to write to it")
+        if mode != "r" and st.st_nlink > 1:
+            raise SambarError(f"{path}: has other hard links; refusing to write to it (it may be another file)")
+        os.set_blocking(fd, True)
+        if trunc:
+            os.ftruncate(fd, 0)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def open_output_file(path: str | Path, mode: str = "w") -> Any:
+    """A text file object for a file the tool writes beside its output (metrics JSONL), opened with
+    :func:`open_nofollow` (``r``, ``w`` or ``a``)."""
+    fd = open_nofollow(path, mode)
+    return os.fdopen(fd, "r" if mode == "r" else mode, encoding="utf-8")
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _write_new(path: Path, data: bytes) -> None:
+    """Create ``path`` (it must not exist, nor be a symlink) holding ``data``."""
+    fd = open_nofollow(path, "x")
+    try:
+        os.write(fd, data)
+    except BaseException:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        raise
+    os.close(fd)
+
+
+def remove_tree(path: str | Path) -> None:
+    """Remove a directory tree this tool wrote (or a file), even where a directory in it was made
+    read-only: such directories are made writable (they are ours) and the removal retried.
+
+    Raises:
+        OSError: The tree cannot be removed even so.
+    """
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        path.unlink()
+        return
+    try:
+        shutil.rmtree(path)
+        return
+    except PermissionError:
+        pass
+    for dirpath, dirs, _files in os.walk(path):
+        for d in [dirpath, *(os.path.join(dirpath, x) for x in dirs)]:
+            with contextlib.suppress(OSError):
+                if not os.path.islink(d):
+                    os.chmod(d, stat.S_IMODE(os.lstat(d).st_mode) | stat.S_IRWXU)
+    shutil.rmtree(path)
+
+
+# --------------------------------------------------------------------------------------------
 # owners of temporaries and locks
 
 
@@ -223,10 +337,7 @@ def remove_stale_temps(path: str | Path) -> list[Path]:
             continue
         size = _tree_bytes(entry)
         try:
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
+            remove_tree(entry)
         except OSError:
             continue
         with contextlib.suppress(OSError):
@@ -288,20 +399,35 @@ def _make_parent(path: Path) -> None:
         raise SambarError(f"{path.parent}: cannot create the output's parent directory: a parent path is a file, not a directory")
 
 
+def _holder(fd: int) -> str:
+    """Who holds a lock, from its file: the holder writes its record just after taking the lock,
+    so an empty file is read again for a moment before giving up on a name."""
+    for _ in range(20):
+        try:
+            data = json.loads(os.pread(fd, 4096, 0) or b"null")
+        except (OSError, ValueError):
+            data = None
+        if isinstance(data, dict) and "pid" in data:
+            return f"pid {data.get('pid')} on {data.get('host', 'an unknown host')}"
+        time.sleep(0.01)
+    return "another process"
+
+
 def _acquire(lock: Path, target: Path) -> int:
     import fcntl
 
     while True:
         try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = open_nofollow(lock, "rw")
+        except SambarError as exc:
+            raise SambarError(f"{target}: cannot take the output lock: {str(exc)}") from None
         except OSError as exc:
             raise _os_error(exc, target, f"write in {lock.parent}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = _read_owner(lock) or {}
+            who = _holder(fd)
             os.close(fd)
-            who = f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}"
             raise SambarError(
                 f"{target}: another writer ({who}) is writing this output; wait for it to finish "
                 f"(lock {lock.name})"
@@ -312,14 +438,20 @@ def _acquire(lock: Path, target: Path) -> int:
         # The previous holder unlinks the lock file before releasing it: if the file we locked
         # is no longer the one at that path, start over on the new one.
         try:
-            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+            same = os.fstat(fd).st_ino == os.lstat(lock).st_ino
         except FileNotFoundError:
             same = False
         if same:
             break
         os.close(fd)
-    os.ftruncate(fd, 0)
-    os.write(fd, json.dumps(owner_record()).encode())
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps(owner_record()).encode())
+    except OSError as exc:  # a full disk: the lock file we made must not stay behind
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+        os.close(fd)
+        raise _os_error(exc, target, "take the output lock") from None
     return fd
 
 
@@ -345,7 +477,7 @@ def output_lock(path: str | Path) -> Iterator[Path]:
         return
     _make_parent(path)
     lock = lock_path(path)
-    key = str(lock.resolve())
+    key = str(lock.parent.resolve() / lock.name)
     with _held_guard:
         entry = _held.get(key)
         if entry is not None:
@@ -397,89 +529,206 @@ def locks_output(arg: str = "out") -> Callable[[F], F]:
 # atomic directories and files
 
 
+Replaceable = Callable[[Path], "str | None"]
+
+
+def _is_empty_dir(path: Path) -> bool:
+    try:
+        with os.scandir(path) as it:
+            return next(it, None) is None
+    except OSError:
+        return False
+
+
+def check_replaceable(path: str | Path, what: str = "output", replaceable: Replaceable | None = None) -> None:
+    """Refuse to replace ``path`` unless it is a directory this kind of output may replace.
+
+    Never a symlink (the rename would act on the link, not on what it names), never a file, never
+    the working directory or one of its parents; and, with ``replaceable``, only a directory that
+    is empty or for which ``replaceable(path)`` returns ``None`` (else the reason it is not one,
+    e.g. "no valid sambar.json"). Commands call it before any work; :func:`atomic_dir` again
+    before the rename.
+
+    Raises:
+        SambarError: ``path`` may not be replaced, saying why.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise SambarError(f"{path}: is a symbolic link; refusing to replace it (give the directory it points to, or remove the link)")
+    if not path.is_dir():
+        raise SambarError(f"{path}: exists and is not a directory")
+    real, cwd = path.resolve(), Path.cwd().resolve()
+    if real == cwd or real in cwd.parents:
+        raise SambarError(f"{path}: is the working directory or one of its parents; refusing to replace it")
+    if replaceable is None or _is_empty_dir(path):
+        return
+    reason = replaceable(path)
+    if reason:
+        raise SambarError(
+            f"{path}: is not a {what} ({reason}); --overwrite replaces only a {what} or an empty directory"
+        )
+
+
+def _check_target(path: Path, overwrite: bool, what: str, replaceable: Replaceable | None, empty_ok: bool) -> tuple[int, int] | None:
+    """Check ``path`` before writing: the (device, inode) of what may be replaced, or ``None``
+    when nothing is there."""
+    if not (path.exists() or path.is_symlink()):
+        return None
+    if path.is_symlink():
+        raise SambarError(f"{path}: is a symbolic link; refusing to write through it (give the directory it points to, or remove the link)")
+    if not overwrite and not (empty_ok and path.is_dir() and _is_empty_dir(path)):
+        raise SambarError(f"{path}: {what} directory already exists (pass --overwrite to replace it)")
+    check_replaceable(path, what, replaceable)
+    st = os.lstat(path)
+    return st.st_dev, st.st_ino
+
+
 @contextlib.contextmanager
-def atomic_dir(path: str | Path, overwrite: bool = False, what: str = "output") -> Iterator[Path]:
+def atomic_dir(
+    path: str | Path,
+    overwrite: bool = False,
+    what: str = "output",
+    replaceable: Replaceable | None = None,
+    empty_ok: bool = False,
+) -> Iterator[Path]:
     """Yield a temporary directory that becomes ``path`` when the block exits without error.
 
     Holds :func:`output_lock` on ``path`` throughout. Without ``overwrite`` the final rename
     refuses a ``path`` that appeared while the block ran (no-replace rename), so another
-    writer's result is never replaced.
+    writer's result is never replaced. With ``overwrite`` only the directory checked at the
+    start is replaced (see :func:`check_replaceable`); if another process put something else
+    there meanwhile, the swap is undone and the write refused.
 
     Args:
         path: The final directory.
         overwrite: Replace an existing ``path``; without it an existing path is refused.
         what: How error messages call the directory (e.g. "bundle").
+        replaceable: With ``overwrite``, which directories may be replaced (besides empty ones):
+            ``None`` when ``path`` is one, else the reason it is not.
+        empty_ok: Accept an existing empty directory without ``overwrite`` (a pull target).
 
     Raises:
         SambarError: ``path`` exists (or appeared meanwhile) and ``overwrite`` is false, is not
-            a directory, or cannot be written (permissions, a parent that is a file, full disk).
+            a directory, may not be replaced, or cannot be written (permissions, a parent that
+            is a file, full disk).
     """
     path = Path(path)
     with output_lock(path):
-        if path.exists() or path.is_symlink():
-            if not overwrite:
-                raise SambarError(f"{path}: {what} directory already exists (pass --overwrite to replace it)")
-            if not path.is_dir():
-                raise SambarError(f"{path}: exists and is not a directory")
+        expected = _check_target(path, overwrite, what, replaceable, empty_ok)
         _make_parent(path)
         tmp = _tmp_sibling(path, "tmp")
         owner = tmp.parent / (tmp.name + _OWNER_SUFFIX)
         try:
-            owner.write_text(json.dumps(owner_record()))
+            _write_new(owner, json.dumps(owner_record()).encode())
             tmp.mkdir()
         except OSError as exc:
             with contextlib.suppress(OSError):
                 owner.unlink()
             raise _os_error(exc, path, f"write the {what}") from None
+        leftover = False
         try:
             try:
                 yield tmp
                 fsync_tree(tmp)  # cheap for files the writer already fsynced
-                _place(tmp, path, overwrite, what)
+                leftover = _place(tmp, path, overwrite, what, expected, replaceable)
                 fsync_dir(path.parent)
             except OSError as exc:
                 raise _os_error(exc, path, f"write the {what}") from None
+            except Exception as exc:
+                if type(exc).__name__ == "SafetensorError":  # the safetensors writer's OS errors (full disk)
+                    raise SambarError(f"{path}: cannot write the {what}: {str(exc).splitlines()[0] if str(exc) else 'write failed'} (nothing was written)") from None
+                raise
         except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                remove_tree(tmp)
             raise
         finally:
-            with contextlib.suppress(OSError):
-                owner.unlink()
+            if not leftover:  # an old copy that could not be removed keeps its owner, for the next writer
+                with contextlib.suppress(OSError):
+                    owner.unlink()
 
 
-def _place(tmp: Path, path: Path, overwrite: bool, what: str) -> None:
-    """Rename the finished ``tmp`` to ``path``: exchange or no-replace, never a blind replace."""
-    if overwrite and (path.exists() or path.is_symlink()):
-        if _exchange(tmp, path):
-            shutil.rmtree(tmp)  # tmp now holds the old content
-            return
-        old = _tmp_sibling(path, "old")
-        os.rename(path, old)
-        os.rename(tmp, path)
-        shutil.rmtree(old)
+def _swap(tmp: Path, path: Path) -> None:
+    """Put ``tmp`` at ``path`` and the old ``path`` at ``tmp``: one exchange where the system has
+    it, else two renames (a crash between them leaves the old copy at ``tmp``, never a gap)."""
+    if _exchange(tmp, path):
         return
+    old = _tmp_sibling(path, "old")
+    os.rename(path, old)
+    try:
+        os.rename(tmp, path)
+    except BaseException:
+        os.rename(old, path)
+        raise
+    os.rename(old, tmp)
+
+
+def _place(tmp: Path, path: Path, overwrite: bool, what: str, expected: tuple[int, int] | None,
+           replaceable: Replaceable | None) -> bool:
+    """Rename the finished ``tmp`` to ``path``: exchange with the checked directory or no-replace,
+    never a blind replace. Returns whether an old copy is left at ``tmp`` (it could not be removed)."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        st = None
+    if st is not None and expected is not None and (st.st_dev, st.st_ino) == expected and _is_empty_dir(path):
+        with contextlib.suppress(OSError):
+            os.rmdir(path)  # fails if files appeared meanwhile: then it is replaced only as checked below
+    if st is not None and expected is not None and (st.st_dev, st.st_ino) == expected and (path.exists() or path.is_symlink()):
+        if not overwrite:
+            raise SambarError(f"{path}: files appeared in this directory while this {what} was being written; it was not replaced")
+        check_replaceable(path, what, replaceable)  # what is there now, not only what was checked
+        _swap(tmp, path)
+        moved = os.lstat(tmp)
+        if (moved.st_dev, moved.st_ino) != expected:  # replaced by another process between the check and the swap
+            _swap(tmp, path)
+            raise SambarError(f"{path}: was replaced by another process while this {what} was being written; it was left as it is")
+        try:
+            remove_tree(tmp)  # tmp now holds the old content
+        except OSError as exc:
+            warnings.warn(
+                f"{path}: written, but the old copy at {tmp} could not be removed ({exc.strerror or exc}); "
+                "the next write to this output removes it",
+                stacklevel=3,
+            )
+            return True
+        return False
     try:
         rename_noreplace(tmp, path)
     except FileExistsError:
-        if overwrite:  # appeared between the check and the rename: replace it as asked
-            _place(tmp, path, True, what)
-            return
+        if overwrite:  # appeared after the check: replace it only if it is one we may replace
+            expected = _check_target(path, True, what, replaceable, False)
+            return _place(tmp, path, True, what, expected, replaceable)
         raise SambarError(
             f"{path}: another writer created this {what} while this one was writing; "
             "it was not replaced (pass --overwrite to replace it)"
         ) from None
+    return False
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Replace one file atomically (temp file in the same directory, fsync, rename).
 
     Raises:
-        SambarError: The file cannot be written (permissions, full disk, a parent that is a file).
+        SambarError: The file cannot be written (permissions, full disk, a parent that is a file,
+            a symlink or a non-regular file in the way).
     """
-    with atomic_file(path) as tmp, open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+    with atomic_file(path) as tmp:
+        fd = open_nofollow(tmp, "w")
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _check_file_target(path: Path) -> None:
+    if path.is_symlink():
+        raise SambarError(f"{path}: is a symbolic link; refusing to replace it (remove it, or choose another path)")
+    if path.exists() and not path.is_file():
+        raise SambarError(f"{path}: exists and is not a regular file; refusing to replace it")
 
 
 @contextlib.contextmanager
@@ -487,7 +736,9 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling of ``path`` to write (and fsync); it replaces ``path`` when the block succeeds.
 
     For files written by a streaming writer (``tensorio.write_safetensors``) rather than from
-    bytes in memory. On any error the temporary is removed and ``path`` is left as it was.
+    bytes in memory. The temporary is created empty first (exclusively, never through a
+    symlink); a symlink or a non-regular file at ``path`` is refused. On any error the
+    temporary is removed and ``path`` is left as it was.
 
     Raises:
         SambarError: The file cannot be written (permissions, full disk, a parent that is a file).
@@ -495,7 +746,10 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     tmp = _tmp_sibling(path, "tmp")
     try:
+        _check_file_target(path)
+        os.close(open_nofollow(tmp, "x"))
         yield tmp
+        _check_file_target(path)
         os.replace(tmp, path)
         fsync_dir(path.parent)
     except BaseException as exc:

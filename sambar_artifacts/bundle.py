@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from . import __version__
-from .atomic import atomic_dir, atomic_write_bytes
+from .atomic import atomic_dir, atomic_write_bytes, check_replaceable, output_lock
 from .card import render_card
 from .constants import (
     CARD_NAME,
@@ -29,10 +29,11 @@ from .constants import (
     PICKLE_SUFFIXES,
     SPEC_VERSION,
 )
-from .errors import BundleError
+from .errors import BundleError, SambarError
 from .spec import (
     TOOL_NAME,
     Manifest,
+    canonical_json,
     compact_demo_ref,
     compute_content_id,
     read_manifest,
@@ -216,8 +217,9 @@ def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[P
 def _ledger_problems(data: Mapping[str, Any]) -> list[str]:
     """Contradictions between the ledger, the task count and the importance provenance."""
     problems = []
-    names = [t["name"] for t in data["tasks"]]
-    dupes = sorted({n for n in names if names.count(n) > 1})
+    from collections import Counter
+
+    dupes = sorted(n for n, k in Counter(t["name"] for t in data["tasks"]).items() if k > 1)  # O(m)
     if dupes:
         problems.append(f"task ledger: task names repeat: {dupes}")
     for role in ROLES:
@@ -260,6 +262,60 @@ def _extra_files(root: Path, listed: set[str]) -> list[str]:
         elif rel not in listed:
             extra.append(f"{rel}: file is not listed in the manifest")
     return problems + extra
+
+
+def evaluation_digest(record: Mapping[str, Any]) -> str:
+    """The sha256 of an evaluation record's body (everything but its ``digest``)."""
+    body = {k: v for k, v in record.items() if k != "digest"}
+    return "sha256:" + hashlib.sha256(canonical_json(body)).hexdigest()
+
+
+def evaluation_problems(data: Mapping[str, Any]) -> list[str]:
+    """Evaluation records that do not hold what they claim: another bundle's, or changed since made."""
+    problems = []
+    for i, rec in enumerate(data.get("evaluations") or []):
+        where = f"evaluations[{i}]"
+        if "digest" not in rec:
+            continue  # recorded by a version before records were bound; the gate does not use it
+        if rec.get("content_id") != data.get("content_id"):
+            problems.append(f"{where}: evaluated {rec.get('content_id')}, not this bundle ({data.get('content_id')})")
+        else:
+            try:
+                ok = evaluation_digest(rec) == rec["digest"]
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                problems.append(f"{where}: its body does not match its digest (changed after it was recorded)")
+    return problems
+
+
+def not_a_bundle(path: Path) -> str | None:
+    """Why ``path`` is not a bundle directory (for ``--overwrite``), or ``None`` when its manifest parses."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            read_manifest(Path(path) / MANIFEST_NAME)
+        except SambarError as exc:
+            return f"no valid {MANIFEST_NAME}: {str(exc).removeprefix(str(Path(path) / MANIFEST_NAME) + ': ')}"
+    return None
+
+
+def check_bundle_output(out: str | Path, overwrite: bool, what: str = "bundle") -> None:
+    """Refuse, before any work, an output a command may not write: an existing ``out`` without
+    ``overwrite``; with it, anything but a bundle or an empty directory (never a symlink, a file,
+    the working directory or a parent of it).
+
+    Raises:
+        SambarError: Naming ``out`` and the reason.
+    """
+    out = Path(out)
+    if not (out.exists() or out.is_symlink()):
+        return
+    if not overwrite:
+        raise SambarError(f"{out}: {what} directory already exists (pass --overwrite to replace it)")
+    check_replaceable(out, what, not_a_bundle)
 
 
 class Bundle:
@@ -626,7 +682,7 @@ class Bundle:
         data = upgrade_manifest(copy.deepcopy(self._data))
         # Saving over the directory this bundle was read from is fine: the lazy sources keep
         # reading the old files (open handles keep the old inodes) until the swap.
-        with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
+        with atomic_dir(path, overwrite=overwrite, what="bundle", replaceable=not_a_bundle) as tmp:
             files: list[dict[str, Any]] = []
             pending = PendingHashes()  # weights and importance hash on threads of their own
             if not data["weights"]["ref"]:
@@ -666,13 +722,24 @@ class Bundle:
     def record_evaluation(self, record: Mapping[str, Any]) -> None:
         """Append an evaluation record and rewrite the card and manifest in place (atomically).
 
-        Evaluations do not enter the content id, so the bundle keeps its identity.
+        Evaluations do not enter the content id, so the bundle keeps its identity. The record is
+        bound to this bundle (``content_id``) and carries the digest of its own body
+        (:func:`evaluation_digest`), which ``verify`` checks. The read-modify-write holds the
+        bundle's output lock and starts from the manifest on disk, so two records made at once
+        are both kept (or the second is refused naming the first's writer).
         """
         if self.path is None:
             raise BundleError("record_evaluation: save the bundle first")
-        data = copy.deepcopy(self._data)
-        data["evaluations"].append(json.loads(json.dumps(record)))
-        _write_card_and_manifest(self.path, data, atomic=True)
+        rec = json.loads(json.dumps(record))
+        rec["content_id"] = self.content_id
+        rec.pop("digest", None)
+        rec["digest"] = evaluation_digest(rec)
+        with output_lock(self.path):
+            data = read_manifest(Path(self.path) / MANIFEST_NAME).data
+            if data["content_id"] != self.content_id:
+                raise BundleError(f"{self.path}: the bundle on disk is now {data['content_id']}, not the {self.content_id} evaluated; nothing recorded")
+            data["evaluations"].append(rec)
+            _write_card_and_manifest(self.path, data, atomic=True)
         self._data = data
 
     # ------------------------------------------------------------------ verification
@@ -745,6 +812,7 @@ class Bundle:
         if not data["weights"]["files"] and not data["weights"]["ref"]:
             problems.append(f"{MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
         problems += self._ledger_problems()
+        problems += evaluation_problems(data)
         if files_ok:
             cid = compute_content_id(data)
             if cid != data["content_id"]:
@@ -802,16 +870,18 @@ def read_task_list(path: str | Path, default_role: str = "pretrain") -> list[dic
     """
     import yaml
 
+    from .bounded import json_loads_bounded, read_text_limited, yaml_loads_bounded
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-        raw = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        text = read_text_limited(path)
+        raw = json_loads_bounded(text) if path.suffix == ".json" else yaml_loads_bounded(text)
     except FileNotFoundError:
         raise BundleError(f"{path}: no such task list") from None
     except OSError as exc:
         raise BundleError(f"{path}: cannot read the task list ({os_reason(exc)})") from None
-    except RecursionError:
-        raise BundleError(f"{path}: task list is nested too deeply") from None
+    except UnicodeDecodeError:
+        raise BundleError(f"{path}: task list is not UTF-8 text") from None
     except (ValueError, yaml.YAMLError) as exc:
         raise BundleError(f"{path}: task list is not valid JSON/YAML ({str(exc).splitlines()[0]})") from None
     if isinstance(raw, dict):

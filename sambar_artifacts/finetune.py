@@ -20,7 +20,7 @@ from torch import nn
 
 from . import hardware
 from .atomic import locks_output
-from .bundle import Bundle, TaskCount, task_entry
+from .bundle import Bundle, TaskCount, check_bundle_output, task_entry
 from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
 from .estimators import PROVENANCE_NAMES, estimator_of, loss_for
@@ -151,8 +151,7 @@ def _prepare(bundle, demos, *, task, out, instruction, method, method_params, co
         raise TrainingError("resume and restart exclude each other (--resume continues OUT.ckpt, --restart discards it)")
     m = get_method(method, **dict(method_params or {}))  # unknown name → "did you mean"; bad values → their range
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     ckpt = checkpoint_path(out)
     step = checkpoint_step(ckpt)
     if resume and step is None:
@@ -412,8 +411,7 @@ def pretrain(
     silently dropped.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     if tasks is not None:
         demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks
     family = get_family(family_name, trust_remote_code=trust_remote_code)

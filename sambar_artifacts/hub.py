@@ -32,12 +32,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .atomic import atomic_dir, output_lock
-from .bundle import Bundle, _write_card_and_manifest, card_and_manifest_bytes
+from .atomic import atomic_dir, check_replaceable, output_lock
+from .bundle import Bundle, _write_card_and_manifest, card_and_manifest_bytes, not_a_bundle
 from .constants import CARD_NAME, MANIFEST_NAME
 from .errors import BundleError, HubError, SambarError
 from .spec import loads_manifest, parse_manifest, public_manifest
-from .tensorio import sha256_file
+from .bounded import MANIFEST_MAX_BYTES, read_limited
+from .tensorio import os_reason, sha256_file
 
 if TYPE_CHECKING:
     from huggingface_hub import CommitInfo, HfApi
@@ -530,10 +531,12 @@ def pull(
 
 def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bool, kw: dict[str, Any]) -> Bundle:
     if target is not None and (target.exists() or target.is_symlink()):
-        if not target.is_dir():
-            raise HubError(f"{target}: exists and is not a directory")
-        if any(target.iterdir()) and not overwrite:
-            raise HubError(f"{target}: directory is not empty (pass --overwrite to replace it)")
+        if target.is_symlink() or not target.is_dir():
+            check_replaceable(target, "bundle")  # a symlink or a file: refused, saying which
+        if any(target.iterdir()):
+            if not overwrite:
+                raise HubError(f"{target}: directory is not empty (pass --overwrite to replace it)")
+            check_replaceable(target, "bundle", not_a_bundle)
     token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
 
     # Online, the Hub decides access first, even when every file is cached; offline, the cache alone.
@@ -547,7 +550,10 @@ def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bo
         with _hub_errors(repo_id, revision, "pull"):
             commit = _api(token, endpoint).repo_info(repo_id, revision=revision).sha
     where = f"{repo_id}@{commit[:12]}"
-    raw = Path(manifest_path).read_bytes()
+    try:
+        raw = read_limited(manifest_path, MANIFEST_MAX_BYTES)  # checked before reading: no 200 MB manifest in memory
+    except OSError as exc:
+        raise BundleError(f"{where}/{MANIFEST_NAME}: cannot read the manifest ({os_reason(exc)})") from None
     manifest = parse_manifest(loads_manifest(raw, f"{where}/{MANIFEST_NAME}"), where=f"{where}/{MANIFEST_NAME}")
     if target is None:
         target = default_pull_dir(repo_id, commit)
@@ -555,12 +561,12 @@ def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bo
             bundle = Bundle.load(target)  # written atomically after a full check: only sizes again
             return attach_pinned_weights(bundle, token, endpoint=endpoint, cache_dir=cache_dir)
         with output_lock(target):
-            return _pull_into(repo_id, revision, commit, where, manifest, raw, target, kw)
-    return _pull_into(repo_id, revision, commit, where, manifest, raw, target, kw)
+            return _pull_into(repo_id, revision, commit, where, manifest, raw, target, False, kw)
+    return _pull_into(repo_id, revision, commit, where, manifest, raw, target, overwrite, kw)
 
 
 def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, manifest: Any, raw: bytes,
-               target: Path, kw: dict[str, Any]) -> Bundle:
+               target: Path, overwrite: bool, kw: dict[str, Any]) -> Bundle:
     """Fetch and check every file (and any pinned weights), then write ``target`` in one rename."""
     token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
     cached: dict[str, str] = {}
@@ -580,7 +586,9 @@ def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, mani
     # the target as it was.
     pinned = fetch_pinned_weights(manifest.weights_ref, token, endpoint=endpoint, cache_dir=cache_dir) if manifest.weights_ref else []
 
-    with atomic_dir(target, overwrite=target.exists(), what="pull target") as tmp:
+    # Only what was checked at the start is replaced: an empty directory, or with overwrite a
+    # bundle; anything another process put there during the download is left alone.
+    with atomic_dir(target, overwrite=overwrite, what="bundle", replaceable=not_a_bundle, empty_ok=True) as tmp:
         for rel, src in cached.items():
             dest = tmp / rel
             dest.parent.mkdir(parents=True, exist_ok=True)

@@ -99,8 +99,18 @@ def evaluate_bundle(
 
 
 def latest_evaluation(bundle: Bundle, suite: str, tasks: Sequence[str] | None = None, episodes: int | None = None) -> dict[str, Any] | None:
-    """The newest recorded evaluation in ``suite`` covering ``tasks`` (and with ``episodes``)."""
+    """The newest recorded evaluation in ``suite`` covering ``tasks`` (and with ``episodes``).
+
+    Only records bound to this bundle count: made for its content id, with a digest that matches
+    their body (a record copied from another bundle, edited, or made before records were bound
+    is skipped). A digest is no signature: whoever can write the manifest can forge a record, so
+    a gate that matters evaluates afresh (``sambar eval --against`` does unless ``--use-recorded``).
+    """
+    from .bundle import evaluation_digest
+
     for rec in reversed(bundle.manifest.evaluations):
+        if rec.get("content_id") != bundle.content_id or rec.get("digest") != evaluation_digest(rec):
+            continue
         if rec.get("suite") != suite:
             continue
         if tasks is not None and not set(tasks) <= set(rec.get("per_task", {})):

@@ -161,11 +161,12 @@ def parse_manifest(data: Any, where: str = "sambar.json") -> "Manifest":
 
 def read_manifest(path: str | Path) -> "Manifest":
     """Read and validate ``sambar.json`` at ``path``."""
+    from .bounded import MANIFEST_MAX_BYTES, read_text_limited
     from .tensorio import os_reason
 
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_text_limited(path, MANIFEST_MAX_BYTES)
     except FileNotFoundError:
         raise BundleError(f"{path}: no manifest (is this a bundle directory?)") from None
     except IsADirectoryError:
@@ -179,8 +180,10 @@ def read_manifest(path: str | Path) -> "Manifest":
 
 def loads_manifest(text: str | bytes, where: str) -> Any:
     """Decode manifest JSON text, as one-line :class:`BundleError` on bad or hostile input."""
-    from .tensorio import json_loads_bounded
+    from .bounded import MANIFEST_MAX_BYTES, json_loads_bounded
 
+    if len(text) > MANIFEST_MAX_BYTES:
+        raise BundleError(f"{where}: manifest of {len(text)} bytes is over the {MANIFEST_MAX_BYTES}-byte limit")
     try:
         return json_loads_bounded(text)
     except json.JSONDecodeError as exc:

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from safetensors import safe_open
 
+from .bounded import CONFIG_MAX_BYTES, MAX_JSON_DEPTH, json_loads_bounded, open_regular, read_limited  # noqa: F401  (re-exported)
 from .constants import SAFETENSORS_MAX_HEADER_BYTES
 from .errors import BundleError
 
@@ -111,8 +112,8 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
     """
     path = Path(path)
     try:
-        size = path.stat().st_size
-        with open(path, "rb") as fh:
+        with open(open_regular(path), "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
             head = fh.read(8)
             if len(head) < 8:
                 raise BundleError(f"{path}: truncated safetensors file ({size} bytes, no header length)")
@@ -169,32 +170,6 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
 def _is_count(x: Any) -> bool:
     # bool is an int subclass; a JSON true is not an offset or a dimension
     return isinstance(x, int) and not isinstance(x, bool) and x >= 0
-
-
-_JSON_STRINGS = re.compile(r'"(?:[^"\\]|\\.)*"')
-_NON_BRACKETS = re.compile(r"[^\[\]{}]+")
-MAX_JSON_DEPTH = 64  # far above any header or manifest we write; stops RecursionError on hostile input
-
-
-def json_loads_bounded(text: str | bytes, max_depth: int = MAX_JSON_DEPTH) -> Any:
-    """``json.loads`` that refuses nesting deeper than ``max_depth`` with a ``ValueError``.
-
-    Deeply nested input would otherwise raise ``RecursionError`` here or in whatever walks the
-    value next (schema validation, deep copies). The depth is counted on the raw text, outside
-    strings, before parsing.
-    """
-    if isinstance(text, bytes):
-        text = text.decode("utf-8")
-    brackets = _NON_BRACKETS.sub("", _JSON_STRINGS.sub("", text))
-    depth = 0
-    for ch in brackets:
-        depth += 1 if ch in "[{" else -1
-        if depth > max_depth:
-            raise ValueError(f"JSON nested deeper than {max_depth} levels")
-    try:
-        return json.loads(text)
-    except RecursionError:
-        raise ValueError(f"JSON nested deeper than {max_depth} levels") from None
 
 
 def os_reason(exc: OSError) -> str:
@@ -311,7 +286,7 @@ class LazyTensors(TensorSet):
 def files_from_index(index_path: Path) -> list[Path]:
     """The shard files named by a Hugging Face ``*.safetensors.index.json``."""
     try:
-        index = json_loads_bounded(index_path.read_bytes())
+        index = json_loads_bounded(read_limited(index_path, CONFIG_MAX_BYTES))
         shards = sorted(set(index["weight_map"].values()))
     except FileNotFoundError:
         raise BundleError(f"{index_path}: file is missing") from None
@@ -328,7 +303,7 @@ def files_from_index(index_path: Path) -> list[Path]:
 def check_index(index_path: Path, tensors: LazyTensors) -> list[str]:
     """Problems with an index whose weight map disagrees with the shards' headers."""
     try:
-        wmap = json_loads_bounded(index_path.read_bytes())["weight_map"]
+        wmap = json_loads_bounded(read_limited(index_path, CONFIG_MAX_BYTES))["weight_map"]
         if not isinstance(wmap, dict):
             raise TypeError
     except (OSError, ValueError, KeyError, TypeError):
@@ -986,7 +961,7 @@ def write_bytes(path: Path, data: bytes) -> tuple[int, str]:
 def sha256_file(path: Path, chunk: int = 16 << 20) -> str:
     """The sha256 hex digest of a file, read in chunks."""
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with open(open_regular(path), "rb") as fh:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()

@@ -259,12 +259,16 @@ def read_config(path: str | Path) -> tuple[MergeConfig, dict[str, Any]]:
     """
     import yaml
 
+    from ..bounded import read_text_limited, yaml_loads_bounded
+
     path = Path(path)
     try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = yaml_loads_bounded(read_text_limited(path))
     except FileNotFoundError:
         raise SambarError(f"{path}: no such merge config") from None
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+    except OSError as exc:
+        raise SambarError(f"{path}: cannot read the merge config ({(exc.strerror or str(exc)).lower()})") from None
+    except (yaml.YAMLError, UnicodeDecodeError, ValueError) as exc:
         raise SambarError(f"{path}: merge config is not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         raise SambarError(f"{path}: merge config must be a mapping with 'method' and 'inputs'")

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import locks_output
-from ..bundle import Bundle, TaskCount, agreement_problems
+from ..bundle import Bundle, TaskCount, agreement_problems, check_bundle_output
 from ..constants import DEFAULT_MAX_SHARD_BYTES
 from ..errors import BundleError, SambarError
 from .config import MergeConfig
@@ -224,8 +224,7 @@ def merge(
         SambarError: The bundles cannot be merged (nothing is written).
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     plan = plan_merge(config, config_file)
     if progress is not None and isinstance(plan.bundle.weights, MergedWeights):
         plan.bundle.weights.progress = progress

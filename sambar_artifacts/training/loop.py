@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from .. import hardware
+from ..atomic import open_output_file
 from ..errors import TrainingError
 from ..methods import Method
 from ..policies import threads_for
@@ -80,11 +81,13 @@ def open_metrics(metrics_path: Path | None, resume: bool, lines: int) -> Any:
     if metrics_path is None:
         return None
     if resume and metrics_path.exists():
-        kept = metrics_path.read_text().splitlines(keepends=True)[:lines]
-        metrics_path.write_text("".join(kept))
+        with open_output_file(metrics_path, "r") as fh:  # never through a symlink planted there
+            kept = fh.read().splitlines(keepends=True)[:lines]
+        with open_output_file(metrics_path, "w") as fh:
+            fh.write("".join(kept))
     elif not resume:
-        metrics_path.write_text("")
-    return open(metrics_path, "a")
+        open_output_file(metrics_path, "w").close()
+    return open_output_file(metrics_path, "a")
 
 
 def _train_stage(model, loss_fn, sampler, method, cfg, params, fingerprint, checkpoint_dir, resume, metrics_path, progress) -> StageResult:
