@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.panel import Panel
 from rich.table import Table
 
@@ -29,7 +30,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
         return {}
     p = Path(text)
     try:
-        raw = read_text_limited(p) if p.is_file() else text
+        raw = read_text_limited(p) if p.exists() else text  # a FIFO or a device is refused, not read
         value = json_loads_bounded(raw)
     except OSError as exc:
         raise BundleError(f"{option}: cannot read {p} ({os_reason(exc)})") from None
@@ -146,7 +147,7 @@ def inspect(
         head.add_row("source", f"{src['repo_id']}@{src.get('commit') or src.get('revision')}")
     head.add_row("evaluations", str(s["evaluations"]))
     head.add_row("integrity", "not verified: sizes and headers checked, hashes and values not read (run sambar verify)")
-    console.print(Panel(head, title=str(bundle), expand=False))
+    console.print(Panel(head, title=escape(str(bundle)), expand=False))
     if s["tasks"]:
         t = Table(title="task ledger")
         for col in ("#", "name", "role", "method", "instruction"):

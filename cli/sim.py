@@ -205,7 +205,7 @@ def eval_(
         typer.echo(json.dumps({"evaluation": rec, "parent": parent_rec, "parent_source": parent_source,
                                "gate": {"passed": not broken, "violations": broken}}, indent=2))
     else:
-        t = Table(title=f"{bundle} on {suite}: {episodes} episodes × {len(rec['seeds'])} seeds, SR % (mean ± 95% CI)")
+        t = Table(title=f"{escape(str(bundle))} on {suite}: {episodes} episodes × {len(rec['seeds'])} seeds, SR % (mean ± 95% CI)")
         for col in ("task", "role", "SR"):
             t.add_column(col)
         if parent_rec:

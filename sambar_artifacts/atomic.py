@@ -413,9 +413,10 @@ def _holder(fd: int) -> str:
     return "another process"
 
 
-def _acquire(lock: Path, target: Path) -> int:
+def _acquire(lock: Path, target: Path, wait: float = 0.0) -> int:
     import fcntl
 
+    deadline = time.monotonic() + wait
     while True:
         try:
             fd = open_nofollow(lock, "rw")
@@ -426,6 +427,10 @@ def _acquire(lock: Path, target: Path) -> int:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            if time.monotonic() < deadline:  # a short write (a record): wait for it
+                os.close(fd)
+                time.sleep(0.02)
+                continue
             who = _holder(fd)
             os.close(fd)
             raise SambarError(
@@ -456,13 +461,15 @@ def _acquire(lock: Path, target: Path) -> int:
 
 
 @contextlib.contextmanager
-def output_lock(path: str | Path) -> Iterator[Path]:
+def output_lock(path: str | Path, wait: float = 0.0) -> Iterator[Path]:
     """Hold the advisory lock of output ``path`` for the block (re-entrant within the process).
 
     The lock is ``fcntl.flock`` on ``.NAME.lock`` next to ``path``, created if needed and
     holding the holder's pid and host. It is released (and the lock file removed) when the
     block ends, and by the kernel when the process dies, so a killed writer never blocks the
     next one. Taking it also removes leftovers of dead writers (:func:`remove_stale_temps`).
+    ``wait`` seconds: how long to wait for a holder (for short writes, such as a record);
+    by default a held lock is refused at once.
 
     Raises:
         SambarError: Another process holds the lock (naming its pid), or the lock file cannot
@@ -483,7 +490,7 @@ def output_lock(path: str | Path) -> Iterator[Path]:
         if entry is not None:
             entry[1] += 1
     if entry is None:
-        fd = _acquire(lock, path)
+        fd = _acquire(lock, path, wait)
         with _held_guard:
             _held[key] = [fd, 1]
         remove_stale_temps(path)

@@ -114,7 +114,7 @@ def json_loads_bounded(text: str | bytes, max_depth: int = MAX_JSON_DEPTH) -> An
     if isinstance(text, bytes):
         text = text.decode("utf-8")
     containers = text.count("[") + text.count("{")  # counts brackets in strings too: an upper bound
-    if containers > 16 and containers > len(text) // _BYTES_PER_CONTAINER:
+    if containers > 4096 and containers > len(text) // _BYTES_PER_CONTAINER:
         raise ValueError(f"JSON of {len(text)} bytes holds {containers} arrays or objects; too many to be a manifest, header or config")
     try:
         value = json.loads(text)

@@ -726,7 +726,7 @@ class Bundle:
         bound to this bundle (``content_id``) and carries the digest of its own body
         (:func:`evaluation_digest`), which ``verify`` checks. The read-modify-write holds the
         bundle's output lock and starts from the manifest on disk, so two records made at once
-        are both kept (or the second is refused naming the first's writer).
+        are both kept (a writer holding the lock for longer than 30 s is named instead).
         """
         if self.path is None:
             raise BundleError("record_evaluation: save the bundle first")
@@ -734,7 +734,7 @@ class Bundle:
         rec["content_id"] = self.content_id
         rec.pop("digest", None)
         rec["digest"] = evaluation_digest(rec)
-        with output_lock(self.path):
+        with output_lock(self.path, wait=30.0):  # another record takes milliseconds; a training run is refused after 30 s
             data = read_manifest(Path(self.path) / MANIFEST_NAME).data
             if data["content_id"] != self.content_id:
                 raise BundleError(f"{self.path}: the bundle on disk is now {data['content_id']}, not the {self.content_id} evaluated; nothing recorded")

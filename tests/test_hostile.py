@@ -1,0 +1,512 @@
+"""Nothing clobbered, nothing exhausted (issue 27): symlinks and other files in the way,
+``--overwrite`` of what is not a bundle, pull races, leftovers, lost records, and small inputs
+that would exhaust memory, hang or crash.
+
+Each test here failed on the code before the fix it covers (main at 04402c3).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import save_file
+from typer.testing import CliRunner
+
+from tests.hub_fixtures import hub, hub_repo_id, hub_server, hub_token  # noqa: F401  (fixtures)
+
+from sambar_artifacts import bundle as bundlemod, hub as hubmod
+from sambar_artifacts.atomic import atomic_dir, atomic_write_bytes, output_lock
+from sambar_artifacts.bundle import Bundle, _ledger_problems, read_task_list
+from sambar_artifacts.tensorio import json_loads_bounded
+from sambar_artifacts.errors import BundleError, SambarError
+from sambar_artifacts.finetune import TrainConfig, finetune
+from sambar_artifacts.hub import pull, push_to_hub
+from sambar_artifacts.tensorio import read_header
+from sambar_cli.main import app
+
+from .factories import synthetic_demos, tiny_importance, tiny_state_dict
+from .test_hub import kw, make_bundle
+
+pytestmark = pytest.mark.filterwarnings("ignore:Use 'content=<...>':DeprecationWarning")
+
+runner = CliRunner()
+REPO = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-c", "from sambar_cli.main import app; app()"]
+
+
+def _cli(*args: str, cwd: Path = REPO, preexec=None, timeout: int = 120) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "500"}
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, preexec_fn=preexec, env=env)
+
+
+def _one_line_error(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode == 1, (proc.returncode, proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, proc.stderr
+    return errors[0]
+
+
+def _ckpt(tmp_path: Path) -> tuple[Path, Path]:
+    sd = tiny_state_dict()
+    d = tmp_path / "ckpt"
+    d.mkdir(exist_ok=True)
+    save_file(sd, d / "model.safetensors", metadata={"format": "pt"})
+    imp = tmp_path / "ckpt-imp.safetensors"
+    save_file(tiny_importance(sd), imp, metadata={"format": "pt"})
+    return d, imp
+
+
+def _init(tmp_path: Path, out: Path, *extra: str, cwd: Path = REPO, preexec=None) -> subprocess.CompletedProcess:
+    ckpt, imp = _ckpt(tmp_path)
+    return _cli("init", str(ckpt), "--out", str(out), "--importance", str(imp), *extra, cwd=cwd, preexec=preexec)
+
+
+def _drop_dac() -> None:
+    """In the child: lose root's permission override, as another user would run."""
+    if os.geteuid() == 0:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        for cap in (1, 2):
+            if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+                raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
+
+
+def _leftovers(out: Path) -> list[str]:
+    return sorted(p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}."))
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. symlinks and other files in the way are refused, never followed
+
+
+def test_symlink_planted_at_the_lock_is_refused_and_its_target_untouched(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (tmp_path / ".b.lock").symlink_to(victim)
+    err = _one_line_error(_init(tmp_path, tmp_path / "b"))
+    assert "symbolic link" in err and ".b.lock" in err, err
+    assert victim.read_text() == "precious\n"
+    assert not (tmp_path / "b").exists()
+
+
+def test_symlink_planted_at_the_metrics_file_is_refused_before_training(tmp_path, saved_bundle):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    demos = synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6)
+    out = tmp_path / "child"
+    (tmp_path / "child.metrics.jsonl").symlink_to(victim)
+    pre = _pretrained(tmp_path)
+    with pytest.raises(SambarError, match="symbolic link"):
+        finetune(pre, demos, task="push-v3", method="sft", config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), out=out)
+    assert victim.read_text() == "precious\n"
+    assert not out.exists()
+
+
+def _pretrained(tmp_path: Path) -> Path:
+    from sambar_artifacts.finetune import pretrain
+
+    pre = tmp_path / "pre"
+    if not pre.exists():
+        demos = synthetic_demos({"reach-v3": "reach the goal"}, episodes=1, length=6)
+        pretrain(demos, out=pre, config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), policy_config={"hidden": [8]})
+    return pre
+
+
+@pytest.mark.parametrize("kind", ["symlink", "fifo", "hardlink"])
+def test_files_the_tool_writes_are_never_reached_through_another_file(tmp_path, kind):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    target = tmp_path / "out.yaml"
+    if kind == "symlink":
+        target.symlink_to(victim)
+    elif kind == "fifo":
+        os.mkfifo(target)
+    else:
+        os.link(victim, target)
+    from sambar_artifacts.atomic import open_nofollow
+
+    for mode in ("w", "a", "rw"):
+        with pytest.raises(SambarError, match="symbolic link|not a regular file|hard links"):
+            open_nofollow(target, mode)
+    if kind != "hardlink":  # a hard link is a regular file: replacing it (rename) does not touch the victim
+        with pytest.raises(SambarError, match="symbolic link|not a regular file"):
+            atomic_write_bytes(target, b"new\n")
+    assert victim.read_text() == "precious\n"
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+
+
+def test_overwrite_of_a_symlinked_output_is_refused_and_leaves_nothing(tmp_path, saved_bundle):
+    real = tmp_path / "real"
+    shutil.copytree(saved_bundle.path, real)
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    before = sorted(p.name for p in real.iterdir())
+    err = _one_line_error(_init(tmp_path, link, "--overwrite"))
+    assert "symbolic link" in err, err
+    assert link.is_symlink() and sorted(p.name for p in real.iterdir()) == before
+    assert _leftovers(link) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. --overwrite replaces only a bundle or an empty directory, never the working directory
+
+
+def test_overwrite_never_replaces_a_directory_that_is_not_a_bundle(tmp_path):
+    project = tmp_path / "project"
+    (project / ".git").mkdir(parents=True)
+    (project / "main.py").write_text("print('hi')\n")
+    err = _one_line_error(_init(tmp_path, project, "--overwrite"))
+    assert "is not a bundle" in err and "sambar.json" in err, err
+    assert (project / "main.py").read_text() == "print('hi')\n" and (project / ".git").is_dir()
+    assert _leftovers(project) == []
+
+
+def test_overwrite_never_replaces_the_working_directory(tmp_path, saved_bundle):
+    # even when it is a bundle: replacing it would pull the directory out from under the shell
+    err = _one_line_error(_init(tmp_path, Path("."), "--overwrite", cwd=saved_bundle.path))
+    assert "working directory" in err, err
+    assert Bundle.load(saved_bundle.path).verify() == []
+    err = _one_line_error(_init(tmp_path, saved_bundle.path.parent, "--overwrite", cwd=saved_bundle.path))
+    assert "working directory" in err, err
+
+
+def test_finetune_overwrite_of_a_non_bundle_is_refused_before_training(tmp_path):
+    pre = _pretrained(tmp_path)
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep\n")
+    demos = synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6)
+    with pytest.raises(SambarError, match="is not a bundle"):
+        finetune(pre, demos, task="push-v3", method="sft", config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), out=out, overwrite=True)
+    assert (out / "notes.txt").read_text() == "keep\n"
+    assert not (tmp_path / "notes.metrics.jsonl").exists()
+
+
+def test_overwrite_of_a_bundle_or_an_empty_directory_still_works(tmp_path, saved_bundle):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert _init(tmp_path, empty, "--overwrite").returncode == 0
+    assert Bundle.load(empty).verify() == []
+    assert _init(tmp_path, saved_bundle.path, "--overwrite").returncode == 0
+    assert Bundle.load(saved_bundle.path).verify() == []
+
+
+def test_a_directory_swapped_in_during_the_write_is_not_replaced(tmp_path, saved_bundle):
+    out = saved_bundle.path
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "data.txt").write_text("someone else's\n")
+    with pytest.raises(SambarError, match="is not a bundle"):
+        with atomic_dir(out, overwrite=True, what="bundle", replaceable=bundlemod.not_a_bundle) as tmp:
+            (tmp / "x").write_text("new")
+            os.rename(out, tmp_path / "moved-bundle")  # another process (not using our lock) swaps OUT
+            os.rename(other, out)
+    assert (out / "data.txt").read_text() == "someone else's\n"
+    assert _leftovers(out) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 3./4. pull: never replaces what it did not create; symlinked targets; read-only old bundles
+
+
+def test_pull_never_replaces_a_directory_created_during_the_download(hub, hub_repo_id, tmp_path, monkeypatch):
+    make_bundle(tmp_path / "b")
+    push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url)
+    target = tmp_path / "target"
+    real = hubmod._download
+
+    def racing_download(*args, **kwargs):
+        path = real(*args, **kwargs)
+        if not target.exists():  # another process creates the target while we download
+            target.mkdir()
+            (target / "theirs.txt").write_text("another writer's file\n")
+        return path
+
+    monkeypatch.setattr(hubmod, "_download", racing_download)
+    with pytest.raises(SambarError, match="already exists|not replaced|appeared"):
+        pull(hub_repo_id, local_dir=target, **kw(hub, tmp_path))
+    assert (target / "theirs.txt").read_text() == "another writer's file\n"
+    assert sorted(p.name for p in target.iterdir()) == ["theirs.txt"]
+    assert _leftovers(target) == []
+
+
+def test_pull_into_a_symlinked_directory_is_refused_and_leaves_nothing(hub, hub_repo_id, tmp_path):
+    make_bundle(tmp_path / "b")
+    push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url)
+    real = tmp_path / "real"
+    real.mkdir()
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    with pytest.raises(SambarError, match="symbolic link"):
+        pull(hub_repo_id, local_dir=link, **kw(hub, tmp_path))
+    assert link.is_symlink() and list(real.iterdir()) == []
+    assert _leftovers(link) == []
+
+
+def test_overwrite_of_a_read_only_bundle_succeeds_and_leaves_nothing(tmp_path, saved_bundle):
+    out = saved_bundle.path
+    os.chmod(out, 0o555)
+    try:
+        proc = _init(tmp_path, out, "--overwrite", preexec=_drop_dac)
+    finally:
+        os.chmod(out, 0o755)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    b = Bundle.load(out)
+    assert b.verify() == [] and b.content_id != saved_bundle.content_id
+    assert _leftovers(out) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. eval --record: two records made at once are both kept
+
+
+def test_concurrent_records_are_all_kept(saved_bundle, tmp_path):
+    path = saved_bundle.path
+    go = tmp_path / "go"
+    pids = []
+    for i in range(4):
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the children
+            code = 1
+            try:
+                b = Bundle.load(path)  # each loads the manifest before any of them records
+                while not go.exists():
+                    time.sleep(0.001)
+                b.record_evaluation({"suite": "metaworld", "run": i, "per_task": {}})
+                code = 0
+            finally:
+                os._exit(code)
+        pids.append(pid)
+    time.sleep(0.5)
+    go.write_text("")
+    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
+    assert codes == [0, 0, 0, 0]
+    b = Bundle.load(path)
+    assert sorted(r["run"] for r in b.manifest.evaluations) == [0, 1, 2, 3]
+    assert b.verify() == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 12. evaluation records are bound to what they claim
+
+
+def test_a_forged_or_copied_evaluation_record_fails_verify_and_the_gate_ignores_it(saved_bundle):
+    from sambar_artifacts.retention import latest_evaluation
+
+    b = Bundle.load(saved_bundle.path)
+    b.record_evaluation({"suite": "metaworld", "episodes": 2, "per_task": {"reach": {"sr": 0.5}}, "metrics": {}})
+    b = Bundle.load(saved_bundle.path)
+    rec = b.manifest.evaluations[-1]
+    assert rec["content_id"] == b.content_id and rec["digest"].startswith("sha256:")
+    assert latest_evaluation(b, "metaworld") == rec and b.verify() == []
+    manifest = saved_bundle.path / "sambar.json"
+    data = json.loads(manifest.read_text())
+    data["evaluations"][-1]["per_task"]["reach"]["sr"] = 1.0  # raised by hand
+    data["evaluations"].append({**rec, "content_id": "sha256:" + "0" * 64})  # copied from another bundle
+    manifest.write_text(json.dumps(data))
+    forged = Bundle.load(saved_bundle.path)
+    problems = forged.verify()
+    assert any("does not match its digest" in p for p in problems), problems
+    assert any("not this bundle" in p for p in problems), problems
+    assert latest_evaluation(forged, "metaworld") is None
+
+
+# ---------------------------------------------------------------------------------------------
+# 7.-10. bounded resources
+
+
+def test_oversized_manifest_is_refused_before_it_is_read(saved_bundle):
+    manifest = saved_bundle.path / "sambar.json"
+    with open(manifest, "r+b") as fh:
+        fh.truncate(200 << 20)  # sparse: 200 MB claimed, nothing read
+    with pytest.raises(BundleError, match="over the .*limit"):
+        Bundle.load(saved_bundle.path)
+
+
+def test_bounded_json_costs_memory_linear_in_a_long_string():
+    text = '{"__metadata__": {"x": "' + "a" * (8 << 20) + '"}}'
+    tracemalloc.start()
+    try:
+        json_loads_bounded(text)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 * len(text), peak  # the string regex took ~120 bytes per byte
+
+
+def test_json_made_mostly_of_containers_or_too_deep_is_refused():
+    with pytest.raises(ValueError, match="arrays or objects"):
+        json_loads_bounded("[" + "[]," * 100000 + "[]]")
+    with pytest.raises(ValueError, match="nested deeper"):
+        json_loads_bounded("[" * 65 + "]" * 65)
+    assert json_loads_bounded("[" * 64 + "]" * 64)  # the limit itself is fine
+
+
+def test_a_long_string_in_a_safetensors_header_is_read_in_linear_memory(tmp_path):
+    header = json.dumps({"__metadata__": {"x": "a" * (8 << 20)}}).encode()
+    p = tmp_path / "x.safetensors"
+    p.write_bytes(struct.pack("<Q", len(header)) + header)
+    tracemalloc.start()
+    try:
+        read_header(p)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 6 * len(header), peak
+
+
+_BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"{c}: &{c} [{', '.join(['*' + p] * 9)}]\n" for p, c in zip("abcdefgh", "bcdefghi")
+)
+
+
+def test_yaml_aliases_are_refused_in_tasks_and_config(tmp_path):
+    from sambar_artifacts.bounded import yaml_loads_bounded
+
+    with pytest.raises(Exception, match="aliases"):
+        yaml_loads_bounded(_BOMB)
+    tasks = tmp_path / "tasks.yaml"
+    tasks.write_text(_BOMB)
+    with pytest.raises(BundleError, match="aliases"):
+        read_task_list(tasks)
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(_BOMB)
+    r = runner.invoke(app, ["finetune", "x", "--config", str(cfg)])
+    assert r.exit_code != 0 and "aliases" in r.output, r.output
+
+
+def test_deeply_nested_yaml_config_is_a_one_line_error(tmp_path):
+    cfg = tmp_path / "deep.yaml"
+    cfg.write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
+    proc = _cli("finetune", "x", "--config", str(cfg), timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "nested deeper" in proc.stderr, proc.stderr
+    m = tmp_path / "merge.yaml"
+    m.write_text("method: linear\ninputs: " + "[" * 5000 + "]" * 5000 + "\n")
+    assert "nested deeper" in _one_line_error(_cli("merge", "--config", str(m), "--out", str(tmp_path / "o"), timeout=60))
+
+
+def test_fifo_manifest_does_not_hang_verify_or_inspect(saved_bundle):
+    manifest = saved_bundle.path / "sambar.json"
+    manifest.unlink()
+    os.mkfifo(manifest)
+    for cmd in ("verify", "inspect"):
+        proc = _cli(cmd, str(saved_bundle.path), timeout=60)  # hung forever before
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+        assert "not a regular file" in proc.stdout + proc.stderr, (proc.stdout, proc.stderr)
+
+
+@pytest.mark.parametrize("arg", ["--tasks", "--config"])
+def test_dev_zero_as_an_input_is_refused_at_once(tmp_path, arg):
+    ckpt, imp = _ckpt(tmp_path)
+    link = tmp_path / ("input.yaml")
+    link.symlink_to("/dev/zero")
+    proc = _cli("init", str(ckpt), "--out", str(tmp_path / "b"), "--importance", str(imp), arg, str(link), timeout=60)
+    assert proc.returncode in (1, 2) and "Traceback" not in proc.stderr, proc.stderr
+    assert "not a regular file" in proc.stderr, proc.stderr  # read forever before
+    assert not (tmp_path / "b").exists()
+
+
+def test_read_limited_refuses_large_and_irregular_files(tmp_path):
+    from sambar_artifacts.bounded import read_limited
+
+    big = tmp_path / "big"
+    big.write_bytes(b"x" * 101)
+    with pytest.raises(OSError, match="limit"):
+        read_limited(big, 100)
+    assert read_limited(big, 101) == b"x" * 101
+    with pytest.raises(OSError, match="character device"):
+        read_limited("/dev/zero", 100)
+
+
+def test_ledger_check_finds_repeats_in_a_large_ledger():
+    # O(m) (a Counter), not names.count per name: benchmarks/bench_ledger.py measures the ratio
+    tasks = [{"name": f"t{i}", "role": "pretrain"} for i in range(50_000)] + [{"name": "t7", "role": "pretrain"}]
+    data = {"tasks": tasks, "task_count": {"pretrain": len(tasks), "finetune": 0}, "importance": None}
+    assert _ledger_problems(data) == ["task ledger: task names repeat: ['t7']"]
+
+
+# ---------------------------------------------------------------------------------------------
+# 11. the last tracebacks
+
+
+def _fsize_limit(n: int):
+    def pre() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (n, n))
+
+    return pre
+
+
+def test_full_disk_while_taking_the_lock_is_one_line_and_leaves_no_lock(tmp_path):
+    err = _one_line_error(_init(tmp_path, tmp_path / "b", preexec=_fsize_limit(0)))
+    assert "lock" in err, err
+    assert not (tmp_path / ".b.lock").exists()
+    assert _leftovers(tmp_path / "b") == []
+
+
+def test_full_disk_while_a_safetensors_writer_runs_is_one_line_and_leaves_nothing(tmp_path):
+    out = tmp_path / "ck"
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        code = 3
+        try:
+            _fsize_limit(4096)()
+            try:
+                with atomic_dir(out, what="checkpoint") as tmp:
+                    save_file({"x": torch.zeros(100_000)}, str(tmp / "state.safetensors"))
+            except SambarError as exc:
+                code = 0 if "\n" not in str(exc) and "cannot write the checkpoint" in str(exc) else 2
+        finally:
+            os._exit(code)
+    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
+    assert not out.exists() and _leftovers(out) == []
+
+
+def test_rich_markup_in_names_prints_as_it_is(tmp_path):
+    tasks = tmp_path / "tasks.yaml"
+    tasks.write_text("- name: '[/x]'\n  instruction: '[bold]do it[/bold]'\n")
+    out = tmp_path / "[/x]"
+    proc = _init(tmp_path, out, "--tasks", str(tasks))
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert "[/x]" in proc.stdout
+    proc = _cli("inspect", str(out))
+    assert proc.returncode == 0 and "[/x]" in proc.stdout, proc.stderr
+    err = _one_line_error(_init(tmp_path, out))  # an error naming it
+    assert "[/x]" in err
+
+
+def test_lock_holder_is_named_even_right_after_it_took_the_lock(tmp_path):
+    # The holder writes its record just after flock: a second writer reading the file in
+    # between saw it empty and said "pid ? on ?". Here the record is written late on purpose.
+    out = tmp_path / "b"
+    code = (
+        "import fcntl, json, os, socket, sys, time; from pathlib import Path;"
+        "fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); fcntl.flock(fd, fcntl.LOCK_EX);"
+        "print('locked', flush=True); time.sleep(0.05);"
+        "os.write(fd, json.dumps({'pid': os.getpid(), 'host': socket.gethostname()}).encode()); time.sleep(5)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / ".b.lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(SambarError, match=f"pid {holder.pid} on"):
+            with output_lock(out):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
