@@ -510,3 +510,52 @@ def test_lock_holder_is_named_even_right_after_it_took_the_lock(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. images: sizes checked against the declared shape before decoding, within a pixel budget
+
+
+def _image_set(tmp_path: Path) -> Path:
+    import numpy as np
+
+    from sambar_artifacts.data import Episode, write_demos
+
+    rng = np.random.default_rng(0)
+    eps = [Episode(rng.normal(size=(3, 2)).astype(np.float32), rng.uniform(-1, 1, (3, 2)).astype(np.float32), "t", "do t",
+                   {"observation.images.cam": rng.integers(0, 256, size=(3, 6, 8, 3), dtype=np.uint8)})]
+    return write_demos(tmp_path / "img", eps)
+
+
+def test_a_png_bomb_is_refused_from_its_header(tmp_path):
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    from sambar_artifacts.data import INFO_PATH, load_demos
+    from sambar_artifacts.errors import DemoError
+
+    root = _image_set(tmp_path)
+    buf = io.BytesIO()
+    Image.new("RGB", (12000, 8000)).save(buf, format="PNG")  # ~100 KB, 288 MB decoded
+    info = json.loads((root / INFO_PATH).read_text())
+    data_file = next(root.glob("data/**/*.parquet"))
+    table = pq.read_table(data_file)
+    col = table.column("observation.images.cam").combine_chunks()
+    bombs = pa.StructArray.from_arrays([pa.array([buf.getvalue()] * len(col), pa.binary()), pa.array([None] * len(col), pa.string())],
+                                       names=["bytes", "path"])
+    pq.write_table(table.set_column(table.column_names.index("observation.images.cam"), "observation.images.cam", bombs), data_file)
+    tracemalloc.start()
+    try:
+        with pytest.raises(DemoError, match=r"image is \[8000, 12000, 3\] but info.json says shape \[6, 8, 3\]"):
+            load_demos(root)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 50 << 20, peak  # decoded a 288 MB frame before
+    info["features"]["observation.images.cam"]["shape"] = [1000000, 1000000, 3]
+    (root / INFO_PATH).write_text(json.dumps(info))
+    with pytest.raises(DemoError, match="over the frame budget"):
+        load_demos(root)

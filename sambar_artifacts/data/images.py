@@ -8,12 +8,18 @@ dependency of matplotlib); PNG is lossless, so a round trip returns the same pix
 from __future__ import annotations
 
 import io
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
 from ..errors import DemoError
+
+# Budgets checked before any pixel is decoded: a frame (8192 x 8192) and a whole image column
+# in memory. A PNG's header states its size, so a decompression bomb is refused from its header.
+MAX_FRAME_PIXELS = 1 << 26
+MAX_COLUMN_BYTES = 16 << 30
 
 IMAGE_STRUCT = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
 _MODES = {1: "L", 3: "RGB", 4: "RGBA"}
@@ -39,10 +45,14 @@ def decode_png(data: bytes, shape: tuple[int, int, int], where: str) -> np.ndarr
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(io.BytesIO(data)) as img:
+        with warnings.catch_warnings(), Image.open(io.BytesIO(data)) as img:  # reads the header only
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below, by size
+            width, height = img.size
+            if (height, width) != tuple(shape[:2]):  # refused before decoding: no bomb is expanded
+                raise DemoError(f"{where}: image is {[height, width, len(img.getbands())]} but info.json says shape {list(shape)}")
             img = img.convert(_MODES[shape[2]])
             arr = np.asarray(img, dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, KeyError) as exc:
+    except (UnidentifiedImageError, OSError, KeyError, ValueError, Image.DecompressionBombError) as exc:
         raise DemoError(f"{where}: not a decodable image ({exc})") from None
     if arr.ndim == 2:
         arr = arr[:, :, None]
@@ -70,6 +80,10 @@ def read_image_column(table: pa.Table, name: str, shape: tuple[int, int, int], f
     col = table.column(name).combine_chunks()
     if not (pa.types.is_struct(col.type) and col.type.get_field_index("bytes") >= 0):
         raise DemoError(f"{file}: column {name!r} has type {col.type}, expected struct<bytes: binary, path: string> (an image)")
+    need = len(col) * int(np.prod(shape))
+    if need > MAX_COLUMN_BYTES:
+        raise DemoError(f"{file}: column {name!r} would take {need} bytes decoded ({len(col)} frames of {list(shape)}), "
+                        f"over the budget of {MAX_COLUMN_BYTES}")
     raw = col.field("bytes").to_pylist()
     out = np.empty((len(raw), *shape), dtype=np.uint8)
     for i, data in enumerate(raw):

@@ -40,9 +40,13 @@ from .video import DEFAULT_CACHE_BYTES, lerobot_video_import_error, open_video_c
 def _read_json(file: Path) -> Any:
     if not file.is_file():
         raise DemoError(f"{file}: missing")
+    from ..bounded import json_loads_bounded, read_text_limited
+
     try:
-        return json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return json_loads_bounded(read_text_limited(file))
+    except OSError as exc:
+        raise DemoError(f"{file}: cannot read the file ({(exc.strerror or str(exc)).lower()})") from None
+    except (UnicodeDecodeError, ValueError) as exc:
         raise DemoError(f"{file}: not valid JSON ({exc})") from None
 
 
@@ -124,6 +128,11 @@ def _feature_spec(info: dict, key: str, file: Path) -> tuple[str, tuple[int, ...
     if dtype in ("image", "video"):
         if not (isinstance(shape, list) and len(shape) == 3 and all(isinstance(s, int) and s > 0 for s in shape)):
             raise DemoError(f"{file}: features[{key!r}].shape must be [height, width, channels], got {shape!r}")
+        from .images import MAX_FRAME_PIXELS
+
+        if shape[0] * shape[1] > MAX_FRAME_PIXELS or shape[2] not in (1, 3, 4):
+            raise DemoError(f"{file}: features[{key!r}].shape {shape} is over the frame budget "
+                            f"({MAX_FRAME_PIXELS} pixels of 1, 3 or 4 channels)")
         return dtype, tuple(shape)
     if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] > 0):
         raise DemoError(f"{file}: features[{key!r}].shape must be [d], got {shape!r}")
