@@ -559,3 +559,91 @@ def test_a_png_bomb_is_refused_from_its_header(tmp_path):
     (root / INFO_PATH).write_text(json.dumps(info))
     with pytest.raises(DemoError, match="over the frame budget"):
         load_demos(root)
+
+
+# ---------------------------------------------------------------------------------------------
+# 11. a damaged checkpoint under --resume is one error, never a traceback or a silent mis-resume
+
+
+@pytest.fixture(scope="module")
+def killed_run(tmp_path_factory):
+    """A pretrained bundle, demos, and the checkpoint of a finetune killed mid-way."""
+    from sambar_artifacts.data import write_demos
+    from sambar_artifacts.finetune import pretrain
+
+    root = tmp_path_factory.mktemp("ckpt-world")
+    pretrain(synthetic_demos({"reach-v3": "reach the goal"}, episodes=1, length=6), out=root / "pre",
+             config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), policy_config={"hidden": [8]})
+    write_demos(root / "demos", list(synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6).episodes()))
+    cfg = TrainConfig(steps=100_000, batch_size=4, fisher_batches=1, checkpoint_every=5)
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        try:
+            torch.set_num_threads(1)
+            finetune(root / "pre", root / "demos", task="push-v3", method="sambar", config=cfg, out=root / "run")
+        finally:
+            os._exit(0)
+    state = root / "run.ckpt" / "state.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text() or "{}").get("step", 0) >= 10):
+        time.sleep(0.01)
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    assert state.exists()
+    return root, cfg
+
+
+def _damage_json(fn):
+    def apply(ckpt: Path) -> None:
+        meta = json.loads((ckpt / "state.json").read_text())
+        (ckpt / "state.json").write_text(json.dumps(fn(meta)))
+    return apply
+
+
+def _damage_tensors(fn):
+    def apply(ckpt: Path) -> None:
+        from safetensors.torch import load_file
+
+        tensors = load_file(str(ckpt / "state.safetensors"))
+        save_file(fn(tensors), str(ckpt / "state.safetensors"))
+    return apply
+
+
+def _truncate(ckpt: Path) -> None:
+    p = ckpt / "state.safetensors"
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+
+
+def _reshape_first(prefix: str):
+    def fn(tensors):
+        key = next(k for k in sorted(tensors) if k.startswith(prefix) and tensors[k].dim() >= 1 and tensors[k].numel() > 1)
+        tensors[key] = tensors[key].reshape(-1)[:-1].clone()
+        return tensors
+    return fn
+
+
+_DAMAGES = {
+    "missing-key": _damage_json(lambda m: {k: v for k, v in m.items() if k != "opt_keys"}),
+    "not-an-object": _damage_json(lambda m: [m]),
+    "wrong-type": _damage_json(lambda m: {**m, "generator": "seed"}),
+    "bad-rng-state": _damage_json(lambda m: {**m, "torch_rng": [1, 2, 3]}),
+    "step-not-a-number": _damage_json(lambda m: {**m, "step": "ten"}),
+    "truncated-tensors": _truncate,
+    "missing-tensor": _damage_tensors(lambda t: {k: v for k, v in t.items() if not k.startswith("opt.0.")}),
+    "wrong-shape-model": _damage_tensors(_reshape_first("model.")),
+    "wrong-shape-optimizer": _damage_tensors(_reshape_first("opt.")),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(_DAMAGES))
+def test_damaged_checkpoint_under_resume_is_one_error(killed_run, tmp_path, damage):
+    from sambar_artifacts.errors import TrainingError
+
+    root, cfg = killed_run
+    out = tmp_path / "run"
+    shutil.copytree(root / "run.ckpt", tmp_path / "run.ckpt")
+    _DAMAGES[damage](tmp_path / "run.ckpt")
+    with pytest.raises(TrainingError, match="checkpoint") as info:
+        finetune(root / "pre", root / "demos", task="push-v3", method="sambar", config=cfg, out=out, resume=True)
+    assert "\n" not in str(info.value)
+    assert not out.exists()

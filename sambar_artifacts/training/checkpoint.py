@@ -96,20 +96,48 @@ def _save_checkpoint(path: Path, step: int, fingerprint: str | Mapping[str, Any]
 
 
 def _load_checkpoint(path: Path, fingerprint: str | Mapping[str, Any], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+    from ..bounded import json_loads_bounded, read_text_limited
+
     try:
-        meta = json.loads((path / _CKPT_JSON).read_text())
+        meta = json_loads_bounded(read_text_limited(path / _CKPT_JSON))
         tensors = load_file(str(path / _CKPT_TENSORS))
-    except (OSError, ValueError) as exc:
-        raise TrainingError(f"{path}: cannot read checkpoint ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 -- OSError, ValueError, SafetensorError (truncated file)
+        raise TrainingError(f"{path}: cannot read checkpoint ({_reason(exc)}); pass --restart to discard it") from None
+    if not isinstance(meta, dict) or "fingerprint" not in meta:
+        raise TrainingError(f"{path}: damaged checkpoint ({_CKPT_JSON} has no fingerprint); pass --restart to discard it")
     fields, digest = _fields_and_hash(fingerprint)
     if meta["fingerprint"] != digest:
-        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if meta.get("fields") and fields else []
+        diffs = fingerprint_differences(meta.get("fields") or {}, fields) if isinstance(meta.get("fields"), dict) and fields else []
         what = "; ".join(diffs) if diffs else "other inputs or hyperparameters"
         raise TrainingError(f"{path}: checkpoint is from a run with different settings ({what}); rerun with the checkpoint's values, or pass --restart to discard it")
+    try:
+        return _restore(meta, tensors, model, opt, method, sampler)
+    except Exception as exc:  # noqa: BLE001 -- any damage (missing keys, wrong types or shapes, bad RNG state) is one error
+        raise TrainingError(f"{path}: damaged checkpoint ({_reason(exc)}); pass --restart to discard it") from None
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text[:200]}" if text else type(exc).__name__
+
+
+def _restore(meta: dict[str, Any], tensors: dict[str, torch.Tensor], model: nn.Module, opt: torch.optim.Optimizer, method: Method, sampler: Sampler) -> tuple[int, int]:
+    """Put a checkpoint's state back, checking every shape first (a wrong-shape optimizer or method
+    tensor would load silently and fail steps later)."""
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    params = [p for g in opt.param_groups for p in g["params"]]
     state = {int(i): {key: tensors[f"opt.{i}.{key}"] for key in keys} for i, keys in meta["opt_keys"].items()}
+    for i, st in state.items():
+        for key, t in st.items():
+            if t.dim() and tuple(t.shape) != tuple(params[i].shape):
+                raise ValueError(f"optimizer state {key!r} of parameter {i} has shape {list(t.shape)}, the parameter {list(params[i].shape)}")
+    current = method.state_tensors()
+    loaded = {k[len("method."):]: v for k, v in tensors.items() if k.startswith("method.")}
+    for key, t in loaded.items():
+        if key in current and tuple(t.shape) != tuple(current[key].shape):
+            raise ValueError(f"method state {key!r} has shape {list(t.shape)}, expected {list(current[key].shape)}")
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-    method.load_state({k[len("method."):]: v for k, v in tensors.items() if k.startswith("method.")}, meta["method"])
+    method.load_state(loaded, meta["method"])
     sampler.generator.set_state(torch.tensor(meta["generator"], dtype=torch.uint8))
     torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8))
     return int(meta["step"]), int(meta["metrics_lines"])
