@@ -150,6 +150,25 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32)
 
 
+def _checked_weight(name: str, t: torch.Tensor) -> torch.Tensor:
+    """The tensor, or a BundleError (aborting an atomic save) for NaN or Inf values: a bundle of
+    non-finite weights is no policy (a diverged run, an overflowing merge)."""
+    if t.is_floating_point() and t.numel() and not bool(t.isfinite().all()):
+        raise BundleError(f"weights: tensor {name!r} has NaN or Inf values; refusing to write the bundle")
+    return t
+
+
+def weight_value_problems(weights: TensorSet) -> list[str]:
+    """Weight tensors holding NaN or Inf values."""
+    problems = []
+    for name in sorted(weights):
+        try:
+            _checked_weight(name, weights[name])
+        except BundleError as exc:
+            problems.append(str(exc).replace("; refusing to write the bundle", ""))
+    return problems
+
+
 def _resident(tensors: TensorSet) -> bool:
     """Whether ``tensors`` stay alive while a save runs (in memory, or mapped from files), so
     the hashers may hold on to them without a limit. A computed source (a merge) is held
@@ -688,7 +707,7 @@ class Bundle:
             if not data["weights"]["ref"]:
                 w = self.weights
                 entries, index = write_sharded(
-                    tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending,
+                    tmp, "model", w.infos(), lambda k: _checked_weight(k, w[k]), max_shard_bytes, pending=pending,
                     hold_source=_resident(w),
                 )
                 for e in entries:
@@ -802,6 +821,8 @@ class Bundle:
             if group == "weights":
                 winfo = lazy.infos()
                 problems += _count_problems(data, winfo)
+                if files_ok:
+                    problems += weight_value_problems(lazy)
             else:
                 try:
                     problems += check_importance_values(lazy)

@@ -720,7 +720,7 @@ def fisher_distributed(bundle: Any, demos: Any, config: Any = None, *, strategy:
             omega = _fisher_on_wrapped(family, wrap(model, env), data, cfg, env)
         else:
             omega = task_importance(family, model, data, cfg, env)
-        prov = {**ft.provenance(family, cfg), "task_count": 1, "demos": demo_set.reference(), "distributed": env.record()}
+        prov = {**ft.provenance(family, cfg), "task_count": 1, "demos": {**demo_set.reference(), "ref": None}, "distributed": env.record()}
         return gather_to_main(omega, env), prov
     finally:
         shutdown(env)

@@ -383,7 +383,8 @@ def fisher(
     torch.manual_seed(config.seed)  # policies whose loss samples (flow-matching noise, ACT's latent): Ω is reproducible
     data = family.batches(model, demo_set, device=device)
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
-    return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
+    # The demo set is named by its sha256, never by where it lies here: provenance is content
+    return omega, {**provenance(family, config), "task_count": 1, "demos": {**demo_set.reference(), "ref": None}}
 
 
 @locks_output("out")

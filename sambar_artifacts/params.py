@@ -19,6 +19,7 @@ from typing import Any
 from .errors import ParameterError
 
 _KEY = "sambar_param"
+_F32_MAX = 3.4028234663852886e38
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class Param:
                 raise ParameterError(f"{where} must be an integer, got {value!r}")
             if not math.isfinite(value):
                 raise ParameterError(f"{where} must be a finite number, got {value}")
+            if isinstance(self.default, float) and abs(value) > _F32_MAX:  # the arithmetic is float32
+                raise ParameterError(f"{where} must be within float32 range (|x| <= {_F32_MAX:.3g}), got {value:g}")
             bad = (
                 (self.gt is not None and not value > self.gt)
                 or (self.ge is not None and not value >= self.ge)

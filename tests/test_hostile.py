@@ -647,3 +647,86 @@ def test_damaged_checkpoint_under_resume_is_one_error(killed_run, tmp_path, dama
         finetune(root / "pre", root / "demos", task="push-v3", method="sambar", config=cfg, out=out, resume=True)
     assert "\n" not in str(info.value)
     assert not out.exists()
+
+
+def test_weight_decay_nan_and_negative_grad_clip_are_refused():
+    from sambar_artifacts.errors import TrainingError
+
+    for kwargs, needle in (({"weight_decay": float("nan")}, "--weight-decay"), ({"weight_decay": -1.0}, "--weight-decay"),
+                           ({"grad_clip": -1.0}, "--grad-clip"), ({"grad_clip": float("inf")}, "--grad-clip"),
+                           ({"lr": float("inf")}, "--lr")):
+        with pytest.raises(TrainingError, match=needle):
+            TrainConfig(**kwargs)
+    r = runner.invoke(app, ["finetune", "x", "--data", "y", "--task", "t", "--out", "o", "--weight-decay", "nan"])
+    assert r.exit_code == 1 and "--weight-decay must be a finite number" in r.output, r.output
+
+
+def _merge_inputs(tmp_path: Path) -> tuple[Path, Path]:
+    base = make_bundle(tmp_path / "base")
+    child = base.derive(operation={"kind": "finetune"}, weights={k: v + 10 for k, v in base.weights.items()})
+    child.save(tmp_path / "child")
+    return tmp_path / "base", tmp_path / "child"
+
+
+def test_task_arithmetic_with_a_huge_lambda_is_one_line_and_writes_nothing(tmp_path):
+    base, child = _merge_inputs(tmp_path)
+    for lam, needle in (("1e308", "float32 range"), ("1e38", "NaN or Inf")):  # the second overflows the weights
+        out = tmp_path / f"o{lam}"
+        proc = _cli("merge", "-m", "task-arithmetic", str(child), "--base", str(base), "--lambda", lam, "--out", str(out), "--force")
+        assert needle in _one_line_error(proc), proc.stderr
+        assert not out.exists() and _leftovers(out) == []
+
+
+def test_non_finite_weights_are_refused_by_init_and_verify(tmp_path, saved_bundle):
+    ckpt, imp = _ckpt(tmp_path)
+    sd = tiny_state_dict()
+    name = sorted(sd)[0]
+    sd[name] = torch.full_like(sd[name], float("nan"))
+    save_file(sd, ckpt / "model.safetensors", metadata={"format": "pt"})
+    err = _one_line_error(_cli("init", str(ckpt), "--out", str(tmp_path / "b"), "--importance", str(imp)))
+    assert "NaN or Inf" in err and name in err, err
+    assert not (tmp_path / "b").exists()
+    # a bundle whose weights were made non-finite (and its hashes fixed up) fails verify
+    import hashlib
+
+    w = saved_bundle.path / "model.safetensors"
+    from safetensors.torch import load_file
+
+    tensors = load_file(str(w))
+    tensors[name] = torch.full_like(tensors[name], float("inf"))
+    save_file(tensors, str(w), metadata={"format": "pt"})
+    data = json.loads((saved_bundle.path / "sambar.json").read_text())
+    entry = next(f for f in data["files"] if f["path"] == "model.safetensors")
+    entry["size"], entry["sha256"] = w.stat().st_size, hashlib.sha256(w.read_bytes()).hexdigest()
+    (saved_bundle.path / "sambar.json").write_text(json.dumps(data))
+    problems = Bundle.load(saved_bundle.path, check=False).verify()
+    assert any("NaN or Inf" in p and name in p for p in problems), problems
+
+
+# ---------------------------------------------------------------------------------------------
+# 13. no absolute local path in any provenance
+
+
+def test_fisher_records_no_local_path_and_identical_importance_gets_one_id(tmp_path):
+    from sambar_artifacts.data import write_demos
+    from sambar_artifacts.finetune import pretrain
+
+    pretrain(synthetic_demos({"reach-v3": "reach the goal"}, episodes=1, length=6), out=tmp_path / "pre",
+             config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), policy_config={"hidden": [8]})
+    demos = write_demos(tmp_path / "alice" / "demos", list(synthetic_demos({"push-v3": "push"}, episodes=1, length=6).episodes()))
+    shutil.copytree(demos, tmp_path / "bob" / "demos")
+    ids = []
+    for who in ("alice", "bob"):
+        omega = tmp_path / f"{who}.safetensors"
+        proc = _cli("fisher", str(tmp_path / "pre"), "--data", str(tmp_path / who / "demos"), "-o", str(omega), "--batches", "2", "--batch-size", "4")
+        assert proc.returncode == 0, proc.stderr
+        assert str(tmp_path) not in omega.read_bytes().decode("latin-1")  # the provenance lives in its metadata
+        Bundle.load(tmp_path / "pre").save(tmp_path / f"ck-{who}")
+        out = tmp_path / f"b-{who}"
+        proc = _cli("init", str(tmp_path / f"ck-{who}" / "model.safetensors"), "--out", str(out), "--importance", str(omega),
+                    "--family", "mlp-gaussian", "--config", str(tmp_path / f"ck-{who}" / "sambar.json"))
+        assert proc.returncode == 0, proc.stderr
+        b = Bundle.load(out)
+        assert str(tmp_path) not in json.dumps(b.manifest.importance_provenance)  # published by push, part of the id
+        ids.append(b.content_id)
+    assert ids[0] == ids[1] and ids[0].startswith("sha256:"), ids

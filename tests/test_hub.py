@@ -22,7 +22,7 @@ from sambar_cli.hub import app as hub_cli  # noqa: E402
 from sambar_artifacts import hub as sambar_hub  # noqa: E402
 from sambar_artifacts.bundle import Bundle, TaskCount, task_entry  # noqa: E402
 from sambar_artifacts.card import card_metadata, render_card  # noqa: E402
-from sambar_artifacts.errors import BundleError  # noqa: E402
+from sambar_artifacts.errors import BundleError, SambarError  # noqa: E402
 from sambar_artifacts.evaluate import result_record  # noqa: E402
 from sambar_artifacts.hub import HubError, from_pretrained, pull, push_to_hub  # noqa: E402
 
@@ -275,8 +275,13 @@ def test_bad_input(hub, hub_repo_id, tmp_path) -> None:
         pull(hub_repo_id, local_dir=full, **kw(hub, tmp_path))
     assert len(hub.requests) == requests  # refused before any download
     assert (full / "keep.txt").read_text() == "mine"
+    # --overwrite replaces only a bundle (or an empty directory), never other files (issue 27)
+    with pytest.raises(SambarError, match="is not a bundle"):
+        pull(hub_repo_id, local_dir=full, overwrite=True, **kw(hub, tmp_path))
+    assert (full / "keep.txt").read_text() == "mine"
+    (full / "keep.txt").unlink()
+    assert pull(hub_repo_id, local_dir=full, **kw(hub, tmp_path)).verify() == []
     assert pull(hub_repo_id, local_dir=full, overwrite=True, **kw(hub, tmp_path)).verify() == []
-    assert not (full / "keep.txt").exists()
 
     # A bundle that fails verify is refused before anything is sent.
     weights = tmp_path / "b" / "model.safetensors"

@@ -570,8 +570,12 @@ def test_refusals_are_one_line_and_write_nothing(lineage, tmp_path):
     (out / "keep").write_text("x")
     r = runner.invoke(app, ["merge", a, b, "-m", "linear", "--ancestor", p, "--out", str(out)])
     assert r.exit_code == 1 and "already exists" in r.output and (out / "keep").exists()
+    # --overwrite replaces only a bundle or an empty directory (issue 27)
     r = runner.invoke(app, ["merge", a, b, "-m", "linear", "--ancestor", p, "--out", str(out), "--overwrite"])
-    assert r.exit_code == 0 and not (out / "keep").exists()
+    assert r.exit_code == 1 and "is not a bundle" in r.output and (out / "keep").exists()
+    (out / "keep").unlink()
+    r = runner.invoke(app, ["merge", a, b, "-m", "linear", "--ancestor", p, "--out", str(out), "--overwrite"])
+    assert r.exit_code == 0 and Bundle.load(out).verify() == []
 
 
 def test_base_that_is_not_an_ancestor_warns(lineage, tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -62,8 +63,12 @@ class TrainConfig:
         for name in ("steps", "batch_size", "fisher_batches"):
             if getattr(self, name) < 1:
                 raise TrainingError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise TrainingError(f"--lr must be > 0, got {self.lr}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise TrainingError(f"--lr must be a finite number > 0, got {self.lr}")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            raise TrainingError(f"--weight-decay must be a finite number >= 0, got {self.weight_decay}")
+        if self.grad_clip is not None and not (self.grad_clip > 0 and math.isfinite(self.grad_clip)):
+            raise TrainingError(f"--grad-clip must be a finite number > 0 (or absent for no clipping), got {self.grad_clip}")
         if self.granularity not in ("batch", "sample"):
             raise TrainingError(f"--granularity must be 'batch' or 'sample', got {self.granularity!r}")
         from ..estimators import check_estimator
