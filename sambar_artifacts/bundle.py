@@ -60,6 +60,7 @@ from .tensorio import (
 )
 
 ROLES = ("pretrain", "finetune")
+MAX_TASKS = 10**9  # a task count above this is damage, not a ledger (and would overflow the averages' float32)
 
 
 @dataclass(frozen=True)
@@ -224,6 +225,14 @@ def _safe_relpath(root: Path, rel: str) -> Path:
     return p
 
 
+def _inside(root: Path, p: Path) -> bool:
+    try:
+        p.resolve().relative_to(root.resolve())
+    except ValueError:
+        return False
+    return True
+
+
 def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[Path]:
     if index:
         paths = files_from_index(_safe_relpath(root, index))
@@ -242,6 +251,9 @@ def _ledger_problems(data: Mapping[str, Any]) -> list[str]:
     if dupes:
         problems.append(f"task ledger: task names repeat: {dupes}")
     for role in ROLES:
+        if data["task_count"][role] > MAX_TASKS:
+            problems.append(f"task_count: {role} is {data['task_count'][role]}, more than any ledger holds (at most {MAX_TASKS})")
+            continue
         listed = sum(t["role"] == role for t in data["tasks"])
         if data["task_count"][role] < listed:
             problems.append(f"task_count: {role} is {data['task_count'][role]} but the ledger lists {listed} {role} tasks")
@@ -477,7 +489,10 @@ class Bundle:
             raise BundleError(f"{root}: is a file; a bundle is a directory with {MANIFEST_NAME}")
         if not root.is_dir():
             raise BundleError(f"{root}: no such bundle directory")
-        manifest = read_manifest(root / MANIFEST_NAME)
+        mpath = root / MANIFEST_NAME
+        if mpath.is_symlink() and not _inside(root, mpath):
+            raise BundleError(f"{mpath}: is a symlink to {mpath.resolve()}, outside the bundle")
+        manifest = read_manifest(mpath)
         data = manifest.data
         # Without ``check`` (verify) only the tensor files must be readable; verify() lists the rest.
         tensor_files = {f for g in ("weights", "importance") if data.get(g) for f in [data[g].get("index"), *data[g].get("files", [])] if f}

@@ -326,10 +326,31 @@ def push_to_hub(
         if info.oid == head:
             logger.info("%s@%s already holds this bundle (commit %s); nothing uploaded", repo_id, branch, head)
         if tag and tag not in tags:
-            api.create_tag(repo_id, tag=tag, revision=info.oid)
+            _tag_after_commit(api, repo_id, tag, info.oid)
         elif tag and tags[tag] != info.oid:  # only if the client committed what looked unchanged
             raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag")
     return info
+
+
+def _tag_after_commit(api: HfApi, repo_id: str, tag: str, oid: str) -> None:
+    """Tag the commit just made. If another client created the tag meanwhile, say what happened:
+    the commit landed either way (it names the commit if the tag is ours after all)."""
+    from huggingface_hub import errors as hf_errors
+
+    try:
+        api.create_tag(repo_id, tag=tag, revision=oid)
+        return
+    except hf_errors.HfHubHTTPError as exc:
+        status = exc.response.status_code if exc.response is not None else None
+        if status != 409:
+            raise
+    tags = {t.name: t.target_commit for t in api.list_repo_refs(repo_id).tags}
+    if tags.get(tag) == oid:
+        return  # another push of this same commit tagged it first
+    raise HubError(
+        f"{repo_id}: the bundle was pushed (commit {oid[:12]}), but tag {tag!r} was created meanwhile by another "
+        f"client at commit {str(tags.get(tag))[:12]}; the commit is not tagged (tag it under another name)"
+    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -730,3 +730,70 @@ def test_fisher_records_no_local_path_and_identical_importance_gets_one_id(tmp_p
         assert str(tmp_path) not in json.dumps(b.manifest.importance_provenance)  # published by push, part of the id
         ids.append(b.content_id)
     assert ids[0] == ids[1] and ids[0].startswith("sha256:"), ids
+
+
+# ---------------------------------------------------------------------------------------------
+# 14. the smaller ones
+
+
+def test_absurd_task_counts_are_refused(tmp_path, state_dict):
+    from sambar_artifacts.bundle import TaskCount, task_entry
+
+    with pytest.raises(BundleError, match="more than any ledger holds"):
+        Bundle.create(state_dict, policy={"family": "generic", "config": {}}, importance=tiny_importance(state_dict),
+                      tasks=[task_entry("a", "a", "pretrain")], task_count=TaskCount(10**20, 0))
+    ckpt, imp = _ckpt(tmp_path)
+    err = _one_line_error(_cli("init", str(ckpt), "--out", str(tmp_path / "b"), "--importance", str(imp), "--pretrain-tasks", str(10**20)))
+    assert "more than any ledger holds" in err, err
+
+
+def test_a_manifest_symlinked_outside_the_bundle_is_refused(tmp_path, saved_bundle):
+    outside = tmp_path / "elsewhere.json"
+    shutil.move(saved_bundle.path / "sambar.json", outside)
+    (saved_bundle.path / "sambar.json").symlink_to(outside)
+    with pytest.raises(BundleError, match="outside the bundle"):
+        Bundle.load(saved_bundle.path)
+    proc = _cli("verify", str(saved_bundle.path))
+    assert proc.returncode == 1 and "outside the bundle" in proc.stdout + proc.stderr, (proc.stdout, proc.stderr)
+
+
+def test_a_tag_created_by_another_client_during_the_commit_is_reported_truthfully(hub, hub_repo_id, tmp_path, monkeypatch):
+    make_bundle(tmp_path / "b")
+    real_api = hubmod._api
+
+    def racing_api(token, endpoint):
+        api = real_api(token, endpoint)
+        create_commit = api.create_commit
+
+        def commit_then_race(*args, **kwargs):
+            info = create_commit(*args, **kwargs)
+            real_api(hub.token, hub.url).create_tag(hub_repo_id, tag="v1", revision=info.oid)
+            return info
+
+        api.create_commit = commit_then_race
+        return api
+
+    monkeypatch.setattr(hubmod, "_api", racing_api)
+    # the other client tagged the very commit we made: that is our tag, the push succeeded
+    info = push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url, tag="v1")
+    assert hub.head(hub_repo_id) == info.oid
+    # another client tags a different commit while we commit: the push landed, the message says so
+    make_bundle(tmp_path / "c", seed=3)
+
+    def racing_api2(token, endpoint):
+        api = real_api(token, endpoint)
+        create_commit = api.create_commit
+
+        def commit_then_race(*args, **kwargs):
+            parent = kwargs["parent_commit"]
+            out = create_commit(*args, **kwargs)
+            real_api(hub.token, hub.url).create_tag(hub_repo_id, tag="v2", revision=parent)
+            return out
+
+        api.create_commit = commit_then_race
+        return api
+
+    monkeypatch.setattr(hubmod, "_api", racing_api2)
+    with pytest.raises(SambarError, match=r"the bundle was pushed \(commit .*\), but tag 'v2' was created meanwhile"):
+        push_to_hub(tmp_path / "c", hub_repo_id, token=hub.token, endpoint=hub.url, tag="v2")
+    assert hub.head(hub_repo_id) != info.oid  # the commit landed
