@@ -342,7 +342,7 @@ def finetune(
     entry = task_entry(task, instruction, "finetune", demos=demo_set.reference(), method=method, hyperparameters=hyper)
     child = parent.derive(
         operation={"kind": "finetune", "method": method, "params": hyper},
-        weights=hardware.to_cpu(model.state_dict()),
+        weights=_stored_like(parent, hardware.to_cpu(model.state_dict())),
         importance=new_importance,
         provenance={**provenance(family, config), "update_rule": m.statistics_rule} if new_importance is not None else None,
         new_tasks=[entry],
@@ -385,6 +385,14 @@ def fisher(
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
     # The demo set is named by its sha256, never by where it lies here: provenance is content
     return omega, {**provenance(family, config), "task_count": 1, "demos": {**demo_set.reference(), "ref": None}}
+
+
+def _stored_like(parent: Bundle, weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The trained weights in the parent's storage dtypes (a bfloat16 bundle stays bfloat16;
+    training itself runs in the model's dtype)."""
+    infos = parent.weights.infos()
+    return {k: v.to(infos[k].torch_dtype) if k in infos and v.is_floating_point() and infos[k].torch_dtype != v.dtype else v
+            for k, v in weights.items()}
 
 
 @locks_output("out")

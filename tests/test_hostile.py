@@ -797,3 +797,16 @@ def test_a_tag_created_by_another_client_during_the_commit_is_reported_truthfull
     with pytest.raises(SambarError, match=r"the bundle was pushed \(commit .*\), but tag 'v2' was created meanwhile"):
         push_to_hub(tmp_path / "c", hub_repo_id, token=hub.token, endpoint=hub.url, tag="v2")
     assert hub.head(hub_repo_id) != info.oid  # the commit landed
+
+
+def test_finetune_keeps_the_parents_storage_dtype(tmp_path):
+    pre = Bundle.load(_pretrained(tmp_path))
+    half = Bundle.create({k: v.to(torch.bfloat16) for k, v in pre.weights.items()}, policy=pre.policy,
+                         importance=pre.importance.to_dict(), provenance=pre.manifest.importance_provenance,
+                         tasks=pre.tasks, task_count=pre.task_count)
+    half.save(tmp_path / "half")
+    demos = synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6)
+    child = finetune(tmp_path / "half", demos, task="push-v3", method="sambar",
+                     config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), out=tmp_path / "child")
+    assert {child.weights.info(k).dtype for k in child.weights} == {"BF16"}  # stored as float32 before
+    assert Bundle.load(tmp_path / "child").verify() == []
