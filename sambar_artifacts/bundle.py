@@ -225,6 +225,15 @@ def _safe_relpath(root: Path, rel: str) -> Path:
     return p
 
 
+def _dir_id(root: Path) -> tuple[int, int] | None:
+    """The identity of the directory at ``root`` now (``None`` if there is none)."""
+    try:
+        st = os.stat(root)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
 def _inside(root: Path, p: Path) -> bool:
     try:
         p.resolve().relative_to(root.resolve())
@@ -367,6 +376,7 @@ class Bundle:
         self._weights = weights
         self._importance = importance
         self.path = path
+        self._dir: tuple[int, int] | None = None  # identity of the directory loaded or saved
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -483,6 +493,17 @@ class Bundle:
             BundleError: With the file and the problem.
         """
         root = Path(path)
+        for _ in range(3):
+            before = _dir_id(root)
+            bundle = cls._load(root, check)
+            if _dir_id(root) == before:
+                bundle._dir = before
+                return bundle
+            # replaced while loading (an --overwrite renames a whole directory): load what is there now
+        raise BundleError(f"{root}: the bundle was replaced three times while loading; try again")
+
+    @classmethod
+    def _load(cls, root: Path, check: bool) -> "Bundle":
         if root.is_file():
             if root.suffix.lower() in PICKLE_SUFFIXES:
                 raise BundleError(f"{root}: is a pickle file, which is never loaded; a bundle is a directory")
@@ -751,6 +772,7 @@ class Bundle:
             _write_card_and_manifest(tmp, data, atomic=False)
         self._data = data
         self.path = path
+        self._dir = _dir_id(path)
         return path
 
     def record_evaluation(self, record: Mapping[str, Any]) -> None:
@@ -789,6 +811,22 @@ class Bundle:
         """
         if self.path is None:
             return ["bundle is not saved; nothing to verify on disk"]
+        # What is checked is the directory at ``path``: if it was replaced (an --overwrite renames
+        # a whole directory) since the load or during the check, this bundle becomes the new one
+        # and the check starts again, so a reader never reports a mix of two good bundles.
+        for _ in range(3):
+            start = _dir_id(Path(self.path))
+            if self._dir is not None and self._dir != start:
+                fresh = Bundle.load(self.path, check=False)
+                self._data, self._weights, self._importance, self._dir = fresh._data, fresh._weights, fresh._importance, fresh._dir
+                continue
+            problems = self._verify()
+            if _dir_id(Path(self.path)) == start:
+                return problems
+            self._dir = (-1, -1)  # replaced during the check
+        return [f"{self.path}: the bundle was replaced three times while verifying; try again"]
+
+    def _verify(self) -> list[str]:
         root = self.path
         data = self._data
         problems = [f"{MANIFEST_NAME}: schema {p}" for p in schema_errors(data)]

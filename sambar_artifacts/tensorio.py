@@ -247,7 +247,14 @@ class LazyTensors(TensorSet):
                     raise BundleError(f"{f}: tensor {name!r} is also in {self._where[name]}")
                 self._where[name] = f
                 self._info[name] = info
+        # Opened now, not on first read: the tensors read later are those of the files opened
+        # here, even if the directory is replaced meanwhile (an --overwrite swaps it whole).
         self._handles: dict[Path, Any] = {}
+        for f in self._files:
+            try:
+                self._handle(f)
+            except Exception as exc:  # noqa: BLE001 -- SafetensorError on a file read_header accepted
+                raise BundleError(f"{f}: cannot open the safetensors file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
 
     @property
     def files(self) -> list[Path]:

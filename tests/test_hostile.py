@@ -810,3 +810,41 @@ def test_finetune_keeps_the_parents_storage_dtype(tmp_path):
                      config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), out=tmp_path / "child")
     assert {child.weights.info(k).dtype for k in child.weights} == {"BF16"}  # stored as float32 before
     assert Bundle.load(tmp_path / "child").verify() == []
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. readers during --overwrite: a replacement is one rename; lazy bundles keep the files they opened
+
+
+def test_a_loaded_lazy_bundle_keeps_reading_the_files_it_opened(tmp_path):
+    a = make_bundle(tmp_path / "b", seed=0)
+    before = {k: v.clone() for k, v in a.weights.items()}
+    loaded = Bundle.load(tmp_path / "b")  # nothing read yet
+    b = Bundle.create(tiny_state_dict(7), policy=a.policy, importance=tiny_importance(tiny_state_dict(7)),
+                      provenance=a.manifest.importance_provenance, tasks=a.tasks, task_count=a.task_count)
+    b.save(tmp_path / "b", overwrite=True)
+    assert Bundle.load(tmp_path / "b").content_id == b.content_id
+    for k, v in before.items():  # read the replacement's tensors under the old content id before
+        assert torch.equal(loaded.weights[k], v), k
+
+
+def test_verify_during_overwrites_never_fails_a_good_bundle(tmp_path):
+    path = tmp_path / "b"
+    bundles = [make_bundle(tmp_path / "src0", seed=0), make_bundle(tmp_path / "src1", seed=1)]
+    bundles[0].save(path)
+    stop = tmp_path / "stop"
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child overwrites the bundle again and again
+        try:
+            i = 0
+            while not stop.exists():
+                Bundle.load(tmp_path / f"src{i % 2}").save(path, overwrite=True)
+                i += 1
+        finally:
+            os._exit(0)
+    try:
+        results = [Bundle.load(path, check=False).verify() for _ in range(30)]
+    finally:
+        stop.write_text("")
+        os.waitpid(pid, 0)
+    assert all(r == [] for r in results), [r for r in results if r][:3]
