@@ -41,6 +41,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .bounded import file_kind as _kind
 from .errors import SambarError
 
 _RENAME_NOREPLACE = 1
@@ -216,14 +217,6 @@ def open_output_file(path: str | Path, mode: str = "w") -> Any:
     :func:`open_nofollow` (``r``, ``w`` or ``a``)."""
     fd = open_nofollow(path, mode)
     return os.fdopen(fd, "r" if mode == "r" else mode, encoding="utf-8")
-
-
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
-        if test(mode):
-            return name
-    return "not a regular file"
 
 
 def _write_new(path: Path, data: bytes) -> None:

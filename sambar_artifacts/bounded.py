@@ -25,9 +25,10 @@ CONFIG_MAX_BYTES = 16 << 20  # --config, --tasks, info.json, index files, checkp
 _BYTES_PER_CONTAINER = 8
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a file of ``st_mode`` is, in words ("a FIFO", "a character device"...)."""
     for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
         if test(mode):
             return name
     return "not a regular file"
@@ -49,7 +50,7 @@ def open_regular(path: str | Path) -> int:
         if stat.S_ISDIR(mode):
             raise IsADirectoryError(errno.EISDIR, "is a directory", str(path))
         if not stat.S_ISREG(mode):
-            raise OSError(errno.EINVAL, f"not a regular file ({_kind(mode)})", str(path))
+            raise OSError(errno.EINVAL, f"not a regular file ({file_kind(mode)})", str(path))
         os.set_blocking(fd, True)
     except BaseException:
         os.close(fd)

@@ -16,7 +16,6 @@ import json
 import mmap
 import os
 import queue
-import re
 import struct
 import sys
 import threading

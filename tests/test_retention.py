@@ -141,3 +141,31 @@ def test_policies_that_cannot_act_in_the_suite_are_refused(tmp_path):
     Bundle.create(b.weights, policy={"family": "generic"}, tasks=b.tasks, task_count=b.task_count).save(tmp_path / "generic")
     r = runner.invoke(app, ["eval", str(tmp_path / "generic"), "--episodes", "1", "--seeds", "1", "--no-progress"])
     assert r.exit_code == 1 and "unknown policy family 'generic'" in r.output
+
+
+def test_gate_evaluates_the_parent_afresh_unless_asked_and_says_which(toy, tmp_path):
+    """Issue 27: a recorded evaluation is only as good as whoever wrote the manifest."""
+    import shutil
+
+    from sambar_artifacts.retention import evaluate_bundle
+
+    parent = tmp_path / "parent"
+    shutil.copytree(toy / "pre", parent)
+    evaluate_bundle(Bundle.load(parent), tasks="reach-v3", episodes=1, seeds=1, workers=1, record=True)
+    args = ["eval", str(toy / "pre"), "--tasks", "reach-v3", "--episodes", "1", "--seeds", "1", "--workers", "1",
+            "--against", str(parent), "--json", "--no-progress"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["parent_source"] == "fresh"
+    r = runner.invoke(app, [*args, "--use-recorded"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["parent_source"] == "recorded"
+    # a record raised by hand no longer matches its digest: the gate does not use it
+    manifest = parent / "sambar.json"
+    data = json.loads(manifest.read_text())
+    data["evaluations"][-1]["per_task"]["reach-v3"]["sr"] = 1.0
+    manifest.write_text(json.dumps(data))
+    r = runner.invoke(app, [*args, "--use-recorded"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output[r.output.index("{"):])
+    assert out["parent_source"] == "fresh"
