@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .. import machine
 from ..bundle import Bundle
 from ..demos import DemoSet, concat_demos
 from ..finetune import TrainConfig, finetune, pretrain
@@ -42,6 +43,8 @@ class QuickstartConfig:
     eval_episodes: int = 10
     eval_seeds: int = 3
     methods: tuple[str, ...] = ("sft", "sambar", "cotrain")
+    family: str = "mlp-gaussian"  # the pretrained policy's family (mlp-gaussian, mlp-mse, mlp-flow, ...)
+    policy_config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -72,7 +75,8 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
     pre_path = out / "pretrained"
     if overwrite or not pre_path.exists():
         bar = stage("pretrain (multi-task BC)", cfg.pretrain.steps)
-        pretrain(concat_demos(pre_sets), out=pre_path, config=cfg.pretrain, overwrite=True, progress=lambda s, n, m: bar(s, n))
+        pretrain(concat_demos(pre_sets), out=pre_path, family_name=cfg.family, policy_config=cfg.policy_config, config=cfg.pretrain,
+                 overwrite=True, progress=lambda s, n, m: bar(s, n))
     pre = Bundle.load(pre_path)
 
     bundles: dict[str, Bundle] = {"pretrained": pre}
@@ -98,6 +102,7 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
     summary = {
         "config": {**asdict(cfg), "pretrain": asdict(cfg.pretrain), "finetune": asdict(cfg.finetune)},
         "bundles": {k: str(out / k) for k in bundles},
+        "machine": machine.record(),  # results move with the CPU's kernels (sambar_artifacts.machine)
         "results": {
             name: {
                 "pretrain_sr": rec["metrics"]["pretrain_sr"],
