@@ -278,24 +278,25 @@ def test_overwrite_of_a_read_only_bundle_succeeds_and_leaves_nothing(tmp_path, s
 def test_concurrent_records_are_all_kept(saved_bundle, tmp_path):
     path = saved_bundle.path
     go = tmp_path / "go"
-    pids = []
-    for i in range(4):
-        pid = os.fork()
-        if pid == 0:  # pragma: no cover - the children
-            code = 1
-            try:
-                b = Bundle.load(path)  # each loads the manifest before any of them records
-                while not go.exists():
-                    time.sleep(0.001)
-                b.record_evaluation({"suite": "metaworld", "run": i, "per_task": {}})
-                code = 0
-            finally:
-                os._exit(code)
-        pids.append(pid)
-    time.sleep(0.5)
-    go.write_text("")
-    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
-    assert codes == [0, 0, 0, 0]
+    # separate processes (not forks of this one, whose threads may hold locks): each loads the
+    # manifest, then all record at once
+    code = (
+        "import sys, time; from pathlib import Path; from sambar_artifacts.bundle import Bundle;"
+        "b = Bundle.load(sys.argv[1]); print('loaded', flush=True); go = Path(sys.argv[2]);"
+        "[time.sleep(0.001) for _ in iter(lambda: go.exists(), True)];"
+        "b.record_evaluation({'suite': 'metaworld', 'run': int(sys.argv[3]), 'per_task': {}})"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(path), str(go), str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(4)]
+    try:
+        for p in procs:
+            assert p.stdout.readline().strip() == "loaded"
+        go.write_text("")
+        codes = [p.wait(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert codes == [0, 0, 0, 0], [p.stderr.read() for p in procs]
     b = Bundle.load(path)
     assert sorted(r["run"] for r in b.manifest.evaluations) == [0, 1, 2, 3]
     assert b.verify() == []
@@ -830,21 +831,22 @@ def test_a_loaded_lazy_bundle_keeps_reading_the_files_it_opened(tmp_path):
 
 def test_verify_during_overwrites_never_fails_a_good_bundle(tmp_path):
     path = tmp_path / "b"
-    bundles = [make_bundle(tmp_path / "src0", seed=0), make_bundle(tmp_path / "src1", seed=1)]
-    bundles[0].save(path)
+    make_bundle(tmp_path / "src0", seed=0)
+    make_bundle(tmp_path / "src1", seed=1)
+    Bundle.load(tmp_path / "src0").save(path)
     stop = tmp_path / "stop"
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child overwrites the bundle again and again
-        try:
-            i = 0
-            while not stop.exists():
-                Bundle.load(tmp_path / f"src{i % 2}").save(path, overwrite=True)
-                i += 1
-        finally:
-            os._exit(0)
+    code = (  # another process overwrites the bundle again and again
+        "import sys; from pathlib import Path; from sambar_artifacts.bundle import Bundle;"
+        "root, stop = Path(sys.argv[1]), Path(sys.argv[2]); i = 0\n"
+        "while not stop.exists():\n"
+        "    Bundle.load(root / f'src{i % 2}').save(root / 'b', overwrite=True); i += 1\n"
+        "    print(i, flush=True)\n"
+    )
+    writer = subprocess.Popen([sys.executable, "-c", code, str(tmp_path), str(stop)], stdout=subprocess.PIPE, text=True)
     try:
+        assert writer.stdout.readline().strip() == "1"  # overwriting has begun
         results = [Bundle.load(path, check=False).verify() for _ in range(30)]
     finally:
         stop.write_text("")
-        os.waitpid(pid, 0)
+        writer.wait(timeout=120)
     assert all(r == [] for r in results), [r for r in results if r][:3]
