@@ -577,21 +577,28 @@ def killed_run(tmp_path_factory):
              config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), policy_config={"hidden": [8]})
     write_demos(root / "demos", list(synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6).episodes()))
     cfg = TrainConfig(steps=100_000, batch_size=4, fisher_batches=1, checkpoint_every=5)
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child
-        try:
-            torch.set_num_threads(1)
-            finetune(root / "pre", root / "demos", task="push-v3", method="sambar", config=cfg, out=root / "run")
-        finally:
-            os._exit(0)
+    code = (  # a separate process (a fork of this one, which has run torch, may hang in OpenMP)
+        "import sys; from pathlib import Path; from sambar_artifacts.finetune import TrainConfig, finetune;"
+        "root = Path(sys.argv[1]);"
+        "finetune(root / 'pre', root / 'demos', task='push-v3', method='sambar', out=root / 'run',"
+        " config=TrainConfig(steps=100_000, batch_size=4, fisher_batches=1, checkpoint_every=5))"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     state = root / "run.ckpt" / "state.json"
     deadline = time.time() + 120
-    while time.time() < deadline and not (state.exists() and json.loads(state.read_text() or "{}").get("step", 0) >= 10):
+    while time.time() < deadline and _step(state) < 10:
         time.sleep(0.01)
-    os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
+    proc.kill()
+    proc.wait()
     assert state.exists()
     return root, cfg
+
+
+def _step(state: Path) -> int:
+    try:
+        return int(json.loads(state.read_text())["step"])
+    except (OSError, ValueError, KeyError):  # not written yet, or being replaced
+        return 0
 
 
 def _damage_json(fn):
