@@ -463,19 +463,20 @@ def test_full_disk_while_taking_the_lock_is_one_line_and_leaves_no_lock(tmp_path
 
 def test_full_disk_while_a_safetensors_writer_runs_is_one_line_and_leaves_nothing(tmp_path):
     out = tmp_path / "ck"
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child
-        code = 3
-        try:
-            _fsize_limit(4096)()
-            try:
-                with atomic_dir(out, what="checkpoint") as tmp:
-                    save_file({"x": torch.zeros(100_000)}, str(tmp / "state.safetensors"))
-            except SambarError as exc:
-                code = 0 if "\n" not in str(exc) and "cannot write the checkpoint" in str(exc) else 2
-        finally:
-            os._exit(code)
-    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
+    code = (  # what a checkpoint save does: safetensors' own writer inside atomic_dir
+        "import sys, torch; from safetensors.torch import save_file; from sambar_artifacts.atomic import atomic_dir;"
+        "from sambar_artifacts.errors import SambarError\n"
+        "try:\n"
+        "    with atomic_dir(sys.argv[1], what='checkpoint') as tmp:\n"
+        "        save_file({'x': torch.zeros(100_000)}, str(tmp / 'state.safetensors'))\n"
+        "except SambarError as exc:\n"
+        "    print(exc)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120,
+                          preexec_fn=_fsize_limit(4096))
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 1 and "cannot write the checkpoint" in lines[0], proc.stdout
     assert not out.exists() and _leftovers(out) == []
 
 
