@@ -20,9 +20,9 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich.console import Console
 from rich.errors import MarkupError
-from rich.markup import escape
 from rich.text import Text
 
+import sambar_artifacts
 from sambar_artifacts.errors import SambarError
 
 
@@ -54,7 +54,8 @@ state = _State()
 
 def fail(message: str, code: int = 1) -> typer.Exit:
     """Print ``error: message`` on one line to stderr and return the exit to raise."""
-    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    # The message is text, not markup: "pip install -e '.[lerobot]'" lost its "[lerobot]" as a tag.
+    err_console.print(Text.assemble(("error:", "bold red"), f" {message}"), highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
@@ -109,9 +110,17 @@ def handle_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+_OURS = tuple(str(Path(m).resolve().parent) for m in (__file__, sambar_artifacts.__file__ or ""))
+_API_NOTES = (DeprecationWarning, PendingDeprecationWarning, FutureWarning)
+
+
 def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
-    if state.verbosity >= 0:
-        err_console.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False, soft_wrap=True)
+    # A library's deprecation note to its own caller (httpx's "Use 'content=<...>'" under
+    # huggingface_hub) reads like an instruction to the user, who can do nothing about it: -v shows it.
+    third_party = not str(Path(filename).resolve()).startswith(_OURS)
+    if state.verbosity < 0 or (third_party and issubclass(category, _API_NOTES) and state.verbosity < 1):
+        return
+    err_console.print(Text.assemble(("warning:", "yellow"), f" {message}"), highlight=False, soft_wrap=True)
 
 
 def examples(*lines: str) -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -16,11 +15,11 @@ from sambar_artifacts.atomic import output_lock
 from sambar_artifacts.bounded import read_text_limited
 from sambar_artifacts.bundle import Bundle, TaskCount, check_bundle_output, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
-from sambar_artifacts.errors import BundleError
+from sambar_artifacts.errors import BundleError, HubError
 from sambar_artifacts.importance_file import load_importance
 from sambar_artifacts.tensorio import json_loads_bounded, open_checkpoint, os_reason
 
-from ._common import console, examples, handle_errors, human_bytes, parse_size
+from ._common import console, examples, handle_errors, human_bytes, note, parse_size
 
 app = typer.Typer()
 
@@ -44,7 +43,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
 @app.command("init", epilog=examples("sambar init model.safetensors --importance omega.safetensors -o bundle", "sambar init ckpt-dir --tasks tasks.yaml --family mlp-gaussian -o bundle"))
 @handle_errors
 def init(
-    checkpoint: Annotated[Path, typer.Argument(help="A .safetensors file, a directory with model.safetensors or a sharded index, or a Hub repo ORG/NAME[@REV].")],
+    checkpoint: Annotated[str, typer.Argument(metavar="CHECKPOINT", help="A .safetensors file, a directory with model.safetensors or a sharded index, or a Hub repo ORG/NAME[@REV].")],
     out: Annotated[Path, typer.Option("--out", "-o", help="The bundle directory to write.")],
     importance: Annotated[Optional[Path], typer.Option(help="Ω̄ as a safetensors file keyed like the weights (float32).")] = None,
     tasks: Annotated[Optional[Path], typer.Option(help="Task list (JSON/YAML): [{name, instruction, role}] or {name: instruction}.")] = None,
@@ -63,15 +62,24 @@ def init(
 def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite) -> None:
     check_bundle_output(out, overwrite)
     source = None
-    if not checkpoint.exists() and re.fullmatch(r"[\w.-]+/[\w.-]+(@[\w./-]+)?", str(checkpoint)):
-        from sambar_artifacts import hub
+    from sambar_artifacts import hub
 
-        source = str(checkpoint)
-        checkpoint = hub.fetch_checkpoint(source)  # configs and safetensors only, at one commit
-    weights = open_checkpoint(checkpoint)
-    cfg = _read_json_arg(config, "--config")
+    if hub.names_hub_repo(checkpoint):
+        source = checkpoint
+        try:
+            checkpoint = hub.fetch_checkpoint(source)  # configs and safetensors only, at one commit
+        except HubError as exc:
+            raise BundleError(f"{source}: no such file or folder; as a Hub repo ORG/NAME: {exc}") from None
+    else:
+        checkpoint = Path(checkpoint)
+        if not (checkpoint.exists() or checkpoint.is_symlink()):
+            raise BundleError(f"{checkpoint}: no such file or folder")
     from sambar_artifacts.policies import lerobot as lerobot_family
 
+    if family == "generic" and config is None:
+        lerobot_family.refuse_incomplete_checkpoint(checkpoint)  # half a LeRobot folder is not a generic bundle
+    weights = open_checkpoint(checkpoint)
+    cfg = _read_json_arg(config, "--config")
     if family == "generic" and config is None and lerobot_family.looks_like_checkpoint(checkpoint):
         family = lerobot_family.FAMILY  # a LeRobot save_pretrained folder: keep its config and processors
     if family == lerobot_family.FAMILY:
@@ -91,6 +99,14 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
         if pretrain_tasks < m:
             raise BundleError(f"--pretrain-tasks: {pretrain_tasks} is fewer than the {m} pretraining tasks in {tasks}")
         m = pretrain_tasks
+    elif importance is not None and tasks is None:
+        # No ledger: the count Ω̄ was written with is the only one there is. A count of 0 would
+        # make the next finetune weight Ω̄ by nothing in eq. (11): the old tasks' importance lost.
+        k = prov.get("task_count")
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise BundleError(f"--importance {importance}: does not record how many tasks Ω̄ averages; pass --tasks FILE (the tasks it covers) or --pretrain-tasks M")
+        m = k
+        note(f"Ω̄ averages {k} task(s), as {importance} records (unnamed: pass --tasks FILE to name them, --pretrain-tasks M to say another count)")
     # Ω̄ averages over every task the bundle has learned; a stale count would skew eq. (11).
     prov["task_count"] = m + n
     bundle = Bundle.create(
@@ -104,6 +120,16 @@ def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, pr
     )
     bundle.save(out, overwrite=overwrite, max_shard_bytes=parse_size(max_shard_size))
     console.print(f"[green]wrote[/] {out} ({bundle.content_id})", soft_wrap=True, highlight=False)
+
+
+def _counts(b: Bundle, total: int) -> str:
+    """Parameters and buffers (batch-norm statistics, …) apart where the bundle names its buffers."""
+    names = ((b.policy.get("config") or {}).get("lerobot") or {}).get("buffers") if isinstance(b.policy.get("config"), dict) else None
+    if not isinstance(names, list) or not b.has_weights:
+        return f"{total:,} values (parameters and buffers)"
+    infos = b.weights.infos()
+    buffers = sum(infos[k].numel for k in names if k in infos)
+    return f"{total - buffers:,} parameters + {buffers:,} in buffers"
 
 
 @app.command("inspect", epilog=examples("sambar inspect faucet", "sambar inspect faucet --json"))
@@ -122,7 +148,7 @@ def inspect(
     head = Table.grid(padding=(0, 2))
     head.add_row("content id", s["content_id"])
     head.add_row("format", f"{s['spec_version']} (written by {s['tool']['name']} {s['tool']['version']}, {s['created_at']})")
-    head.add_row("policy", f"{s['policy']['family']}, {s['policy']['num_parameters']:,} parameters {s['policy']['dtypes']}")
+    head.add_row("policy", f"{s['policy']['family']}, {_counts(b, s['policy']['num_parameters'])} {s['policy']['dtypes']}")
     head.add_row("tasks", f"m = {tc['pretrain']} pretraining, n = {tc['finetune']} finetuned")
     w = s["weights"]
     if w["ref"]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -9,7 +10,7 @@ import typer
 
 from sambar_artifacts.bundle import Bundle
 
-from ._common import console, examples, handle_errors
+from ._common import console, examples, handle_errors, note
 
 app = typer.Typer()
 
@@ -26,11 +27,13 @@ def export(
 
     The folder holds config.json, model.safetensors and the pre/post-processors.
     """
-    from sambar_artifacts.policies.lerobot import export_checkpoint
+    from sambar_artifacts.policies.lerobot import export_checkpoint, offline_overrides
 
     b = Bundle.load(bundle)
     export_checkpoint(b, out, overwrite=overwrite, device=device)
     console.print(f"[green]wrote[/] {out} ({b.policy['config']['config']['type']} policy of {b.content_id})", highlight=False, soft_wrap=True)
+    for key, (old, new, why) in offline_overrides(b.policy["config"]["config"]).items():
+        note(f"config.json {key}: {json.dumps(old)} → {json.dumps(new)} ({why})")
 
 
 @app.command("import-lerobot-checkpoint", epilog=examples(
@@ -46,12 +49,14 @@ def import_checkpoint(
     instruction: Annotated[Optional[str], typer.Option(help="The task's instruction (default: the task name).")] = None,
     allow_repeat: Annotated[bool, typer.Option(help="Learn a task already in the ledger again.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output bundle.")] = False,
+    allow_other_anchor: Annotated[bool, typer.Option(help="Import although the optimizer read another bundle or Ω file (compared by content).")] = False,
 ) -> None:
     """Turn the checkpoint of `lerobot-train --optimizer.type=sambar` into the child bundle (Ω̄ by eq. 11)."""
     from sambar_artifacts.policies.lerobot import import_training_checkpoint
 
     child, notes = import_training_checkpoint(
-        checkpoint, parent, importance, task=task, out=out, instruction=instruction, allow_repeat=allow_repeat, overwrite=overwrite
+        checkpoint, parent, importance, task=task, out=out, instruction=instruction, allow_repeat=allow_repeat, overwrite=overwrite,
+        allow_other_anchor=allow_other_anchor,
     )
     for note in notes:
         console.print(f"[yellow]note:[/] {note}", highlight=False, soft_wrap=True)

@@ -52,7 +52,7 @@ if TYPE_CHECKING:
     from ..data import DemoSet
 
 FAMILY = "lerobot"
-INSTALL_HINT = "pip install 'sambar-artifacts[lerobot]' (LeRobot 0.6.1 needs Python >= 3.12)"
+INSTALL_HINT = "in a sambar-artifacts checkout: pip install -e '.[lerobot]' (LeRobot 0.6.1 needs Python >= 3.12; docs/lerobot.md)"
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 TRAIN_CONFIG_NAME = "train_config.json"
@@ -397,6 +397,40 @@ def looks_like_checkpoint(folder: str | Path) -> bool:
         return False
 
 
+def _is_policy_config(file: Path) -> str | None:
+    """The policy type of a LeRobot ``config.json`` (a type and input/output features), else None."""
+    try:
+        cfg = json.loads(file.read_text())
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(cfg, dict) and isinstance(cfg.get("type"), str) and all(isinstance(cfg.get(k), dict) for k in ("input_features", "output_features"))
+    return cfg["type"] if ok else None
+
+
+def refuse_incomplete_checkpoint(folder: str | Path) -> None:
+    """Refuse a folder holding part of LeRobot's ``save_pretrained`` layout.
+
+    Without this, ``sambar init`` took it for a ``generic`` bundle, and the missing file only
+    showed at fisher/finetune/export ("unknown policy family 'generic'").
+
+    Raises:
+        SambarError: Naming the missing file.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    cfg_file = folder / CONFIG_NAME
+    procs = [n for n in PROCESSOR_NAMES if (folder / n).is_file()]
+    if procs and not cfg_file.is_file():
+        raise SambarError(f"{cfg_file}: missing; {folder} holds LeRobot's {procs[0]} but not the config.json that policy.save_pretrained(DIR) writes")
+    kind = _is_policy_config(cfg_file) if cfg_file.is_file() else None
+    if kind is not None and PROCESSOR_NAMES[0] not in procs:
+        raise SambarError(
+            f"{folder / PROCESSOR_NAMES[0]}: missing; {cfg_file} is a LeRobot {kind} policy config, whose processors "
+            "(normalizer statistics) preprocessor.save_pretrained(DIR) writes beside it"
+        )
+
+
 def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]:
     """``policy.config`` for a bundle made from a LeRobot folder, after checking every weight fits.
 
@@ -415,6 +449,8 @@ def checkpoint_policy_config(folder: str | Path, weights: Any) -> dict[str, Any]
     dtypes = frozen_dtypes(model, infos)
     if dtypes:
         blob["lerobot"]["frozen_dtypes"] = dtypes
+    # `sambar inspect` counts parameters as LeRobot does, without building the policy.
+    blob["lerobot"]["buffers"] = sorted(k for k, _ in model.named_buffers() if k in infos)
     return blob
 
 
@@ -430,10 +466,31 @@ def export_checkpoint(bundle: Any, out: str | Path, *, overwrite: bool = False, 
     if bundle.policy.get("family") != FAMILY:
         raise SambarError(f"{bundle.path}: policy family is {bundle.policy.get('family')!r}; only {FAMILY!r} bundles export to a LeRobot folder")
     _check_blob(bundle.policy["config"])
+    blob = dict(bundle.policy["config"])
+    blob["config"] = {**blob["config"], **{k: new for k, (_, new, _) in offline_overrides(blob["config"]).items()}}
     out = Path(out)
     with atomic_dir(out, overwrite=overwrite, what="LeRobot checkpoint folder") as tmp:
-        write_checkpoint_folder(bundle.policy["config"], tmp, bundle.state_dict(), device=device)
+        write_checkpoint_folder(blob, tmp, bundle.state_dict(), device=device)
     return out
+
+
+# What an exported folder switches off, and why: it must load and train as it is, offline.
+EXPORT_OVERRIDES = {
+    "pretrained_backbone_weights": (None, "the exported weights replace the backbone; from_pretrained would download it"),
+    "load_vlm_weights": (False, "the exported weights replace the VLM; from_pretrained would download it"),
+    "push_to_hub": (False, "lerobot-train would need --policy.repo_id; publish with `sambar push`"),
+}
+
+
+def offline_overrides(config_json: Mapping[str, Any]) -> dict[str, tuple[Any, Any, str]]:
+    """``config.json`` fields :func:`export_checkpoint` rewrites, as ``{key: (old, new, why)}``.
+
+    ``pretrained_backbone_weights`` (ACT, Diffusion) and ``load_vlm_weights`` (SmolVLA) make
+    ``from_pretrained`` download a sub-model at construction, which the exported weights then
+    replace: offline it fails. ``push_to_hub: true`` makes ``lerobot-train --policy.path=EXPORT``
+    stop at "policy.repo_id argument missing". The exported folder switches them off.
+    """
+    return {k: (config_json[k], v, why) for k, (v, why) in EXPORT_OVERRIDES.items() if k in config_json and config_json[k] != v}
 
 
 def import_training_checkpoint(
@@ -446,6 +503,7 @@ def import_training_checkpoint(
     instruction: str | None = None,
     allow_repeat: bool = False,
     overwrite: bool = False,
+    allow_other_anchor: bool = False,
 ) -> tuple[Any, list[str]]:
     """The child bundle of a ``lerobot-train --optimizer.type=sambar`` run: θ*ᵢ, Ω̄ᵢ by eq. (11), task appended.
 
@@ -455,6 +513,8 @@ def import_training_checkpoint(
         importance: Ωᵢ, the file the optimizer read.
         task, instruction: The new ledger entry.
         out: Where to save the child bundle.
+        allow_other_anchor: Import even when the optimizer read another bundle or importance
+            file than ``parent`` / ``importance`` (by content; eq. 11 then mixes anchors).
 
     Returns:
         (the saved child bundle, notes for the user).
@@ -487,16 +547,14 @@ def import_training_checkpoint(
     opt = (blob.get("train_config") or {}).get("optimizer") or {}
     if opt.get("type") != "sambar":
         raise SambarError(f"{folder}: trained with optimizer {opt.get('type')!r}, not 'sambar' (lerobot-train --optimizer.type=sambar); its bundle would claim SAMBAR")
-    if opt.get("bundle") and Path(opt["bundle"]).resolve() != Path(p.path).resolve():
-        raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, not {p.path}")
+    if not allow_other_anchor:
+        _check_anchor(folder, opt, p, Path(importance))
     try:
         omega = load_file(str(importance))
     except (OSError, RuntimeError) as exc:
         raise SambarError(f"{importance}: cannot read importance ({exc})") from None
     if set(omega) != set(p.importance):
         raise SambarError(f"{importance}: covers {len(omega)} tensors, the parent's Ω̄ {len(p.importance)}; use the Ω `sambar fisher` wrote for this bundle")
-    if opt.get("importance") and Path(opt["importance"]).resolve() != Path(importance).resolve():
-        raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, not {importance}")
     notes = []
     if blob["processor_state"] != p.policy["config"].get("processor_state"):
         notes.append(
@@ -525,6 +583,36 @@ def import_training_checkpoint(
     )
     child.save(out, overwrite=overwrite)
     return child, notes
+
+
+def _check_anchor(folder: Path, opt: Mapping[str, Any], parent: Any, importance: Path) -> None:
+    """Refuse a checkpoint whose optimizer read another bundle or Ω file, compared by content.
+
+    The plug-in records the bundle's content id and the file's sha256 in ``train_config.json``;
+    a checkpoint without them is compared through the paths it names, by content too.
+    """
+    from ..bundle import Bundle
+    from ..tensorio import sha256_file
+
+    hint = "pass the bundle and file lerobot-train read, or --allow-other-anchor to import anyway"
+    anchored = opt.get("bundle_content_id")
+    if not anchored and opt.get("bundle"):
+        at = Path(opt["bundle"])
+        if Path(parent.path).resolve() == at.resolve():
+            anchored = parent.content_id
+        elif (at / "sambar.json").is_file():
+            anchored = Bundle.load(at).content_id
+        else:
+            raise SambarError(f"{folder}: the optimizer was anchored at {opt['bundle']}, which is not here to compare with {parent.path}; {hint}")
+    if anchored and anchored != parent.content_id:
+        raise SambarError(f"{folder}: the optimizer was anchored at bundle {anchored} ({opt.get('bundle')}), {parent.path} is {parent.content_id}; {hint}")
+    read = opt.get("importance_sha256")
+    if not read and opt.get("importance") and Path(opt["importance"]).resolve() != importance.resolve():
+        if not Path(opt["importance"]).is_file():
+            raise SambarError(f"{folder}: the optimizer read importance {opt['importance']}, which is not here to compare with {importance}; {hint}")
+        read = sha256_file(Path(opt["importance"]))
+    if read and importance.is_file() and read != sha256_file(importance):
+        raise SambarError(f"{folder}: the optimizer read importance {opt.get('importance')} (sha256 {read[:12]}…), not {importance}; {hint}")
 
 
 # --------------------------------------------------------------------------- training samples
@@ -740,6 +828,6 @@ class LeRobotFamily(PolicyFamily):
 
 __all__ = [
     "FAMILY", "INSTALL_HINT", "LOSS_NAMES", "LeRobotActor", "LeRobotFamily", "LeRobotFrames", "LeRobotMissingError",
-    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "read_checkpoint_folder",
+    "build_lerobot", "check_weights", "checkpoint_policy_config", "export_checkpoint", "frozen_dtypes", "import_training_checkpoint", "looks_like_checkpoint", "lerobot_available", "lerobot_config", "offline_overrides", "read_checkpoint_folder", "refuse_incomplete_checkpoint",
     "require_lerobot", "write_checkpoint_folder",
 ]
