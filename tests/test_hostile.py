@@ -71,7 +71,8 @@ def _ckpt(tmp_path: Path) -> tuple[Path, Path]:
 
 def _init(tmp_path: Path, out: Path, *extra: str, cwd: Path = REPO, preexec=None) -> subprocess.CompletedProcess:
     ckpt, imp = _ckpt(tmp_path)
-    return _cli("init", str(ckpt), "--out", str(out), "--importance", str(imp), *extra, cwd=cwd, preexec=preexec)
+    count = () if "--tasks" in extra else ("--pretrain-tasks", "1")  # how many tasks Ω̄ averages
+    return _cli("init", str(ckpt), "--out", str(out), "--importance", str(imp), *count, *extra, cwd=cwd, preexec=preexec)
 
 
 def _drop_dac() -> None:
@@ -692,7 +693,7 @@ def test_non_finite_weights_are_refused_by_init_and_verify(tmp_path, saved_bundl
     name = sorted(sd)[0]
     sd[name] = torch.full_like(sd[name], float("nan"))
     save_file(sd, ckpt / "model.safetensors", metadata={"format": "pt"})
-    err = _one_line_error(_cli("init", str(ckpt), "--out", str(tmp_path / "b"), "--importance", str(imp)))
+    err = _one_line_error(_cli("init", str(ckpt), "--out", str(tmp_path / "b"), "--importance", str(imp), "--pretrain-tasks", "1"))
     assert "NaN or Inf" in err and name in err, err
     assert not (tmp_path / "b").exists()
     # a bundle whose weights were made non-finite (and its hashes fixed up) fails verify
