@@ -7,11 +7,13 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from rich.markup import escape
 from rich.panel import Panel
 from rich.table import Table
 
 from sambar_artifacts.atomic import output_lock
-from sambar_artifacts.bundle import Bundle, TaskCount, read_task_list
+from sambar_artifacts.bounded import read_text_limited
+from sambar_artifacts.bundle import Bundle, TaskCount, check_bundle_output, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import BundleError, HubError
 from sambar_artifacts.importance_file import load_importance
@@ -27,7 +29,7 @@ def _read_json_arg(text: str | None, option: str) -> dict:
         return {}
     p = Path(text)
     try:
-        raw = p.read_text() if p.is_file() else text
+        raw = read_text_limited(p) if p.exists() else text  # a FIFO or a device is refused, not read
         value = json_loads_bounded(raw)
     except OSError as exc:
         raise BundleError(f"{option}: cannot read {p} ({os_reason(exc)})") from None
@@ -58,8 +60,7 @@ def init(
 
 
 def _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite) -> None:
-    if (out.exists() or out.is_symlink()) and not overwrite:
-        raise BundleError(f"{out}: bundle directory already exists (pass --overwrite to replace it)")
+    check_bundle_output(out, overwrite)
     source = None
     from sambar_artifacts import hub
 
@@ -172,7 +173,7 @@ def inspect(
         head.add_row("source", f"{src['repo_id']}@{src.get('commit') or src.get('revision')}")
     head.add_row("evaluations", str(s["evaluations"]))
     head.add_row("integrity", "not verified: sizes and headers checked, hashes and values not read (run sambar verify)")
-    console.print(Panel(head, title=str(bundle), expand=False))
+    console.print(Panel(head, title=escape(str(bundle)), expand=False))
     if s["tasks"]:
         t = Table(title="task ledger")
         for col in ("#", "name", "role", "method", "instruction"):

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from . import __version__
-from .atomic import atomic_dir, atomic_write_bytes
+from .atomic import atomic_dir, atomic_write_bytes, check_replaceable, output_lock
 from .card import render_card
 from .constants import (
     CARD_NAME,
@@ -29,10 +29,11 @@ from .constants import (
     PICKLE_SUFFIXES,
     SPEC_VERSION,
 )
-from .errors import BundleError
+from .errors import BundleError, SambarError
 from .spec import (
     TOOL_NAME,
     Manifest,
+    canonical_json,
     compact_demo_ref,
     compute_content_id,
     read_manifest,
@@ -59,6 +60,7 @@ from .tensorio import (
 )
 
 ROLES = ("pretrain", "finetune")
+MAX_TASKS = 10**9  # a task count above this is damage, not a ledger (and would overflow the averages' float32)
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,25 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32)
 
 
+def _checked_weight(name: str, t: torch.Tensor) -> torch.Tensor:
+    """The tensor, or a BundleError (aborting an atomic save) for NaN or Inf values: a bundle of
+    non-finite weights is no policy (a diverged run, an overflowing merge)."""
+    if t.is_floating_point() and t.numel() and not bool(t.isfinite().all()):
+        raise BundleError(f"weights: tensor {name!r} has NaN or Inf values; refusing to write the bundle")
+    return t
+
+
+def weight_value_problems(weights: TensorSet) -> list[str]:
+    """Weight tensors holding NaN or Inf values."""
+    problems = []
+    for name in sorted(weights):
+        try:
+            _checked_weight(name, weights[name])
+        except BundleError as exc:
+            problems.append(str(exc).replace("; refusing to write the bundle", ""))
+    return problems
+
+
 def _resident(tensors: TensorSet) -> bool:
     """Whether ``tensors`` stay alive while a save runs (in memory, or mapped from files), so
     the hashers may hold on to them without a limit. A computed source (a merge) is held
@@ -204,6 +225,23 @@ def _safe_relpath(root: Path, rel: str) -> Path:
     return p
 
 
+def _dir_id(root: Path) -> tuple[int, int] | None:
+    """The identity of the directory at ``root`` now (``None`` if there is none)."""
+    try:
+        st = os.stat(root)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _inside(root: Path, p: Path) -> bool:
+    try:
+        p.resolve().relative_to(root.resolve())
+    except ValueError:
+        return False
+    return True
+
+
 def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[Path]:
     if index:
         paths = files_from_index(_safe_relpath(root, index))
@@ -216,11 +254,15 @@ def _tensor_files(root: Path, files: Sequence[str], index: str | None) -> list[P
 def _ledger_problems(data: Mapping[str, Any]) -> list[str]:
     """Contradictions between the ledger, the task count and the importance provenance."""
     problems = []
-    names = [t["name"] for t in data["tasks"]]
-    dupes = sorted({n for n in names if names.count(n) > 1})
+    from collections import Counter
+
+    dupes = sorted(n for n, k in Counter(t["name"] for t in data["tasks"]).items() if k > 1)  # O(m)
     if dupes:
         problems.append(f"task ledger: task names repeat: {dupes}")
     for role in ROLES:
+        if data["task_count"][role] > MAX_TASKS:
+            problems.append(f"task_count: {role} is {data['task_count'][role]}, more than any ledger holds (at most {MAX_TASKS})")
+            continue
         listed = sum(t["role"] == role for t in data["tasks"])
         if data["task_count"][role] < listed:
             problems.append(f"task_count: {role} is {data['task_count'][role]} but the ledger lists {listed} {role} tasks")
@@ -262,6 +304,60 @@ def _extra_files(root: Path, listed: set[str]) -> list[str]:
     return problems + extra
 
 
+def evaluation_digest(record: Mapping[str, Any]) -> str:
+    """The sha256 of an evaluation record's body (everything but its ``digest``)."""
+    body = {k: v for k, v in record.items() if k != "digest"}
+    return "sha256:" + hashlib.sha256(canonical_json(body)).hexdigest()
+
+
+def evaluation_problems(data: Mapping[str, Any]) -> list[str]:
+    """Evaluation records that do not hold what they claim: another bundle's, or changed since made."""
+    problems = []
+    for i, rec in enumerate(data.get("evaluations") or []):
+        where = f"evaluations[{i}]"
+        if "digest" not in rec:
+            continue  # recorded by a version before records were bound; the gate does not use it
+        if rec.get("content_id") != data.get("content_id"):
+            problems.append(f"{where}: evaluated {rec.get('content_id')}, not this bundle ({data.get('content_id')})")
+        else:
+            try:
+                ok = evaluation_digest(rec) == rec["digest"]
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                problems.append(f"{where}: its body does not match its digest (changed after it was recorded)")
+    return problems
+
+
+def not_a_bundle(path: Path) -> str | None:
+    """Why ``path`` is not a bundle directory (for ``--overwrite``), or ``None`` when its manifest parses."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            read_manifest(Path(path) / MANIFEST_NAME)
+        except SambarError as exc:
+            return f"no valid {MANIFEST_NAME}: {str(exc).removeprefix(str(Path(path) / MANIFEST_NAME) + ': ')}"
+    return None
+
+
+def check_bundle_output(out: str | Path, overwrite: bool, what: str = "bundle") -> None:
+    """Refuse, before any work, an output a command may not write: an existing ``out`` without
+    ``overwrite``; with it, anything but a bundle or an empty directory (never a symlink, a file,
+    the working directory or a parent of it).
+
+    Raises:
+        SambarError: Naming ``out`` and the reason.
+    """
+    out = Path(out)
+    if not (out.exists() or out.is_symlink()):
+        return
+    if not overwrite:
+        raise SambarError(f"{out}: {what} directory already exists (pass overwrite=True to replace it)")
+    check_replaceable(out, what, not_a_bundle)
+
+
 class Bundle:
     """A SAMBAR bundle: policy weights, running importance Ω̄, task count, ledger and lineage.
 
@@ -280,6 +376,7 @@ class Bundle:
         self._weights = weights
         self._importance = importance
         self.path = path
+        self._dir: tuple[int, int] | None = None  # identity of the directory loaded or saved
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -396,13 +493,27 @@ class Bundle:
             BundleError: With the file and the problem.
         """
         root = Path(path)
+        for _ in range(3):
+            before = _dir_id(root)
+            bundle = cls._load(root, check)
+            if _dir_id(root) == before:
+                bundle._dir = before
+                return bundle
+            # replaced while loading (an --overwrite renames a whole directory): load what is there now
+        raise BundleError(f"{root}: the bundle was replaced three times while loading; try again")
+
+    @classmethod
+    def _load(cls, root: Path, check: bool) -> "Bundle":
         if root.is_file():
             if root.suffix.lower() in PICKLE_SUFFIXES:
                 raise BundleError(f"{root}: is a pickle file, which is never loaded; a bundle is a directory")
             raise BundleError(f"{root}: is a file; a bundle is a directory with {MANIFEST_NAME}")
         if not root.is_dir():
             raise BundleError(f"{root}: no such bundle directory")
-        manifest = read_manifest(root / MANIFEST_NAME)
+        mpath = root / MANIFEST_NAME
+        if mpath.is_symlink() and not _inside(root, mpath):
+            raise BundleError(f"{mpath}: is a symlink to {mpath.resolve()}, outside the bundle")
+        manifest = read_manifest(mpath)
         data = manifest.data
         # Without ``check`` (verify) only the tensor files must be readable; verify() lists the rest.
         tensor_files = {f for g in ("weights", "importance") if data.get(g) for f in [data[g].get("index"), *data[g].get("files", [])] if f}
@@ -626,13 +737,13 @@ class Bundle:
         data = upgrade_manifest(copy.deepcopy(self._data))
         # Saving over the directory this bundle was read from is fine: the lazy sources keep
         # reading the old files (open handles keep the old inodes) until the swap.
-        with atomic_dir(path, overwrite=overwrite, what="bundle") as tmp:
+        with atomic_dir(path, overwrite=overwrite, what="bundle", replaceable=not_a_bundle) as tmp:
             files: list[dict[str, Any]] = []
             pending = PendingHashes()  # weights and importance hash on threads of their own
             if not data["weights"]["ref"]:
                 w = self.weights
                 entries, index = write_sharded(
-                    tmp, "model", w.infos(), w.__getitem__, max_shard_bytes, pending=pending,
+                    tmp, "model", w.infos(), lambda k: _checked_weight(k, w[k]), max_shard_bytes, pending=pending,
                     hold_source=_resident(w),
                 )
                 for e in entries:
@@ -661,18 +772,30 @@ class Bundle:
             _write_card_and_manifest(tmp, data, atomic=False)
         self._data = data
         self.path = path
+        self._dir = _dir_id(path)
         return path
 
     def record_evaluation(self, record: Mapping[str, Any]) -> None:
         """Append an evaluation record and rewrite the card and manifest in place (atomically).
 
-        Evaluations do not enter the content id, so the bundle keeps its identity.
+        Evaluations do not enter the content id, so the bundle keeps its identity. The record is
+        bound to this bundle (``content_id``) and carries the digest of its own body
+        (:func:`evaluation_digest`), which ``verify`` checks. The read-modify-write holds the
+        bundle's output lock and starts from the manifest on disk, so two records made at once
+        are both kept (a writer holding the lock for longer than 30 s is named instead).
         """
         if self.path is None:
             raise BundleError("record_evaluation: save the bundle first")
-        data = copy.deepcopy(self._data)
-        data["evaluations"].append(json.loads(json.dumps(record)))
-        _write_card_and_manifest(self.path, data, atomic=True)
+        rec = json.loads(json.dumps(record))
+        rec["content_id"] = self.content_id
+        rec.pop("digest", None)
+        rec["digest"] = evaluation_digest(rec)
+        with output_lock(self.path, wait=30.0):  # another record takes milliseconds; a training run is refused after 30 s
+            data = read_manifest(Path(self.path) / MANIFEST_NAME).data
+            if data["content_id"] != self.content_id:
+                raise BundleError(f"{self.path}: the bundle on disk is now {data['content_id']}, not the {self.content_id} evaluated; nothing recorded")
+            data["evaluations"].append(rec)
+            _write_card_and_manifest(self.path, data, atomic=True)
         self._data = data
 
     # ------------------------------------------------------------------ verification
@@ -688,6 +811,22 @@ class Bundle:
         """
         if self.path is None:
             return ["bundle is not saved; nothing to verify on disk"]
+        # What is checked is the directory at ``path``: if it was replaced (an --overwrite renames
+        # a whole directory) since the load or during the check, this bundle becomes the new one
+        # and the check starts again, so a reader never reports a mix of two good bundles.
+        for _ in range(3):
+            start = _dir_id(Path(self.path))
+            if self._dir is not None and self._dir != start:
+                fresh = Bundle.load(self.path, check=False)
+                self._data, self._weights, self._importance, self._dir = fresh._data, fresh._weights, fresh._importance, fresh._dir
+                continue
+            problems = self._verify()
+            if _dir_id(Path(self.path)) == start:
+                return problems
+            self._dir = (-1, -1)  # replaced during the check
+        return [f"{self.path}: the bundle was replaced three times while verifying; try again"]
+
+    def _verify(self) -> list[str]:
         root = self.path
         data = self._data
         problems = [f"{MANIFEST_NAME}: schema {p}" for p in schema_errors(data)]
@@ -735,6 +874,8 @@ class Bundle:
             if group == "weights":
                 winfo = lazy.infos()
                 problems += _count_problems(data, winfo)
+                if files_ok:
+                    problems += weight_value_problems(lazy)
             else:
                 try:
                     problems += check_importance_values(lazy)
@@ -745,6 +886,7 @@ class Bundle:
         if not data["weights"]["files"] and not data["weights"]["ref"]:
             problems.append(f"{MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
         problems += self._ledger_problems()
+        problems += evaluation_problems(data)
         if files_ok:
             cid = compute_content_id(data)
             if cid != data["content_id"]:
@@ -802,16 +944,18 @@ def read_task_list(path: str | Path, default_role: str = "pretrain") -> list[dic
     """
     import yaml
 
+    from .bounded import json_loads_bounded, read_text_limited, yaml_loads_bounded
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-        raw = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        text = read_text_limited(path)
+        raw = json_loads_bounded(text) if path.suffix == ".json" else yaml_loads_bounded(text)
     except FileNotFoundError:
         raise BundleError(f"{path}: no such task list") from None
     except OSError as exc:
         raise BundleError(f"{path}: cannot read the task list ({os_reason(exc)})") from None
-    except RecursionError:
-        raise BundleError(f"{path}: task list is nested too deeply") from None
+    except UnicodeDecodeError:
+        raise BundleError(f"{path}: task list is not UTF-8 text") from None
     except (ValueError, yaml.YAMLError) as exc:
         raise BundleError(f"{path}: task list is not valid JSON/YAML ({str(exc).splitlines()[0]})") from None
     if isinstance(raw, dict):

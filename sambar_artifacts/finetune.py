@@ -17,7 +17,7 @@ import torch
 
 from . import hardware
 from .atomic import locks_output
-from .bundle import Bundle, TaskCount, task_entry
+from .bundle import Bundle, TaskCount, check_bundle_output, task_entry
 from .data import DemoSet
 from .errors import SambarError
 from .importance import accumulate_importance
@@ -174,7 +174,8 @@ def fisher(
     torch.manual_seed(config.seed)  # policies whose loss samples (flow-matching noise, ACT's latent): Ω is reproducible
     data = family.batches(model, demo_set, device=device)
     omega = hardware.to_cpu(task_importance(family, model, data, config, progress))
-    return omega, {**provenance(family, config), "task_count": 1, "demos": demo_set.reference()}
+    # The demo set is named by its sha256, never by where it lies here: provenance is content
+    return omega, {**provenance(family, config), "task_count": 1, "demos": {**demo_set.reference(), "ref": None}}
 
 
 def check_pretrain(family_name: str, config: TrainConfig, *, trust_remote_code: bool = False) -> PolicyFamily:
@@ -211,8 +212,7 @@ def pretrain(
     silently dropped.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
+    check_bundle_output(out, overwrite)
     family = check_pretrain(family_name, config, trust_remote_code=trust_remote_code)
     if tasks is not None:
         demos = demos.subset(list(tasks))  # raises DemoError naming the tasks the set lacks

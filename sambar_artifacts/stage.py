@@ -25,7 +25,7 @@ from torch import nn
 
 from . import hardware
 from .atomic import locks_output, output_lock
-from .bundle import Bundle, TaskCount, task_entry
+from .bundle import Bundle, TaskCount, check_bundle_output, task_entry
 from .data import DemoSet, load_demos
 from .errors import DemoError, SambarError, TrainingError
 from .estimators import estimator_of
@@ -178,8 +178,7 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
     m = get_method(r.method, **dict(r.method_params))  # unknown name → "did you mean"; bad values → their range
     if r.strategy == "none":
         hardware.resolve_device(r.config.device)  # --device cuda without CUDA fails here, not after loading
-    if r.out.exists() and not r.overwrite:
-        raise SambarError(f"{r.out}: bundle directory already exists (pass overwrite=True to replace it)")
+    check_bundle_output(r.out, r.overwrite)
     ckpt = checkpoint_path(r.out)
     step = checkpoint_step(ckpt)
     if r.resume and step is None:
@@ -318,6 +317,14 @@ def run_stage(p: PreparedStage, progress: ProgressFn | None = None) -> Bundle | 
         layout.close()
 
 
+def _stored_like(parent: Bundle, weights: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The trained weights in the parent's storage dtypes (a bfloat16 bundle stays bfloat16;
+    training itself runs in the model's dtype)."""
+    infos = parent.weights.infos()
+    return {k: v.to(infos[k].torch_dtype) if k in infos and v.is_floating_point() and infos[k].torch_dtype != v.dtype else v
+            for k, v in weights.items()}
+
+
 def close_stage(
     parent: Bundle,
     *,
@@ -371,6 +378,7 @@ def close_stage(
             if model is None:
                 raise TrainingError("close_stage: pass the trained model or its weights")
             weights = layout.full_state(model)
+        weights = _stored_like(parent, weights) if weights else weights
         prov = {**provenance, "update_rule": method.statistics_rule, **layout.record()} if importance is not None and provenance is not None else None
 
         def write() -> Bundle:
@@ -442,8 +450,7 @@ def import_lerobot_checkpoint(
         folder = folder / "pretrained_model"
     p = parent if isinstance(parent, Bundle) else Bundle.load(parent)
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SambarError(f"{out}: bundle directory already exists (pass overwrite=True to replace it)")
+    check_bundle_output(out, overwrite)
     if p.policy.get("family") != FAMILY or p.importance is None:
         raise SambarError(f"{p.path}: the parent must be a {FAMILY!r} bundle with importance Ω̄")
     if task in {t["name"] for t in p.tasks} and not allow_repeat:
