@@ -662,9 +662,10 @@ def test_damaged_checkpoint_under_resume_is_one_error(killed_run, tmp_path, dama
 def test_weight_decay_nan_and_negative_grad_clip_are_refused():
     from sambar_artifacts.errors import TrainingError
 
-    for kwargs, needle in (({"weight_decay": float("nan")}, "--weight-decay"), ({"weight_decay": -1.0}, "--weight-decay"),
-                           ({"grad_clip": -1.0}, "--grad-clip"), ({"grad_clip": float("inf")}, "--grad-clip"),
-                           ({"lr": float("inf")}, "--lr")):
+    # The library names its Python arguments; the CLI says them as flags (issue 25).
+    for kwargs, needle in (({"weight_decay": float("nan")}, "weight_decay"), ({"weight_decay": -1.0}, "weight_decay"),
+                           ({"grad_clip": -1.0}, "grad_clip"), ({"grad_clip": float("inf")}, "grad_clip"),
+                           ({"lr": float("inf")}, "lr")):
         with pytest.raises(TrainingError, match=needle):
             TrainConfig(**kwargs)
     r = runner.invoke(app, ["finetune", "x", "--data", "y", "--task", "t", "--out", "o", "--weight-decay", "nan"])
