@@ -306,7 +306,9 @@ def _plot(res: dict[str, Any], path: Path) -> None:
     for i, method in enumerate(methods):
         vals = [100 * res["arms"][a].get(method, {}).get("weighted_avg_sr", {}).get("mean", float("nan")) for a in arms]
         errs = [100 * (res["arms"][a].get(method, {}).get("weighted_avg_sr", {}).get("ci") or 0.0) for a in arms]
-        ax.bar([j + i * width for j in range(len(arms))], vals, width, yerr=errs, capsize=2, label=method)
+        # Clipped to the feasible 0..100 % (a t interval over 2-3 runs can exceed it).
+        yerr = [[min(e, v) for v, e in zip(vals, errs)], [min(e, 100 - v) for v, e in zip(vals, errs)]]
+        ax.bar([j + i * width for j in range(len(arms))], vals, width, yerr=yerr, capsize=2, label=method)
     ax.set_xticks([j + width * 1.5 for j in range(len(arms))], [a.replace("/", "\n") for a in arms], fontsize=8)
     ax.set_ylabel("Weighted Avg SR (%)")
     ax.set_ylim(0, 105)
