@@ -318,11 +318,23 @@ def run_stage(p: PreparedStage, progress: ProgressFn | None = None) -> Bundle | 
 
 
 def _stored_like(parent: Bundle, weights: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The trained weights in the parent's storage dtypes (a bfloat16 bundle stays bfloat16;
-    training itself runs in the model's dtype)."""
+    """The weights in the parent's storage dtypes wherever that loses no bit.
+
+    Frozen weights and buffers of a bfloat16 bundle stay bfloat16, bit for bit; a trained entry
+    that the parent's dtype cannot hold exactly stays in the dtype it trained in (float32), since
+    rounding it to bfloat16 would erase a stage's updates (a step at lr 1e-5 is below bf16's
+    resolution). The child's manifest says each tensor's dtype.
+    """
     infos = parent.weights.infos()
-    return {k: v.to(infos[k].torch_dtype) if k in infos and v.is_floating_point() and infos[k].torch_dtype != v.dtype else v
-            for k, v in weights.items()}
+    out = {}
+    for k, v in weights.items():
+        want = infos[k].torch_dtype if k in infos else v.dtype
+        if v.is_floating_point() and want != v.dtype:
+            narrow = v.to(want)
+            if torch.equal(narrow.to(v.dtype), v):
+                v = narrow
+        out[k] = v
+    return out
 
 
 def close_stage(

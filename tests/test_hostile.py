@@ -819,7 +819,13 @@ def test_finetune_keeps_the_parents_storage_dtype(tmp_path):
     demos = synthetic_demos({"push-v3": "push the puck"}, episodes=1, length=6)
     child = finetune(tmp_path / "half", demos, task="push-v3", method="sambar",
                      config=TrainConfig(steps=2, batch_size=4, fisher_batches=1), out=tmp_path / "child")
-    assert {child.weights.info(k).dtype for k in child.weights} == {"BF16"}  # stored as float32 before
+    trained = set(child.importance)
+    frozen = set(child.weights) - trained  # the normalization buffers
+    assert frozen and {child.weights.info(k).dtype for k in frozen} == {"BF16"}  # stored as float32 before
+    assert all(torch.equal(child.weights[k], half.weights[k]) for k in frozen)
+    # Trained entries keep the bits they trained to: bf16 would round a stage's updates away.
+    assert {child.weights.info(k).dtype for k in trained} == {"F32"}
+    assert any(not torch.equal(child.weights[k].to(torch.bfloat16).float(), child.weights[k]) for k in trained)
     assert Bundle.load(tmp_path / "child").verify() == []
 
 
