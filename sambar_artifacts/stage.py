@@ -317,21 +317,20 @@ def run_stage(p: PreparedStage, progress: ProgressFn | None = None) -> Bundle | 
         layout.close()
 
 
-def _stored_like(parent: Bundle, weights: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The weights in the parent's storage dtypes wherever that loses no bit.
+def _stored_like(parent: Bundle, weights: Mapping[str, torch.Tensor], trained: set[str]) -> dict[str, torch.Tensor]:
+    """The weights that did not train in the parent's storage dtypes, wherever that loses no bit.
 
-    Frozen weights and buffers of a bfloat16 bundle stay bfloat16, bit for bit; a trained entry
-    that the parent's dtype cannot hold exactly stays in the dtype it trained in (float32), since
-    rounding it to bfloat16 would erase a stage's updates (a step at lr 1e-5 is below bf16's
-    resolution). The child's manifest says each tensor's dtype.
+    Frozen weights and buffers of a bfloat16 bundle stay bfloat16, bit for bit. Trained entries
+    stay in the dtype they trained in (float32): rounding them to bfloat16 would erase a stage's
+    updates (a step at lr 1e-5 is below bf16's resolution). The child's manifest says each dtype.
     """
     infos = parent.weights.infos()
     out = {}
     for k, v in weights.items():
         want = infos[k].torch_dtype if k in infos else v.dtype
-        if v.is_floating_point() and want != v.dtype:
+        if k not in trained and v.is_floating_point() and want != v.dtype:
             narrow = v.to(want)
-            if torch.equal(narrow.to(v.dtype), v):
+            if torch.equal(narrow.to(v.dtype), v):  # a frozen entry that moved (a merged adapter) keeps its bits
                 v = narrow
         out[k] = v
     return out
@@ -390,7 +389,8 @@ def close_stage(
             if model is None:
                 raise TrainingError("close_stage: pass the trained model or its weights")
             weights = layout.full_state(model)
-        weights = _stored_like(parent, weights) if weights else weights
+        trained = {k for k, p in model.named_parameters() if p.requires_grad} if model is not None else set(task_importance or {})
+        weights = _stored_like(parent, weights, trained)
         prov = {**provenance, "update_rule": method.statistics_rule, **layout.record()} if importance is not None and provenance is not None else None
 
         def write() -> Bundle:
