@@ -22,7 +22,8 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 def _cpu() -> tuple[str, list[str]]:
     try:
-        text = open("/proc/cpuinfo", encoding="utf-8", errors="replace").read(1 << 20)
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            text = fh.read(1 << 20)
     except OSError:
         return platform.processor() or platform.machine(), []
     model = re.search(r"^model name\s*:\s*(.+)$", text, re.M)
