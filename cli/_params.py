@@ -78,12 +78,17 @@ def method_options(sources: Callable[[], Mapping[str, Mapping[str, Param]]], tar
             kwargs[target] = given
             return fn(*args, **kwargs)
 
-        params = sorted([*kept, *extra], key=lambda p: p.kind)
-        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
-        wrapper.__annotations__ = {p.name: p.annotation for p in params}
-        return wrapper
+        return _with_parameters(wrapper, sig, [*kept, *extra])
 
     return deco
+
+
+def _with_parameters(wrapper: Callable, sig: inspect.Signature, params: list[inspect.Parameter]) -> Callable:
+    """``wrapper`` showing ``params`` to typer (its signature and annotations), keyword kinds last."""
+    params = sorted(params, key=lambda p: p.kind)
+    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {p.name: p.annotation for p in params}
+    return wrapper
 
 
 def config_options(config_cls: type, target: str = "train", only: tuple[str, ...] | None = None, panel: str = "Training") -> Callable:
@@ -112,10 +117,7 @@ def config_options(config_cls: type, target: str = "train", only: tuple[str, ...
             kwargs[target] = config_cls(**{name: kwargs.pop(name) for name in fields})
             return fn(*args, **kwargs)
 
-        params = sorted([*kept, *extra], key=lambda p: p.kind)
-        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
-        wrapper.__annotations__ = {p.name: p.annotation for p in params}
-        return wrapper
+        return _with_parameters(wrapper, sig, [*kept, *extra])
 
     return deco
 
