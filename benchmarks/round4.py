@@ -139,7 +139,13 @@ class Narrow:
 
     # ------------------------------------------------------------------ tables
     def rows(self) -> list[dict[str, Any]]:
-        return [json.loads(x) for x in self.rows_path.read_text().splitlines() if x.strip()]
+        """One row per key (two processes may both have evaluated a stage; runs are deterministic)."""
+        rows: dict[str, dict[str, Any]] = {}
+        for x in self.rows_path.read_text().splitlines():
+            if x.strip():
+                r = json.loads(x)
+                rows.setdefault(r["key"], r)
+        return list(rows.values())
 
     def table(self) -> None:
         rows = self.rows()
