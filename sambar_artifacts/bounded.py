@@ -121,10 +121,15 @@ def json_loads_bounded(text: str | bytes, max_depth: int = MAX_JSON_DEPTH) -> An
         value = json.loads(text)
     except RecursionError:
         raise ValueError(f"JSON nested deeper than {max_depth} levels") from None
+    return _within_depth(value, max_depth, "JSON")
+
+
+def _within_depth(value: Any, max_depth: int, what: str) -> Any:
+    """``value`` if it nests at most ``max_depth`` levels, else one ValueError naming ``what``."""
     try:
         check_depth(value, max_depth)
     except ValueError:
-        raise ValueError(f"JSON nested deeper than {max_depth} levels") from None
+        raise ValueError(f"{what} nested deeper than {max_depth} levels") from None
     return value
 
 
@@ -151,8 +156,4 @@ def yaml_loads_bounded(text: str, max_depth: int = MAX_JSON_DEPTH) -> Any:
         value = yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
     except RecursionError:
         raise ValueError(f"YAML nested deeper than {max_depth} levels") from None
-    try:
-        check_depth(value, max_depth)
-    except ValueError:
-        raise ValueError(f"YAML nested deeper than {max_depth} levels") from None
-    return value
+    return _within_depth(value, max_depth, "YAML")
