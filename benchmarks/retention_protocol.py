@@ -60,6 +60,9 @@ SETTINGS: dict[str, tuple[str, dict[str, Any], dict[str, Any]]] = {
     "cotrain": ("cotrain", {}, {}),
     "srw": ("srw", {}, {}),  # Simple Recipe Works (issue 24 item 3): its declared defaults
     "sambar-post": ("sambar-post", {"rho": 0.2}, {}),
+    # amendment 5 (iii): the increasing-ρ variant, tuned on A (fifth note)
+    "sambar-ramp rho_max=0.2": ("sambar-ramp", {"rho": 0.02, "rho_max": 0.2}, {}),
+    "sambar-ramp rho_max=1": ("sambar-ramp", {"rho": 0.02, "rho_max": 1.0}, {}),
     "sambar-xf rho=0.02": ("sambar-xf", {"rho": 0.02}, {}),
     "sambar-xf rho=0.2": ("sambar-xf", {"rho": 0.2}, {}),
     "sambar-xf rho=1": ("sambar-xf", {"rho": 1.0}, {}),

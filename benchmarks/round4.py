@@ -338,6 +338,7 @@ import shutil  # noqa: E402
 
 import retention_protocol as rp  # noqa: E402  (benchmarks/ is on the path when run as a script)
 
+RAMP_LABELS = ("sambar-ramp rho_max=0.2", "sambar-ramp rho_max=1")  # the grid of amendment 5 (iii), fifth note
 SEQ_QUALIFY, SEQ_SFT_MIN = 6, 0.8  # D and E: 3 tasks each; sft must reach 80 % on validation
 SEQ_DOCS = DOCS
 
@@ -365,7 +366,7 @@ class Sequences(rp.Protocol):
         # seed: bit-identical under determinism), so it is copied, not retrained.
         first = self.root / "screen" / sequence[0] / "runs" / "screen" / "sft" / "seed0" / f"1-{sequence[0]}"
         out = self.root / "runs" / seq_name / "sft" / "seed0" / f"1-{sequence[0]}"
-        if label == "sft" and seed == 0 and seq_name != "screen" and first.exists() and not out.exists():
+        if label == "sft" and seed == 0 and seq_name != "screen" and kw.get("root") is None and first.exists() and not out.exists():
             out.parent.mkdir(parents=True, exist_ok=True)
             shutil.copytree(first, out)
         return super().train(label, seq_name, sequence, seed, **kw)
@@ -375,6 +376,11 @@ class Sequences(rp.Protocol):
         if not path.exists():
             raise SystemExit(f"{path}: run the screen step first")
         return json.loads(path.read_text())
+
+    def sequences(self) -> dict[str, list[str]]:
+        # round 3's tuning sequence A joins the family's own D, E (and B, C): the variants tune on it (fifth note)
+        r3 = json.loads((DOCS.parent / "protocol" / "sequences.json").read_text())["sequences"]
+        return {"A": r3["A"], **self.draw_record()["sequences"]}
 
     def candidates(self) -> list[str]:
         r3 = json.loads((DOCS.parent / "protocol" / "sequences.json").read_text())
@@ -595,7 +601,7 @@ def _plot_seq_summary(res: dict[str, Any], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("step", choices=["narrow", "table", "mechanism", "screen", "seq", "seq-table", "seq-mechanism", "seq-summary"])
+    ap.add_argument("step", choices=["narrow", "table", "mechanism", "screen", "seq", "seq-table", "seq-mechanism", "seq-summary", "ramp"])
     ap.add_argument("--family", default="mlp-flow", help="screen / seq / seq-table: the family (phase 2)")
     ap.add_argument("--shard", default="0/1", help="screen: i/n, this process screens every n-th candidate")
     ap.add_argument("--sequences", default="D,E", help="seq: report sequences")
@@ -609,9 +615,12 @@ def main(argv: list[str] | None = None) -> None:
     if a.step == "seq-summary":
         seq_summary()
         return
-    if a.step in ("screen", "seq", "seq-table", "seq-mechanism"):
+    if a.step in ("screen", "seq", "seq-table", "seq-mechanism", "ramp"):
         sq = Sequences(a.family, a.root)
-        if a.step == "screen":
+        if a.step == "ramp":  # (iii), fifth note: tune ρ_max on A, then report the selected setting on D, E
+            sq.tune(["sambar", *RAMP_LABELS])
+            sq.report([sq.select()], a.sequences.split(","), [int(r) for r in a.runs.split(",")])
+        elif a.step == "screen":
             i, k = (int(x) for x in a.shard.split("/"))
             sq.screen(i, k)
         elif a.step == "seq":

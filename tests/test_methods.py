@@ -243,3 +243,53 @@ def test_a_method_parameter_taking_a_training_flag_is_refused_at_registration():
     method_flags = {p.flag_for(n) for name in METHODS.names() for n, p in METHODS.get(name).params().items()}
     stage_flags = {o for p in cmd.params for o in p.opts if o.startswith("--")} - method_flags
     assert stage_flags <= set(reserved_flags()), stage_flags - set(reserved_flags())
+
+
+def _ramp_run(method: Method, steps: int, split: int | None = None) -> tuple[list[float], dict[str, torch.Tensor]]:
+    """Train the tiny model ``steps`` steps under ``method`` (configured for a stage of ``steps``); ρ after
+    every step. With ``split``, the method is rebuilt from its saved state after ``split`` steps (a resume)."""
+    from sambar_artifacts.finetune import TrainConfig
+
+    model = _tiny()
+    prior, task = _importance(model, 10.0), _importance(model, 0.1, seed=3)
+    anchor = {k: p.detach().clone() for k, p in model.named_parameters()}
+    method.configure(TrainConfig(steps=steps))
+    method.start(model, anchor, prior, task)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    rhos = []
+    for i in range(steps):
+        if split is not None and i == split:
+            tensors, scalars = method.state_tensors(), method.state_scalars()
+            fresh = type(method)(**method.hyperparameters())
+            fresh.configure(TrainConfig(steps=steps))
+            fresh.start(model, anchor, prior, task)
+            fresh.load_state(tensors, scalars)
+            method = fresh
+        opt.zero_grad()
+        _loss(model, _batch(i)).backward()
+        method.augment_gradients()
+        opt.step()
+        method.after_step()
+        rhos.append(method.metrics().get("rho", method.rho))
+    return rhos, {k: p.detach().clone() for k, p in model.named_parameters()}
+
+
+def test_sambar_ramp_raises_rho_at_checks_while_the_violation_does_not_fall_and_caps_it():
+    rhos, _ = _ramp_run(get_method("sambar-ramp", rho=0.02, rho_max=0.1), steps=40)
+    # ρ changes only at the checks (every 4th step of 40) and only upward, by 1.5, up to ρ_max
+    changes = [i + 1 for i in range(1, 40) if rhos[i] != rhos[i - 1]]
+    assert changes and all(step % 4 == 0 for step in changes)
+    assert all(b in (min(0.1, 1.5 * a), a) for a, b in zip(rhos, rhos[1:]))
+    assert rhos[-1] == pytest.approx(0.1) and rhos[0] == 0.02
+    with pytest.raises(ParameterError, match=r"sambar-ramp: rho_max \(0.01\) must be >= rho \(0.02\)"):
+        get_method("sambar-ramp", rho_max=0.01)
+
+
+def test_sambar_ramp_capped_at_rho_is_algorithm_1_bit_for_bit_and_resumes_bit_identically():
+    _, capped = _ramp_run(get_method("sambar-ramp", rho=0.05, rho_max=0.05), steps=30)
+    _, plain = _ramp_run(get_method("sambar", rho=0.05), steps=30)
+    assert all(torch.equal(capped[k], plain[k]) for k in plain)
+    rhos, whole = _ramp_run(get_method("sambar-ramp", rho_max=5.0), steps=30)
+    rhos_split, resumed = _ramp_run(get_method("sambar-ramp", rho_max=5.0), steps=30, split=17)
+    assert rhos_split == rhos and rhos[-1] > rhos[0]
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)

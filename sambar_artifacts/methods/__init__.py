@@ -16,7 +16,7 @@ from .base import COUNT_WEIGHTED_MEAN, CoTrain, Method, SFT
 from .lora import LoRA
 from .penalties import EWC, L2
 from .retain import Retain
-from .sambar import SambarExpected, SambarMethod, SambarNorm, SambarNormPost, SambarPost, SambarUniform
+from .sambar import SambarExpected, SambarMethod, SambarNorm, SambarNormPost, SambarPost, SambarRamp, SambarUniform
 from .srw import SimpleRecipe
 
 # `sambar finetune`'s own flags besides the training ones: a method parameter may not take one.
@@ -51,7 +51,7 @@ def check_method_params(name: str, cls: Any) -> None:
 
 
 METHODS: Registry[type[Method]] = Registry("method", METHOD_ENTRY_POINT_GROUP, validate=check_method_params)
-for _cls in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain, SambarExpected, SimpleRecipe):
+for _cls in (SFT, L2, EWC, SambarUniform, SambarMethod, SambarNorm, SambarPost, SambarNormPost, LoRA, Retain, CoTrain, SambarExpected, SimpleRecipe, SambarRamp):
     METHODS.register()(_cls)
 
 

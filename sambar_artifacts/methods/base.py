@@ -60,6 +60,8 @@ class Method:
     statistics_rule: ClassVar[str] = COUNT_WEIGHTED_MEAN
     # An importance estimator the method requires (sambar_artifacts.estimators), or None: the stage's.
     estimator: ClassVar[str | None] = None
+    # True where a decision reads every parameter (so an FSDP rank, which holds shards, cannot make it).
+    whole_parameters: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         check_declared(self)

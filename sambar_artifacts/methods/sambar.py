@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from ..errors import TrainingError
+from ..errors import ParameterError, TrainingError
 from ..params import param
 from .base import Method, Tensors
 
@@ -13,6 +13,7 @@ if TYPE_CHECKING:
     import torch
 
     from ..sambar import Sambar
+    from ..training.config import TrainConfig
 
 
 @dataclass
@@ -143,3 +144,61 @@ class SambarExpected(SambarMethod):
     name: ClassVar[str] = "sambar-xf"
     description: ClassVar[str] = "variant: Algorithm 1 with the expected Fisher (actions sampled from the policy) as importance"
     estimator: ClassVar[str | None] = "expected"
+
+
+@dataclass
+class SambarRamp(SambarMethod):
+    """Variant: Algorithm 1 with an increasing ρ, the method of multipliers' textbook remedy when
+    the violation does not fall (docs/protocol.md amendment 5 (iii)).
+
+    Round 4 measured ‖θ − z‖ and ‖u‖ rising through every stage at ρ 0.02: the constraint is never
+    enforced within the stage. Every ``steps / checks`` steps the violation is compared with its
+    value at the previous check (0 at the stage start); where it has not fallen, ρ ←
+    min(ρ_max, growth · ρ). The new ρ is both the penalty and the dual step from the next step on;
+    each stage starts again at ``rho`` (a fresh state, as Algorithm 1's u).
+    """
+
+    name: ClassVar[str] = "sambar-ramp"
+    description: ClassVar[str] = "variant: Algorithm 1 with ρ ← min(ρ_max, growth·ρ) at each of `checks` even points of the stage where ‖θ − z‖ has not fallen"
+    # The decision reads the violation over all parameters, which an FSDP rank does not hold.
+    whole_parameters: ClassVar[bool] = True
+    rho_max: float = param(1.0, "the largest ρ the ramp reaches (≥ rho)", gt=0)
+    growth: float = param(1.5, "factor ρ grows by at a check where ‖θ − z‖ has not fallen", gt=1)
+    checks: int = param(10, "checks per stage, evenly spaced", ge=1)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rho_max < self.rho:
+            raise ParameterError(f"sambar-ramp: rho_max ({self.rho_max}) must be >= rho ({self.rho})")
+        self._every: int | None = None
+        self._last = 0.0
+
+    def configure(self, config: "TrainConfig") -> "TrainConfig":
+        self._every = max(1, config.steps // self.checks)
+        return config
+
+    def start(self, model, anchor, prior_importance, task_importance) -> None:
+        if self._every is None:
+            raise TrainingError("sambar-ramp: configure(config) must be called before start (the checks are tenths of the stage)")
+        super().start(model, anchor, prior_importance, task_importance)
+        self._last = 0.0
+
+    def after_step(self) -> None:
+        super().after_step()
+        s = self._sambar
+        if s.steps % self._every == 0:
+            v = s.metrics()["violation"]
+            if v >= self._last:
+                s.rho = min(self.rho_max, self.growth * s.rho)
+            self._last = v
+
+    def metrics(self) -> dict[str, float]:
+        return {**super().metrics(), "rho": self._sambar.rho}
+
+    def state_scalars(self) -> dict[str, Any]:
+        return {**super().state_scalars(), "ramp_last": self._last}
+
+    def load_state(self, tensors, scalars) -> None:
+        scalars = dict(scalars)
+        self._last = float(scalars.pop("ramp_last"))
+        super().load_state(tensors, scalars)
