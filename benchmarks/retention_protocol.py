@@ -318,8 +318,10 @@ class Protocol:
                 "new": {t: rec["per_task"][t]["sr"] for t in seq}, "weighted_avg_sr": rec["metrics"]["weighted_avg_sr"]["mean"],
                 "per_task": {t: v["sr"] for t, v in rec["per_task"].items()}, "seconds": round(seconds, 1)}
 
-    def table(self, runs: list[int] | None = None, name: str = "report") -> None:
-        rows = [r for r in self._rows("report.jsonl") if runs is None or r["run"] in runs]
+    def table(self, runs: list[int] | None = None, name: str = "report", rows_name: str = "report.jsonl", reference: str = "sambar") -> None:
+        """Per sequence: every label's table and ``reference`` minus each other label, paired by run.
+        The tasks are those every row was evaluated on (the report's: MT10 + the sequence)."""
+        rows = [r for r in self._rows(rows_name) if runs is None or r["run"] in runs]
         out_md, out_json = [], {}
         for seq_name in sorted({r["sequence_name"] for r in rows}):
             rs = [r for r in rows if r["sequence_name"] == seq_name]
@@ -335,9 +337,9 @@ class Protocol:
                     "weighted_avg_sr": mean_ci([by_run[k]["weighted_avg_sr"] for k in sorted(by_run)]).as_dict(),
                     "per_seed": {t: {str(k): by_run[k]["per_task"][t] for k in sorted(by_run)} for t in by_run[next(iter(by_run))]["per_task"]},
                 }
-            tasks = [*PRETRAIN_TASKS, *seq]
-            complete = {m: v for m, v in table.items() if len(v["runs"]) == len(table.get("sambar", v)["runs"])}
-            paired = paired_differences({m: v for m, v in complete.items() if m != "pretrained"}, tasks, reference="sambar") if "sambar" in complete else None
+            tasks = list(rs[0]["per_task"])
+            complete = {m: v for m, v in table.items() if len(v["runs"]) == len(table.get(reference, v)["runs"])}
+            paired = paired_differences({m: v for m, v in complete.items() if m != "pretrained"}, tasks, reference=reference) if reference in complete else None
             out_json[seq_name] = {"sequence": seq, "table": table, "paired": paired}
             n = max(len(v["runs"]) for v in table.values())
             out_md += [f"### Sequence {seq_name}: {' → '.join(seq)}", "",
@@ -349,8 +351,8 @@ class Protocol:
                 cells = [label, str(len(v["runs"])), _fmt(v["pretrain_sr"]), *[_fmt(v["tasks"][t]) for t in seq], _fmt(v["weighted_avg_sr"])]
                 out_md.append("| " + " | ".join(cells) + " |")
             if paired:
-                out_md += ["", "Weighted Avg SR, `sambar` minus each method, paired by run (points, mean ± 95% CI):", "",
-                           "| sambar − … | difference | per run |", "| --- | ---: | --- |"]
+                out_md += ["", f"Weighted Avg SR, `{reference}` minus each method, paired by run (points, mean ± 95% CI):", "",
+                           f"| {reference} − … | difference | per run |", "| --- | ---: | --- |"]
                 for m, d in paired["differences"].items():
                     out_md.append(f"| {m} | {100 * d['mean']:+.1f} ± {100 * d['ci']:.1f} | {', '.join(f'{100 * x:+.1f}' for x in d['per_run'])} |")
             out_md.append("")

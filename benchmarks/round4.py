@@ -499,6 +499,172 @@ class Sequences(rp.Protocol):
             print(name, [(s["task"], f"{s['mass_ratio']:.3g}", f"{s['curve']['violation'][-1]:.3g}", f"{s['curve']['u_norm'][-1]:.3g}") for s in a["stages"]])
 
 
+class Narrow30(Sequences):
+    """Amendment 5 (ii), fifth note: the paper's narrow regime with m = 30 pretraining tasks and one new task."""
+
+    def __init__(self, family: str, root: Path):
+        super().__init__(family, root)
+        self.n30 = root / "narrow30" / family
+
+    def tasks30(self) -> list[str]:
+        return json.loads((DOCS.parent / "protocol" / "regime-tasks.json").read_text())["pretrain_tasks"]
+
+    def pretrained30(self) -> Bundle:
+        path = self.n30 / "pretrained"
+        if not path.exists():
+            tasks = self.tasks30()
+            cfg = dataclasses.replace(rp.PRE_CFG, steps=rp.REGIME_STEPS_PER_TASK * len(tasks))
+            t0 = time.perf_counter()
+            pretrain(concat_demos([self.demos(t) for t in tasks]), out=path, family_name=self.family, config=cfg)
+            log(f"{self.family}: pretrained on {len(tasks)} tasks ({cfg.steps} steps) in {time.perf_counter() - t0:.0f} s")
+        return Bundle.load(path)
+
+    def new_task(self) -> str:
+        """The first phase-2 qualifier outside the 30 that the m = 30 policy does not solve (cached, recorded)."""
+        path = self.n30 / "new-task.json"
+        if path.exists():
+            return json.loads(path.read_text())["task"]
+        tasks30, walk = set(self.tasks30()), []
+        for row in json.loads((self.docs / "sequences.json").read_text())["screened"]:
+            if row["verdict"] != "qualifies" or row["task"] in tasks30:
+                continue
+            rec = self.evaluate(self.pretrained30(), self.n30 / "screen" / row["task"], [row["task"]], [rp.SCREEN_SEED], rp.SCREEN_EPISODES, [row["task"]])
+            sr = rec["per_task"][row["task"]]["sr"]
+            walk.append({"task": row["task"], "pretrained30_sr_seed100": sr})
+            if sr <= rp.SOLVED_MAX:
+                record = {"rule": "docs/protocol.md amendment 5, fifth note (ii)", "family": self.family, "walk": walk, "task": row["task"]}
+                path.write_text(json.dumps(record, indent=2))
+                shutil.copyfile(path, self.docs / "narrow30-task.json")
+                return row["task"]
+        raise SystemExit(f"{self.family}: no phase-2 qualifier outside the 30 tasks is left unsolved by the m = 30 policy ({walk})")
+
+    def run(self, labels: list[str], runs: list[int]) -> None:
+        pre, tasks30, task = self.pretrained30(), self.tasks30(), self.new_task()
+        tasks = [*tasks30, task]
+        done = {(r["label"], r["run"]) for r in self._rows("narrow30.jsonl")}
+        for run in runs:
+            for label in ["pretrained", *labels]:
+                if (label, run) in done:
+                    continue
+                t0 = time.perf_counter()
+                if label == "pretrained":
+                    bundle, where = pre, self.n30 / "runs" / "pretrained" / f"seed{run}"
+                else:
+                    (path,) = self.train(label, "N30", [task], run, pretrained=pre, pretrain_tasks=tasks30, root=self.n30)
+                    bundle, where = Bundle.load(path), path.parent / "report"
+                rec = self.evaluate(bundle, where, tasks, [run], rp.REPORT_EPISODES, [task])
+                row = {**self._report_row("N30", label, run, [task], rec, time.perf_counter() - t0), "m": len(tasks30), "machine": machine.record()}
+                self._append("narrow30.jsonl", row)
+                log(f"narrow30 {self.family} {label} run {run}: pre {row['pretrain_sr']:.2f} new {row['new']} wavg {row['weighted_avg_sr']:.3f}")
+
+    def narrow30_table(self) -> None:
+        self.table(None, "narrow30", rows_name="narrow30.jsonl")
+        res = json.loads((self.docs / "narrow30.json").read_text())
+        verdicts = {}
+        for name, r in res.items():
+            paired = (r.get("paired") or {}).get("differences", {})
+            verdicts[name] = _verdict({m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}, len(RUNS))
+        (self.docs / "narrow30-verdict.json").write_text(json.dumps(verdicts, indent=2))
+        print(json.dumps(verdicts, indent=2))
+
+
+def ramp_table(family: str, root: Path) -> None:
+    """(iii): the selected sambar-ramp setting against the family's sft, sambar and cotrain rows on D, E, paired by run."""
+    sq = Sequences(family, root)
+    sel = json.loads((sq.docs / "selection.json").read_text())["selected"]
+    sq.table(None, "report-ramp", reference=sel)
+    res = json.loads((sq.docs / "report-ramp.json").read_text())
+    verdicts = {}
+    for name, r in res.items():
+        paired = (r.get("paired") or {}).get("differences", {})
+        verdicts[name] = _verdict({m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}, len(RUNS))
+    (sq.docs / "verdicts-ramp.json").write_text(json.dumps({"selected": sel, "verdicts": verdicts}, indent=2))
+    print(json.dumps(verdicts, indent=2))
+
+
+# ---------------------------------------------------------------------- (iv) checkpoint selection
+SNAPSHOTS = 5  # per stage, evenly spaced; the last is the stage's own end
+
+
+class Selection(Narrow):
+    """Amendment 5 (iv), fifth note, on phase 1's arm: each stage rerun with weight snapshots; the best on validation."""
+
+    def snap_stage(self, family: str, method: str, run: int) -> tuple[Path, list[int]]:
+        from safetensors.torch import load_file, save_file
+
+        spec = SCHEDULES["s3"]
+        cfg = dataclasses.replace(spec["cfg"], seed=run)
+        every = cfg.steps // SNAPSHOTS
+        out = self.root / family / "select" / method / f"run{run}"
+        steps = [every * (k + 1) for k in range(SNAPSHOTS)]
+        if not out.exists():
+            ckpt = out.parent / f"{out.name}.ckpt"
+            snaps = out.parent / f"{out.name}.snapshots"
+            snaps.mkdir(parents=True, exist_ok=True)
+
+            def grab(step: int, total: int, info: Any) -> None:  # the checkpoint of step − 1 is on disk now
+                if (step - 1) % every == 0 and step > 1 and (ckpt / "state.safetensors").exists():
+                    t = load_file(str(ckpt / "state.safetensors"))
+                    save_file({k[len("model."):]: v for k, v in t.items() if k.startswith("model.")}, str(snaps / f"step{step - 1}.safetensors"))
+
+            replay = concat_demos([self.demos(t) for t in PRETRAIN_TASKS]) if METHODS[method].needs_replay else None
+            t0 = time.perf_counter()
+            finetune(self.pretrained(family), self.demos(NEW_TASK), task=NEW_TASK, out=out, method=method, method_params=METHOD_PARAMS[method],
+                     config=dataclasses.replace(cfg, checkpoint_every=every), replay=replay, progress=grab)
+            log(f"select {family} {method} run {run}: trained with snapshots in {time.perf_counter() - t0:.0f} s")
+        return out, steps
+
+    def snapshot(self, out: Path, step: int, final: Bundle) -> Bundle:
+        from safetensors.torch import load_file
+
+        if step == SCHEDULES["s3"]["cfg"].steps:
+            return final
+        w = load_file(str(out.parent / f"{out.name}.snapshots" / f"step{step}.safetensors"))
+        return Bundle.create({k: w[k] for k in final.weights}, policy=final.policy, importance=final.importance.to_dict(), tasks=final.tasks,
+                             task_count=final.task_count, provenance=final.manifest.importance_provenance)
+
+    def select(self, families: list[str], runs: list[int]) -> None:
+        rows_path = DOCS / "select.jsonl"
+        done = {(r["family"], r["method"], r["run"]) for r in map(json.loads, rows_path.read_text().splitlines())} if rows_path.exists() else set()
+        for run in runs:
+            for family in families:
+                for method in ("sft", "sambar", "cotrain"):
+                    if (family, method, run) in done:
+                        continue
+                    out, steps = self.snap_stage(family, method, run)
+                    final = Bundle.load(out)
+                    phase1 = Bundle.load(self.root / family / "s3" / method / f"run{run}")
+                    same = all(torch_equal(final.weights[k], phase1.weights[k]) for k in phase1.weights)
+                    val = {}
+                    for step in steps:
+                        where = out.parent / f"{out.name}.eval" / f"step{step}"
+                        cache = where / "validation.json"
+                        if not cache.exists():
+                            where.mkdir(parents=True, exist_ok=True)
+                            rec = evaluate_bundle(self.snapshot(out, step, final), tasks=TASKS, episodes=rp.VALIDATION_EPISODES, seeds=rp.VALIDATION_SEEDS,
+                                                  finetune_tasks=[NEW_TASK])
+                            cache.write_text(json.dumps(rec["metrics"]["weighted_avg_sr"]))
+                        val[step] = json.loads(cache.read_text())["mean"]
+                    best = max(reversed(steps), key=lambda s: val[s])  # a tie: the later
+                    report = out.parent / f"{out.name}.eval" / f"step{best}" / "report.json"
+                    if not report.exists():
+                        rec = evaluate_bundle(self.snapshot(out, best, final), tasks=TASKS, episodes=EPISODES, seeds=[run], finetune_tasks=[NEW_TASK])
+                        report.write_text(json.dumps({t: v["sr"] for t, v in rec["per_task"].items()} | {"_metrics": {k: rec["metrics"][k]["mean"] for k in ("pretrain_sr", "finetune_sr", "weighted_avg_sr")}}))
+                    rep = json.loads(report.read_text())
+                    row = {"family": family, "schedule": "s3", "method": method, "run": run, "snapshots": steps, "validation_weighted_avg_sr": val,
+                           "selected": best, "rerun_equals_phase1": same, **rep["_metrics"], "per_task": {k: v for k, v in rep.items() if k != "_metrics"},
+                           "machine": machine.record(), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+                    with rows_path.open("a") as f:
+                        f.write(json.dumps(row) + "\n")
+                    log(f"select {family} {method} run {run}: validation {val} -> step {best}: weighted {100 * row['weighted_avg_sr']:.1f} (rerun = phase 1: {same})")
+
+
+def torch_equal(a: Any, b: Any) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))
+
+
 def _plot_seq_mechanism(res: dict[str, Any], path: Path, family: str) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -599,9 +765,111 @@ def _plot_seq_summary(res: dict[str, Any], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def fifth_summary() -> None:
+    """The fifth note's three parts in one table each (docs/results/round4/fifth.{md,json,png}):
+    (iii) sambar-ramp on D, E; (ii) the m = 30 narrow regime; (iv) checkpoint selection on phase 1."""
+    out: dict[str, Any] = {"ramp": {}, "narrow30": {}, "select": {}}
+    pct = lambda d: f"{100 * d['mean']:.1f} ± {100 * (d['ci'] or 0):.1f}" if d else "–"  # noqa: E731
+    dif = lambda d: f"{100 * d['mean']:+.1f} ± {100 * (d['ci'] or 0):.1f}" if d else "–"  # noqa: E731
+    lines = ["### (iii) `sambar-ramp`, tuned on A, reported on D and E", "",
+             "| family / sequence | selected (A validation: it / `sambar`) | runs | sft | sambar | **sambar-ramp** | cotrain | ramp Pretrain SR | "
+             "ramp − sft | ramp − sambar | ramp − cotrain | verdict |", "| --- | --- | ---: |" + " ---: |" * 8 + " --- |"]
+    for family in FAMILIES:
+        d = SEQ_DOCS / f"seq-{family}"
+        if not (d / "report-ramp.json").exists():
+            continue
+        sel = json.loads((d / "selection.json").read_text())
+        rep, ver = json.loads((d / "report-ramp.json").read_text()), json.loads((d / "verdicts-ramp.json").read_text())
+        for name, r in sorted(rep.items()):
+            t, label = r["table"], sel["selected"]
+            if label not in t:
+                continue
+            diffs = (r.get("paired") or {}).get("differences", {})
+            out["ramp"][f"{family}/{name}"] = {"selected": label, "table": {m: t[m]["weighted_avg_sr"] for m in t}, "differences": diffs, "verdict": ver["verdicts"].get(name)}
+            lines.append(f"| {family}/{name} | {label.split()[-1]} ({100 * sel['validation_weighted_avg_sr']:.1f} / {100 * sel['sambar_validation_weighted_avg_sr']:.1f}) | "
+                         f"{len(t[label]['runs'])} | " + " | ".join(pct(t.get(m, {}).get("weighted_avg_sr")) for m in ("sft", "sambar", label, "cotrain"))
+                         + f" | {pct(t[label]['pretrain_sr'])} | {dif(diffs.get('sft'))} | {dif(diffs.get('sambar'))} | {dif(diffs.get('cotrain'))} | {ver['verdicts'].get(name)} |")
+    lines += ["", "### (ii) the narrow regime with m = 30 pretraining tasks, one new task", "",
+              "| family | new task | runs | pretrained | sft | sambar | cotrain | sambar Pretrain SR (30) | sft Pretrain SR (30) | new task: sambar / sft | "
+              "sambar − sft | sambar − cotrain | verdict |", "| --- | --- | ---: |" + " ---: |" * 9 + " --- |"]
+    for family in FAMILIES:
+        d = SEQ_DOCS / f"seq-{family}"
+        if not (d / "narrow30.json").exists():
+            continue
+        r = json.loads((d / "narrow30.json").read_text())["N30"]
+        ver = json.loads((d / "narrow30-verdict.json").read_text()).get("N30") if (d / "narrow30-verdict.json").exists() else None
+        t, (task,) = r["table"], r["sequence"]
+        diffs = (r.get("paired") or {}).get("differences", {})
+        out["narrow30"][family] = {"task": task, "table": {m: {k: t[m][k] for k in ("weighted_avg_sr", "pretrain_sr")} | {"new": t[m]["tasks"][task]} for m in t},
+                                   "differences": diffs, "verdict": ver}
+        g = lambda m, k: t.get(m, {}).get(k)  # noqa: E731
+        lines.append(f"| {family} | {task} | {len(t.get('sambar', {}).get('runs', []))} | " + " | ".join(pct(g(m, "weighted_avg_sr")) for m in ("pretrained", "sft", "sambar", "cotrain"))
+                     + f" | {pct(g('sambar', 'pretrain_sr'))} | {pct(g('sft', 'pretrain_sr'))} | "
+                     + f"{pct(t.get('sambar', {}).get('tasks', {}).get(task))} / {pct(t.get('sft', {}).get('tasks', {}).get(task))} | {dif(diffs.get('sft'))} | {dif(diffs.get('cotrain'))} | {ver} |")
+    lines += ["", "### (iv) checkpoint selection on phase 1's arm (schedule s3; 5 snapshots per stage, best on validation seeds 100, 101 × 5)", "",
+              "| family | method | runs | last checkpoint | selected checkpoint | steps selected (per run) |", "| --- | --- | ---: | ---: | ---: | --- |"]
+    sel_path, narrow_rows = DOCS / "select.jsonl", {r["key"]: r for r in Narrow(Path("out/round4")).rows()} if (DOCS / "narrow.jsonl").exists() else {}
+    rows = [json.loads(x) for x in sel_path.read_text().splitlines() if x.strip()] if sel_path.exists() else []
+    for family in FAMILIES:
+        fam = {m: sorted((r for r in rows if r["family"] == family and r["method"] == m), key=lambda r: r["run"]) for m in ("sft", "sambar", "cotrain")}
+        if not any(fam.values()):
+            continue
+        arm: dict[str, Any] = {}
+        for m, rs in fam.items():
+            if not rs:
+                continue
+            last = [narrow_rows[f"{family}/s3/{m}/run{r['run']}"]["weighted_avg_sr"] for r in rs]
+            best = [r["weighted_avg_sr"] for r in rs]
+            arm[m] = {"runs": [r["run"] for r in rs], "last": mean_ci(last).as_dict(), "selected": mean_ci(best).as_dict(), "per_run_selected": best,
+                      "per_run_last": last, "steps": [r["selected"] for r in rs], "rerun_equals_phase1": all(r["rerun_equals_phase1"] for r in rs)}
+            lines.append(f"| {family} | {m} | {len(rs)} | {pct(arm[m]['last'])} | {pct(arm[m]['selected'])} | {', '.join(map(str, arm[m]['steps']))} |")
+        if all(m in arm and len(arm[m]["runs"]) == len(RUNS) for m in ("sft", "sambar", "cotrain")):
+            diffs = {o: {**mean_ci([a - b for a, b in zip(arm["sambar"]["per_run_selected"], arm[o]["per_run_selected"])]).as_dict(),
+                         "per_run": [a - b for a, b in zip(arm["sambar"]["per_run_selected"], arm[o]["per_run_selected"])]} for o in ("sft", "cotrain")}
+            arm["differences_selected"] = diffs
+            arm["verdict_selected"] = _verdict({o: {**d, "n": len(d["per_run"])} for o, d in diffs.items()}, len(RUNS))
+            lines.append(f"| {family} | sambar − sft / − cotrain (selected, paired) | {len(RUNS)} | | {dif(diffs['sft'])} / {dif(diffs['cotrain'])} | {arm['verdict_selected']} |")
+        out["select"][family] = arm
+    (DOCS / "fifth.json").write_text(json.dumps(out, indent=1) + "\n")
+    (DOCS / "fifth.md").write_text("\n".join(lines) + "\n")
+    _plot_fifth(out, DOCS / "fifth.png")
+    print("\n".join(lines))
+
+
+def _plot_fifth(res: dict[str, Any], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(14, 3.8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+
+    def bars(ax: Any, groups: dict[str, dict[str, Any]], title: str) -> None:
+        methods = list(dict.fromkeys(m for g in groups.values() for m in g))
+        width = 0.8 / max(1, len(methods))
+        for j, m in enumerate(methods):
+            xs = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(groups))]
+            vals = [100 * g[m]["mean"] if m in g else float("nan") for g in groups.values()]
+            errs = [100 * (g[m].get("ci") or 0) if m in g else 0 for g in groups.values()]
+            ax.bar(xs, vals, width, yerr=errs, capsize=2, label=m)
+        ax.set_xticks(range(len(groups)), [k.replace("/", "\n") for k in groups], fontsize=7)
+        ax.set_ylim(0, 105)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=6, loc="lower right")
+
+    bars(axes[0], {k: {("sambar-ramp" if m.startswith("sambar-ramp") else m): v for m, v in a["table"].items() if m != "pretrained"} for k, a in res["ramp"].items()},
+         "(iii) sambar-ramp on D, E: Weighted Avg SR (%)")
+    bars(axes[1], {k: {m: v["weighted_avg_sr"] for m, v in a["table"].items()} for k, a in res["narrow30"].items()}, "(ii) m = 30, one new task: Weighted Avg SR (%)")
+    bars(axes[2], {f"{f}/{m}": {"last": a[m]["last"], "selected": a[m]["selected"]} for f, a in res["select"].items() for m in ("sft", "sambar", "cotrain") if m in a},
+         "(iv) phase 1 s3: last vs selected checkpoint (%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("step", choices=["narrow", "table", "mechanism", "screen", "seq", "seq-table", "seq-mechanism", "seq-summary", "ramp"])
+    ap.add_argument("step", choices=["narrow", "table", "mechanism", "screen", "seq", "seq-table", "seq-mechanism", "seq-summary", "ramp", "ramp-table",
+                                         "narrow30", "narrow30-table", "select", "fifth"])
     ap.add_argument("--family", default="mlp-flow", help="screen / seq / seq-table: the family (phase 2)")
     ap.add_argument("--shard", default="0/1", help="screen: i/n, this process screens every n-th candidate")
     ap.add_argument("--sequences", default="D,E", help="seq: report sequences")
@@ -614,6 +882,22 @@ def main(argv: list[str] | None = None) -> None:
     a.methods_given = "--methods" in (argv if argv is not None else sys.argv)
     if a.step == "seq-summary":
         seq_summary()
+        return
+    if a.step == "fifth":
+        fifth_summary()
+        return
+    if a.step == "ramp-table":
+        ramp_table(a.family, a.root)
+        return
+    if a.step in ("narrow30", "narrow30-table"):
+        n30 = Narrow30(a.family, a.root)
+        if a.step == "narrow30":
+            n30.run(["sft", "sambar", "cotrain"], [int(r) for r in a.runs.split(",")])
+        else:
+            n30.narrow30_table()
+        return
+    if a.step == "select":
+        Selection(a.root).select(a.families.split(","), [int(r) for r in a.runs.split(",")])
         return
     if a.step in ("screen", "seq", "seq-table", "seq-mechanism", "ramp"):
         sq = Sequences(a.family, a.root)
