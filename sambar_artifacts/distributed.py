@@ -507,8 +507,6 @@ class DistLayout(Layout):
         env = self.env
         if type(method).prepare is not Method.prepare or type(method).finish is not Method.finish:
             raise TrainingError(f"method {method.name!r} swaps or transforms the trained module; it is not supported with strategy {env.strategy!r} (use strategy 'none')")
-        if env.strategy == "fsdp" and method.whole_parameters:
-            raise TrainingError(f"method {method.name!r} decides from all parameters at once, which strategy 'fsdp' shards; use strategy 'ddp' or 'none'")
         refits = type(method).update_statistics is not Method.update_statistics
         if env.strategy == "fsdp" and refits and cfg.granularity == "sample":
             raise TrainingError(f"method {method.name!r} with granularity 'sample' recomputes a per-sample Fisher on the finetuned weights, which strategy 'fsdp' does not hold whole; use granularity 'batch' or strategy 'ddp'")

@@ -197,6 +197,8 @@ def prepare_stage(request: StageRequest) -> PreparedStage:
     recorded = estimator_of(parent.manifest.importance_provenance) if parent.importance is not None else None
     if recorded is not None and recorded != config.estimator:
         raise TrainingError(f"estimator: {parent.path} carries Ω̄ from the {recorded!r} estimator and this stage would add {config.estimator!r}; eq. (11) only averages importances of one estimator")
+    if r.strategy == "fsdp" and m.whole_parameters:  # an FSDP rank holds shards, not the whole
+        raise TrainingError(f"method {r.method!r} decides from all parameters at once, which strategy 'fsdp' shards; use strategy 'ddp' or 'none'")
     if m.needs_replay and r.replay is None:
         raise TrainingError(f"method: {r.method} needs replay=DEMOS (earlier tasks' demonstrations)")
     family = get_family(parent.policy["family"], trust_remote_code=r.trust_remote_code)

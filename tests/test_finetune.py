@@ -241,3 +241,16 @@ def test_close_stage_updates_importance_appends_the_task_and_saves(world, tmp_pa
         close_stage(parent, out=tmp_path / "child", task="c-v3", instruction="do task c", method=get_method("sft"), hyperparameters={}, weights=weights,
                     prior=parent.importance.to_dict(), task_importance=omega)
     assert Bundle.load(tmp_path / "child").content_id == child.content_id
+
+
+def test_sambar_ramp_runs_a_stage_logs_its_rho_and_is_refused_under_fsdp(world, tmp_path):
+    from sambar_artifacts.stage import StageRequest, prepare_stage
+
+    cfg = TrainConfig(steps=40, lr=1e-3, **FAST)
+    finetune(world / "pre", world / "new-demos", task="c-v3", out=tmp_path / "ramp", method="sambar-ramp",
+             method_params={"rho_max": 0.5}, config=cfg)
+    rhos = [json.loads(x)["rho"] for x in (tmp_path / "ramp.metrics.jsonl").read_text().splitlines()]
+    assert rhos[0] >= 0.02 and rhos[-1] > 0.02 and max(rhos) <= 0.5 and rhos == sorted(rhos)
+    assert Bundle.load(tmp_path / "ramp").tasks[-1]["hyperparameters"]["method"]["rho_max"] == 0.5
+    with pytest.raises(TrainingError, match="sambar-ramp.*strategy 'fsdp' shards; use strategy 'ddp' or 'none'"):
+        prepare_stage(StageRequest(world / "pre", world / "new-demos", task="c-v3", out=tmp_path / "f", method="sambar-ramp", config=cfg, strategy="fsdp"))
