@@ -67,6 +67,14 @@ TASKS = [*PRETRAIN_TASKS, NEW_TASK]
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "results" / "round4"
 
 
+def method_params(family: str, method: str) -> dict[str, Any]:
+    """The phase-1 method parameters; sambar-ramp takes the ρ_max its family selected on A (sixth note)."""
+    if method == "sambar-ramp":
+        sel = json.loads((DOCS / f"seq-{family}" / "selection.json").read_text())["selected"]
+        return dict(rp.SETTINGS[sel][1])
+    return METHOD_PARAMS[method]
+
+
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -100,7 +108,7 @@ class Narrow:
             replay = concat_demos([self.demos(t) for t in PRETRAIN_TASKS]) if METHODS[method].needs_replay else None
             t0 = time.perf_counter()
             finetune(self.pretrained(family), self.demos(NEW_TASK), task=NEW_TASK, out=path, method=method,
-                     method_params=METHOD_PARAMS[method], config=cfg, replay=replay)
+                     method_params=method_params(family, method), config=cfg, replay=replay)
             seconds = time.perf_counter() - t0
             log(f"{family} {schedule} {method} run {run}: trained {steps} steps in {seconds:.0f} s")
         return Bundle.load(path), seconds
