@@ -838,6 +838,25 @@ def fifth_summary() -> None:
             arm["verdict_selected"] = _verdict({o: {**d, "n": len(d["per_run"])} for o, d in diffs.items()}, len(RUNS))
             lines.append(f"| {family} | sambar − sft / − cotrain (selected, paired) | {len(RUNS)} | | {dif(diffs['sft'])} / {dif(diffs['cotrain'])} | {arm['verdict_selected']} |")
         out["select"][family] = arm
+    lines += ["", "### (sixth note) phase 1 for `sambar-ramp`: the quickstart's regime, schedule s3, 3 runs × 10 episodes", "",
+              "| family | ρ_max | runs | sft | sambar | **sambar-ramp** | cotrain | ramp Pretrain SR | ramp − sft | ramp − cotrain | verdict |",
+              "| --- | ---: | ---: |" + " ---: |" * 7 + " --- |"]
+    out["phase1_ramp"] = {}
+    for family in FAMILIES:
+        by = {(r["method"], r["run"]): r for k, r in narrow_rows.items() if r["family"] == family and r["schedule"] == "s3"}
+        ramp = [by[("sambar-ramp", k)] for k in RUNS if ("sambar-ramp", k) in by]
+        if not ramp:
+            continue
+        runs = [r["run"] for r in ramp]
+        col = {m: [by[(m, k)]["weighted_avg_sr"] for k in runs] for m in ("sft", "sambar", "sambar-ramp", "cotrain")}
+        diffs = {o: {**mean_ci([a - b for a, b in zip(col["sambar-ramp"], col[o])]).as_dict(), "per_run": [a - b for a, b in zip(col["sambar-ramp"], col[o])]}
+                 for o in ("sft", "cotrain")}
+        verdict = _verdict({o: {**d, "n": len(d["per_run"])} for o, d in diffs.items()}, len(RUNS))
+        rho_max = ramp[0].get("rho_max") or method_params(family, "sambar-ramp").get("rho_max")
+        out["phase1_ramp"][family] = {"rho_max": rho_max, "runs": runs, "weighted_avg_sr": {m: mean_ci(v).as_dict() for m, v in col.items()},
+                                      "differences": diffs, "verdict": verdict}
+        lines.append(f"| {family} | {rho_max} | {len(runs)} | " + " | ".join(pct(mean_ci(col[m]).as_dict()) for m in ("sft", "sambar", "sambar-ramp", "cotrain"))
+                     + f" | {pct(mean_ci([r['pretrain_sr'] for r in ramp]).as_dict())} | {dif(diffs['sft'])} | {dif(diffs['cotrain'])} | {verdict} |")
     (DOCS / "fifth.json").write_text(json.dumps(out, indent=1) + "\n")
     (DOCS / "fifth.md").write_text("\n".join(lines) + "\n")
     _plot_fifth(out, DOCS / "fifth.png")

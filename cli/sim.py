@@ -244,11 +244,11 @@ def quickstart(
     new_task: Annotated[Optional[str], typer.Option(help="The new task to learn.")] = None,
     episodes: Annotated[Optional[int], typer.Option(help="Evaluation episodes per task and seed.")] = None,
     seeds: Annotated[Optional[int], typer.Option(help="Evaluation seeds.")] = None,
-    family: Annotated[str, typer.Option(help="Policy family of the pretrained policy: mlp-gaussian, mlp-mse or mlp-flow (docs/policies.md).")] = "mlp-gaussian",
+    family: Annotated[str, typer.Option(help="Policy family of the pretrained policy: mlp-gaussian, mlp-mse or mlp-flow (docs/policies.md).")] = "mlp-mse",
     overwrite: Annotated[bool, typer.Option(help="Retrain bundles that already exist in OUT (demos are reused).")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
-    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."""
+    """The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar, sambar-ramp and cotrain (replay, the ceiling) → evaluate → compare."""
     from dataclasses import replace
 
     from sambar_artifacts.experiments import quickstart as qs

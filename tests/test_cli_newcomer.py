@@ -395,6 +395,7 @@ def test_quickstart_uses_the_declared_rho():
     from sambar_artifacts.experiments.quickstart import QuickstartConfig
 
     assert QuickstartConfig().rho == METHODS.get("sambar").params()["rho"].default == 0.02
+    assert QuickstartConfig().rho_max == 1.0 and "rho_max" in METHODS.get("sambar-ramp").params()  # selected on A (protocol, sixth note)
 
 
 def test_verify_lists_every_problem_in_one_run(world, tmp_path):

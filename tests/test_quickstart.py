@@ -12,7 +12,7 @@ from sambar_artifacts.finetune import TrainConfig
 
 
 
-@pytest.mark.parametrize("family", ["mlp-gaussian", "mlp-flow"])
+@pytest.mark.parametrize("family", ["mlp-mse", "mlp-gaussian", "mlp-flow"])
 def test_quickstart_runs_every_method_and_writes_the_summary(tmp_path, family):
     cfg = QuickstartConfig(family=family,
         pretrain_tasks=("reach-v3",), new_task="drawer-close-v3", demo_episodes=2,
@@ -21,7 +21,10 @@ def test_quickstart_runs_every_method_and_writes_the_summary(tmp_path, family):
         eval_episodes=1, eval_seeds=1,
     )
     summary = run(tmp_path / "qs", cfg)
-    assert set(summary["results"]) == {"pretrained", "sft", "sambar", "cotrain"}
+    assert set(summary["results"]) == {"pretrained", "sft", "sambar", "sambar-ramp", "cotrain"}
+    from sambar_artifacts.bundle import Bundle
+
+    assert Bundle.load(tmp_path / "qs" / "sambar-ramp").tasks[-1]["hyperparameters"]["method"]["rho_max"] == cfg.rho_max
     for row in summary["results"].values():
         assert 0.0 <= row["weighted_avg_sr"]["mean"] <= 1.0
     written = json.loads((tmp_path / "qs" / "summary.json").read_text())

@@ -41,10 +41,14 @@ class QuickstartConfig:
     finetune: TrainConfig = TrainConfig(steps=3000, lr=1e-4, batch_size=64, fisher_batches=50)
     sambar_steps: int = 3000
     rho: float = 0.02  # the sambar method's declared default (methods/sambar.py); tests keep them equal
+    # sambar-ramp's cap, selected on sequence A for mlp-mse (docs/protocol.md, amendment 5, sixth note)
+    rho_max: float = 1.0
     eval_episodes: int = 10
     eval_seeds: int = 3
-    methods: tuple[str, ...] = ("sft", "sambar", "cotrain")
-    family: str = "mlp-gaussian"  # the pretrained policy's family (mlp-gaussian, mlp-mse, mlp-flow, ...)
+    methods: tuple[str, ...] = ("sft", "sambar", "sambar-ramp", "cotrain")
+    # The pretrained policy's family (mlp-gaussian, mlp-mse, mlp-flow, ...). mlp-mse with sambar-ramp
+    # is the arm that passed round 4's rule in both phases (docs/results.md), so the main job shows it.
+    family: str = "mlp-mse"
     policy_config: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -88,7 +92,8 @@ def run(out: str | Path, cfg: QuickstartConfig = QuickstartConfig(), stage: Stag
             bar = stage(f"finetune {cfg.new_task} ({method})", steps)
             tc = TrainConfig(**{**asdict(cfg.finetune), "steps": steps})
             replay = concat_demos(pre_sets) if METHODS[method].needs_replay else None  # cotrain: the old tasks' demos
-            params = {"rho": cfg.rho} if "rho" in METHODS[method].params() else {}  # only methods that declare ρ take it
+            declared = METHODS[method].params()  # only methods that declare ρ (ρ_max) take it
+            params = {k: v for k, v in (("rho", cfg.rho), ("rho_max", cfg.rho_max)) if k in declared}
             finetune(pre, new_set, task=cfg.new_task, method=method, method_params=params, config=tc, out=path, overwrite=True,
                      replay=replay, progress=lambda s, n, m: bar(s, n))
         bundles[method] = Bundle.load(path)
