@@ -48,6 +48,7 @@ if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` 
     import torch
 
 from .hashed_write import PendingHashes
+from .file_check import FileCheck, check_path
 from .tensor_read import FLOAT_DTYPES, LazyTensors, MemoryTensors, TensorInfo, TensorSet, check_index, files_from_index, os_reason, sha256_file
 from .tensor_write import write_bytes, write_sharded
 
@@ -108,6 +109,13 @@ def default_provenance(task_count: int, fields: Mapping[str, Any] | None = None)
     return prov
 
 
+def _importance_dtype_problem(name: str, info: TensorInfo, where: str = "importance") -> str | None:
+    if info.dtype == "F32":
+        return None
+    hint = " (float16 underflows small Fisher values)" if info.dtype in ("F16", "BF16") else ""
+    return f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32{hint}"
+
+
 def check_importance_values(importance: TensorSet, where: str = "importance", values: bool = True) -> list[str]:
     """Problems with importance values: non-float32 storage, NaN, Inf or negative entries.
 
@@ -115,10 +123,9 @@ def check_importance_values(importance: TensorSet, where: str = "importance", va
     """
     problems = []
     for name in sorted(importance):
-        info = importance.info(name)
-        if info.dtype != "F32":
-            hint = " (float16 underflows small Fisher values)" if info.dtype in ("F16", "BF16") else ""
-            problems.append(f"{where}: tensor {name!r} is {info.dtype}; importance must be stored as float32{hint}")
+        dtype_problem = _importance_dtype_problem(name, importance.info(name), where)
+        if dtype_problem:
+            problems.append(dtype_problem)
             continue
         if not values:
             continue
@@ -277,10 +284,17 @@ def _count_problems(data: Mapping[str, Any], winfo: Mapping[str, TensorInfo]) ->
     return problems
 
 
-def _file_problems(root: Path, entries: Iterable[Mapping[str, Any]], *, hashes: bool) -> list[str]:
+def _file_problems(root: Path, entries: Iterable[Mapping[str, Any]], *, hashes: bool,
+                   kinds: Mapping[str, str] | None = None, checked: Mapping[str, FileCheck] | None = None,
+                   results: dict[str, FileCheck] | None = None) -> list[str]:
     """What is wrong with the manifest's files: a path outside the bundle, a missing file, another
     size and, with ``hashes``, another sha256. The one file check of :meth:`Bundle.load` (sizes:
-    cheap, so loading stays lazy) and :meth:`Bundle.verify` (every byte hashed)."""
+    cheap, so loading stays lazy) and :meth:`Bundle.verify` (every byte hashed).
+
+    With ``hashes`` each file is read once (:func:`~.file_check.check_file`): the tensor files
+    named in ``kinds`` (path -> ``"weights"`` or ``"importance"``) have their values checked in
+    the same read. A file in ``checked`` was read already (by the caller, from a descriptor it
+    holds) and is not read again. Every read's result goes into ``results``."""
     problems = []
     for entry in entries:
         try:
@@ -297,14 +311,37 @@ def _file_problems(root: Path, entries: Iterable[Mapping[str, Any]], *, hashes: 
             continue
         if not hashes:
             continue
-        try:
-            digest = sha256_file(p)
-        except OSError as exc:
-            problems.append(f"{entry['path']}: cannot read the file ({os_reason(exc)})")
-            continue
-        if digest != entry["sha256"]:
-            problems.append(f"{entry['path']}: sha256 is {digest}, the manifest says {entry['sha256']}")
+        result = (checked or {}).get(entry["path"])
+        if result is None:
+            try:
+                result = check_path(p, (kinds or {}).get(entry["path"]))
+            except OSError as exc:
+                problems.append(f"{entry['path']}: cannot read the file ({os_reason(exc)})")
+                continue
+        if results is not None:
+            results[entry["path"]] = result
+        if result.sha256 != entry["sha256"]:
+            problems.append(f"{entry['path']}: sha256 is {result.sha256}, the manifest says {entry['sha256']}")
     return problems
+
+
+def _value_problems(lazy: LazyTensors, files: Sequence[str], results: Mapping[str, FileCheck],
+                    problems: list[str]) -> dict[str, str]:
+    """The value problems that the reads of a group's ``files`` found, by tensor name. A file whose bytes held another header than the one read first changed during
+    the check: that is a problem of its own (appended to ``problems``)."""
+    values: dict[str, str] = {}
+    by_file: dict[Path, dict[str, TensorInfo]] = {}
+    for name in lazy:
+        by_file.setdefault(lazy.file_of(name), {})[name] = lazy.info(name)
+    for rel, path in zip(files, lazy.files):
+        result = results.get(rel)
+        if result is None:
+            continue  # not read: missing, or of another size (reported)
+        if result.infos != by_file.get(path, {}):
+            problems.append(f"{rel}: changed while verifying (its header differs between two reads); verify again")
+            continue
+        values.update(result.problems)
+    return values
 
 
 def _extra_files(root: Path, listed: set[str]) -> list[str]:
@@ -818,12 +855,19 @@ class Bundle:
     def _ledger_problems(self) -> list[str]:
         return _ledger_problems(self._data)
 
-    def verify(self) -> list[str]:
+    def verify(self, *, checked: Mapping[str, FileCheck] | None = None) -> list[str]:
         """Check everything and return every problem found (an empty list means the bundle is good).
 
         Covers the schema, file paths, sizes and sha256, unlisted or pickle files, safetensors
-        headers and indexes, weights/importance agreement, importance values, counts and the
-        content id.
+        headers and indexes, weights/importance agreement, weight and importance values, counts
+        and the content id. Each file is read once: its sha256 and its tensors' values come from
+        the same read (:func:`~.file_check.check_file`).
+
+        Args:
+            checked: Files (manifest path -> :class:`~.file_check.FileCheck`) the caller has
+                read already through :func:`~.file_check.check_file` with the file's kind
+                (``"weights"``, ``"importance"``, else ``None``); they are not read again. Dropped
+                if the directory is replaced (then every file is read here).
         """
         if self.path is None:
             return ["bundle is not saved; nothing to verify on disk"]
@@ -832,51 +876,81 @@ class Bundle:
         # and the check starts again, so a reader never reports a mix of two good bundles.
         for _ in range(3):
             start = _dir_id(Path(self.path))
-            if self._dir is not None and self._dir != start:
-                fresh = Bundle.load(self.path, check=False)
-                self._data, self._weights, self._importance, self._dir = fresh._data, fresh._weights, fresh._importance, fresh._dir
+            if self._reload_if_replaced(start):
+                checked = None  # read from the directory that was there before
                 continue
-            problems = self._verify()
+            problems = self._verify(checked)
             if _dir_id(Path(self.path)) == start:
                 return problems
             self._dir = (-1, -1)  # replaced during the check
         return [f"{self.path}: the bundle was replaced three times while verifying; try again"]
 
-    def _verify(self) -> list[str]:
+    def _reload_if_replaced(self, now: tuple[int, int] | None) -> bool:
+        """If the directory at ``path`` is not the one loaded (``now`` is its identity), become the
+        bundle there now (loaded without the consistency checks); say whether it was replaced."""
+        if self._dir is None or self._dir == now:
+            return False
+        assert self.path is not None
+        fresh = Bundle.load(self.path, check=False)
+        self._data, self._weights, self._importance, self._dir = fresh._data, fresh._weights, fresh._importance, fresh._dir
+        return True
+
+    def file_kinds(self) -> dict[str, str]:
+        """Which value check each tensor file gets: manifest path -> ``"weights"`` or ``"importance"``."""
+        data = self._data
+        return {f: g for g in ("weights", "importance") if data.get(g) for f in data[g].get("files", [])}
+
+    def _verify(self, checked: Mapping[str, FileCheck] | None = None) -> list[str]:
         root = self.path
         assert root is not None  # verify() refuses a bundle without a directory first
         data = self._data
         problems = [f"{MANIFEST_NAME}: schema {p}" for p in schema_errors(data)]
         if problems:
             return problems
-        file_problems = _file_problems(root, data["files"], hashes=True)
-        files_ok = not file_problems
-        problems += file_problems
-        problems += _extra_files(root, {f["path"] for f in data["files"]})
-        winfo: dict[str, TensorInfo] | None = None
         tensor_groups = [("weights", data["weights"])] + ([("importance", data["importance"])] if data["importance"] else [])
+        # Headers first (a few bytes each), so that the one read of every file below knows which
+        # tensors it holds and checks their values as it hashes them.
+        opened: dict[str, LazyTensors | BundleError] = {}
         for group, section in tensor_groups:
-            if not section["files"]:
-                continue
-            try:
-                lazy = LazyTensors(_tensor_files(root, section["files"], section["index"]))
-            except BundleError as exc:
-                problems.append(str(exc))
-                continue
-            if section["index"]:
-                problems += check_index(root / section["index"], lazy)
-            if group == "weights":
-                winfo = lazy.infos()
-                problems += _count_problems(data, winfo)
-                if files_ok:
-                    problems += weight_value_problems(lazy)
-            else:
+            if section["files"]:
                 try:
-                    problems += check_importance_values(lazy)
+                    opened[group] = LazyTensors(_tensor_files(root, section["files"], section["index"]))
                 except BundleError as exc:
-                    problems.append(str(exc))
-                if winfo is not None:
-                    problems += agreement_problems(winfo, lazy.infos())
+                    opened[group] = exc
+        kinds = {f: g for g, section in tensor_groups if isinstance(opened.get(g), LazyTensors) for f in section["files"]}
+        results: dict[str, FileCheck] = {}
+        try:
+            file_problems = _file_problems(root, data["files"], hashes=True, kinds=kinds, checked=checked, results=results)
+            files_ok = not file_problems
+            problems += file_problems
+            problems += _extra_files(root, {f["path"] for f in data["files"]})
+            winfo: dict[str, TensorInfo] | None = None
+            for group, section in tensor_groups:
+                lazy = opened.get(group)
+                if lazy is None:
+                    continue
+                if isinstance(lazy, BundleError):
+                    problems.append(str(lazy))
+                    continue
+                if section["index"]:
+                    problems += check_index(root / section["index"], lazy)
+                values = _value_problems(lazy, section["files"], results, problems)
+                if group == "weights":
+                    winfo = lazy.infos()
+                    problems += _count_problems(data, winfo)
+                    if files_ok:
+                        problems += [values[n] for n in sorted(values)]
+                else:
+                    # by tensor name, as check_importance_values lists them: a dtype problem (from the
+                    # header) or a value problem (from the read)
+                    found = {**values, **{n: m for n in lazy if (m := _importance_dtype_problem(n, lazy.info(n)))}}
+                    problems += [found[n] for n in sorted(found)]
+                    if winfo is not None:
+                        problems += agreement_problems(winfo, lazy.infos())
+        finally:
+            for lazy in opened.values():
+                if isinstance(lazy, LazyTensors):
+                    lazy.close()
         if not data["weights"]["files"] and not data["weights"]["ref"]:
             problems.append(f"{MANIFEST_NAME}: bundle has neither weight files nor a weights reference")
         problems += self._ledger_problems()

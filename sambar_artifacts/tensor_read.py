@@ -119,6 +119,15 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
         raise BundleError(f"{path}: is a directory, expected a safetensors file") from None
     except OSError as exc:
         raise BundleError(f"{path}: cannot read the file ({os_reason(exc)})") from None
+    infos, meta, _spans = parse_header(path, raw, n, size)
+    return infos, meta
+
+
+def parse_header(path: Path | str, raw: bytes, n: int, size: int) -> tuple[dict[str, TensorInfo], dict[str, str], list[tuple[int, int, str]]]:
+    """Check a safetensors header's JSON (``raw``, ``n`` bytes, of a file of ``size`` bytes).
+
+    Returns the tensors by name, the ``__metadata__`` and the tensors' data spans, sorted:
+    ``(begin, end, name)`` counted from the first byte after the header."""
     try:
         header = json_loads_bounded(raw.decode("utf-8"))
         if not isinstance(header, dict):
@@ -154,7 +163,7 @@ def read_header(path: str | Path) -> tuple[dict[str, TensorInfo], dict[str, str]
         if 8 + n + pos > size:
             raise BundleError(f"{path}: truncated safetensors file (tensors need {pos} data bytes, file has {size - 8 - n})")
         raise BundleError(f"{path}: corrupted safetensors file ({size - 8 - n - pos} trailing bytes after the tensors)")
-    return infos, meta
+    return infos, meta, spans
 
 
 def _is_count(x: Any) -> bool:
@@ -362,6 +371,7 @@ def sha256_file(path: Path, chunk: int = 16 << 20) -> str:
         while block := fh.read(chunk):
             h.update(block)
     return h.hexdigest()
+
 
 
 def open_checkpoint(path: str | Path) -> LazyTensors:
