@@ -30,7 +30,6 @@ import copy
 import logging
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -41,6 +40,7 @@ from .constants import CARD_NAME, MANIFEST_NAME
 from .errors import BundleError, HubError, SambarError
 from .spec import loads_manifest, parse_manifest, public_manifest
 from .bounded import CONFIG_MAX_BYTES, MANIFEST_MAX_BYTES, open_regular, read_limited
+from .file_check import FileCheck, check_file, check_path
 from .tensor_read import os_reason, sha256_file
 
 if TYPE_CHECKING:
@@ -297,33 +297,75 @@ def push_to_hub(
         return _push(bundle, held, repo_id, message, revision, tag, private, token, endpoint, local_paths)
 
 
-def _verified_files(bundle: Bundle, stack: contextlib.ExitStack) -> dict[str, BinaryIO]:
-    """Verify ``bundle`` and open every file it lists, all from one directory.
+# A file of the bundle that is not safetensors (an index) and at most this big is uploaded from the
+# bytes verify read, not from its descriptor: the Hub stores such files as they are sent in the
+# commit, without checking them against a digest, so they are sent exactly as verified.
+_SMALL_FILE_BYTES = 1 << 20
+
+
+def _verified_files(bundle: Bundle, stack: contextlib.ExitStack) -> dict[str, tuple[BinaryIO, FileCheck]]:
+    """Open every file ``bundle`` lists, all from one directory, and verify the bundle from them.
 
     The files are uploaded from these descriptors, never by path again: an ``--overwrite``
     that replaces the bundle during the push cannot mix the new files into the old manifest
-    (after the swap, the old files stay readable through the descriptors).
+    (after the swap, the old files stay readable through the descriptors). Each file is read
+    once, through its descriptor, for its sha256 and its values (:func:`~.file_check.check_file`);
+    the client is given those digests instead of hashing every file again, so what it uploads is
+    what was verified (the Hub checks each LFS upload against its sha256 too).
     """
     root = Path(bundle.path)
+    kinds = bundle.file_kinds()
     for _ in range(3):
-        problems = bundle.verify()  # reloads the bundle if the directory was replaced
-        if problems:
-            more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
-            raise BundleError(f"{root}: refusing to push a bundle that fails verify: {problems[0]}{more}")
-        held = {}
+        bundle._reload_if_replaced(_dir_id(root))
+        start = bundle._dir or _dir_id(root)  # the directory the manifest was read from
+        held: dict[str, BinaryIO] = {}
         try:
             for entry in bundle.manifest.files:
                 held[entry["path"]] = stack.enter_context(open(open_regular(root / entry["path"]), "rb"))
         except OSError:
-            pass  # replaced while opening: the identity check below says so
-        if len(held) == len(bundle.manifest.files) and _dir_id(root) == bundle._dir:
-            return held
+            pass  # replaced while opening (or missing: verify says which, below)
+        if _dir_id(root) == start:
+            checked: dict[str, FileCheck] = {}
+            with _read_errors(root):
+                for rel, fh in held.items():
+                    small = 0 if rel.endswith(".safetensors") else _SMALL_FILE_BYTES
+                    checked[rel] = check_file(fh.fileno(), kinds.get(rel), str(root / rel), keep=small)
+            problems = bundle._verify(checked)
+            if _dir_id(root) == start:
+                if problems:
+                    more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+                    raise BundleError(f"{root}: refusing to push a bundle that fails verify: {problems[0]}{more}")
+                return {rel: (fh, checked[rel]) for rel, fh in held.items()}
         for fh in held.values():
             fh.close()
     raise BundleError(f"{root}: the bundle was replaced three times while pushing; nothing was pushed, push again")
 
 
-def _push(bundle: Bundle, held: dict[str, BinaryIO], repo_id: str, message: str | None, revision: str | None,
+@contextlib.contextmanager
+def _read_errors(root: Path) -> Iterator[None]:
+    try:
+        yield
+    except OSError as exc:
+        raise BundleError(f"{root}: cannot read the bundle ({os_reason(exc)}); nothing was pushed") from None
+
+
+def _verified_add(path_in_repo: str, fh: BinaryIO, check: FileCheck) -> Any:
+    """A ``CommitOperationAdd`` of an open file whose sha256 verify computed: the client takes the
+    digest instead of reading the whole file to hash it again (it reads the file once, to upload
+    it). A small file goes as the bytes that were verified."""
+    from huggingface_hub import CommitOperationAdd
+    from huggingface_hub.lfs import UploadInfo
+
+    if check.data is not None:
+        return CommitOperationAdd(path_in_repo=path_in_repo, path_or_fileobj=check.data)
+    op = CommitOperationAdd(path_in_repo=path_in_repo, path_or_fileobj=b"")  # validated and sized from nothing
+    fh.seek(0)
+    op.path_or_fileobj = fh
+    op.upload_info = UploadInfo(size=check.size, sample=os.pread(fh.fileno(), 512, 0), sha256=bytes.fromhex(check.sha256))
+    return op
+
+
+def _push(bundle: Bundle, held: dict[str, tuple[BinaryIO, FileCheck]], repo_id: str, message: str | None, revision: str | None,
           tag: str | None, private: bool, token: str | None, endpoint: str | None, local_paths: bool) -> Any:
     from huggingface_hub import CommitOperationAdd, CommitOperationDelete
     from huggingface_hub.hf_api import RepoFile
@@ -348,7 +390,7 @@ def _push(bundle: Bundle, held: dict[str, BinaryIO], repo_id: str, message: str 
         head = api.repo_info(repo_id, revision=branch).sha
         remote = {f.path: f for f in api.list_repo_tree(repo_id, revision=head, recursive=True) if isinstance(f, RepoFile)}
         sha = {e["path"]: e["sha256"] for e in data["files"]}
-        content: dict[str, bytes | BinaryIO] = {p: held[p] for p in sha}
+        content: dict[str, bytes | BinaryIO] = {p: fh if chk.data is None else chk.data for p, (fh, chk) in held.items() if p in sha}
         content[CARD_NAME] = card_bytes
         content[MANIFEST_NAME] = manifest_bytes
         stale = [p for p in remote if p not in content and _BUNDLE_FILE.match(p)]
@@ -362,9 +404,13 @@ def _push(bundle: Bundle, held: dict[str, BinaryIO], repo_id: str, message: str 
             raise HubError(f"{repo_id}: tag {tag!r} already exists at commit {tags[tag][:12]}; choose another tag (nothing was pushed)")
         # The commit is asked for even when nothing changed, so the Hub still checks write
         # access; the client then uploads nothing and makes no commit (it returns the head).
-        ops: list[Any] = [CommitOperationAdd(path_in_repo=p, path_or_fileobj=c) for p, c in content.items()]
-        for op in ops:  # what the client read from each descriptor is what verify checked
-            if op.path_in_repo in sha and op.upload_info.sha256.hex() != sha[op.path_in_repo]:
+        # Files go with the digests verify read from their descriptors (it refused any that differ
+        # from the manifest); the card and manifest as the bytes rendered here.
+        rendered = (CARD_NAME, MANIFEST_NAME)
+        ops: list[Any] = [CommitOperationAdd(path_in_repo=p, path_or_fileobj=c) if p in rendered else _verified_add(p, *held[p])
+                          for p, c in content.items()]
+        for op in ops:
+            if op.path_in_repo in sha and op.upload_info.sha256.hex() != sha[op.path_in_repo]:  # verify refused such a file already
                 raise BundleError(f"{root / op.path_in_repo}: changed while pushing (sha256 differs from the manifest); nothing was pushed")
         ops += [CommitOperationDelete(path_in_repo=p) for p in stale]
         tc = data["task_count"]
@@ -418,19 +464,28 @@ def _purge_cached(path: str) -> None:
             os.remove(p)
 
 
-def _verify_download(path: str, entry: dict[str, Any], where: str) -> None:
-    """Check a downloaded file's size and sha256 against ``entry``; purge it from the cache if bad."""
+def _check_download_size(path: str, entry: dict[str, Any], where: str) -> None:
+    """Refuse a download whose size is not the manifest's (and purge it from the cache)."""
     size = os.path.getsize(path)
     if size != entry["size"]:
         _purge_cached(path)
         raise BundleError(f"{where}: downloaded {size} bytes, the manifest says {entry['size']}; refusing the bundle")
-    digest = sha256_file(Path(path))
+
+
+def _check_digest(path: str, digest: str, entry: dict[str, Any], where: str) -> None:
+    """Refuse a download whose sha256 (``digest``, as read) is not the manifest's; purge it from the cache."""
     if digest != entry["sha256"]:
         _purge_cached(path)
         raise BundleError(
             f"{where}: sha256 of the download is {digest}, the manifest says {entry['sha256']}; "
             "refusing the bundle (the bad copy was removed from the cache)"
         )
+
+
+def _verify_download(path: str, entry: dict[str, Any], where: str) -> None:
+    """Check a downloaded file's size and sha256 against ``entry``; purge it from the cache if bad."""
+    _check_download_size(path, entry, where)
+    _check_digest(path, sha256_file(Path(path)), entry, where)
 
 
 def _byte_cap(limit: int, where: str) -> type:
@@ -682,7 +737,8 @@ def _pull(repo_id: str, revision: str | None, target: Path | None, overwrite: bo
 
 def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, manifest: Any, raw: bytes,
                target: Path, overwrite: bool, kw: dict[str, Any]) -> Bundle:
-    """Fetch and check every file (and any pinned weights), then write ``target`` in one rename."""
+    """Fetch every file (and any pinned weights), stage and check each in one read, then write
+    ``target`` in one rename."""
     token, endpoint, cache_dir = kw["token"], kw["endpoint"], kw["cache_dir"]
     cached: dict[str, str] = {}
     for entry in manifest.files:
@@ -696,23 +752,33 @@ def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, mani
                 if isinstance(exc, EntryNotFoundError) and not isinstance(exc, LocalEntryNotFoundError):
                     raise BundleError(f"{where}: {rel} is listed in the manifest but missing from the repo") from None
                 raise
-        _verify_download(cached[rel], entry, f"{where}: {rel}")
+        _check_download_size(cached[rel], entry, f"{where}: {rel}")
     # Pinned weights are fetched and checked before anything is written, so a bad base leaves
     # the target as it was.
     pinned = fetch_pinned_weights(manifest.weights_ref, token, endpoint=endpoint, cache_dir=cache_dir) if manifest.weights_ref else []
+    kinds = {f: g for g in ("weights", "importance") if manifest.data.get(g) for f in manifest.data[g].get("files") or []}
 
     # Only what was checked at the start is replaced: an empty directory, or with overwrite a
     # bundle; anything another process put there during the download is left alone.
     with atomic_dir(target, overwrite=overwrite, what="bundle", replaceable=not_a_bundle, empty_ok=True) as tmp:
-        for rel, src in cached.items():
+        checked: dict[str, FileCheck] = {}
+        bad: list[BundleError] = []
+        for entry in manifest.files:
+            rel = entry["path"]
             dest = tmp / rel
             dest.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dest)
+            checked[rel] = _stage(cached[rel], dest, kinds.get(rel))  # its one read: sha256 and values
+            try:
+                _check_digest(cached[rel], checked[rel].sha256, entry, f"{where}: {rel}")
+            except BundleError as exc:
+                bad.append(exc)  # every bad copy is purged from the cache, not only the first
+        if bad:
+            raise bad[0]
         (tmp / MANIFEST_NAME).write_bytes(raw)
         staged = Bundle.load(tmp)
         if pinned:
             staged.attach_weight_files(pinned, where=f"weights.ref {manifest.weights_ref['repo_id']}@{manifest.weights_ref['revision']}")
-        problems = staged.verify()
+        problems = staged.verify(checked=checked)  # every file read once already: only the small checks are left
         if problems:
             more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
             raise BundleError(f"{where}: the pulled bundle fails verify: {problems[0]}{more}")
@@ -725,6 +791,38 @@ def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, mani
     if pinned:
         bundle.attach_weight_files(pinned, where=f"weights.ref {manifest.weights_ref['repo_id']}@{manifest.weights_ref['revision']}")
     return bundle
+
+
+def _stage(src: str, dest: Path, kind: str | None) -> FileCheck:
+    """Put the downloaded file ``src`` (in the Hub cache) at ``dest`` and read it once there.
+
+    A tensor file is hard-linked from the cache's blob, so its bytes are written once (by the
+    client's download) and read once (here: sha256 and values); the bundle's files are never
+    written in place (and :func:`~.atomic.open_nofollow` refuses to write a file with other
+    links), so the link cannot change the cache. Anything else (the card, which the pull
+    rewrites, and indexes), and every file where a link cannot be made (the cache on another
+    filesystem), is copied in one read that hashes and checks what it writes.
+    """
+    if kind is not None:
+        try:
+            os.link(os.path.realpath(src), dest)
+        except OSError:
+            pass  # another filesystem, or links not allowed: copied below
+        else:
+            return check_path(dest, kind)
+    fd = open_regular(src)
+    try:
+        out = os.open(dest, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
+        try:
+            def write(chunk: memoryview) -> None:
+                while chunk:
+                    chunk = chunk[os.write(out, chunk):]
+
+            return check_file(fd, kind, str(src), sink=write)
+        finally:
+            os.close(out)
+    finally:
+        os.close(fd)
 
 
 def from_pretrained(

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FLOOR = ["constants", "errors", "spec", "tensor_read", "tensor_write", "hashed_write", "bounded", "atomic", "card", "bundle", "importance_file", "registry", "params"]
+FLOOR = ["constants", "errors", "spec", "tensor_read", "file_check", "tensor_write", "hashed_write", "bounded", "atomic", "card", "bundle", "importance_file", "registry", "params"]
 NETWORK = re.compile(r"^\s*(import|from)\s+(huggingface_hub|httpx|requests|urllib\.request|http\.client|socket)\b", re.M)
 
 
