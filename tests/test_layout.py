@@ -87,7 +87,7 @@ def test_the_stage_modules_import_no_private_names_and_form_no_cycle():
 # __init__ is the public facade over every floor (and holds __version__), so it is outside them.
 FLOORS = [
     ["constants", "errors", "bounded", "params", "registry", "machine", "hardware"],
-    ["spec", "tensor_read", "hashed_write", "tensor_write", "atomic", "card", "bundle", "importance_file", "training.config"],
+    ["spec", "tensor_read", "file_check", "hashed_write", "tensor_write", "atomic", "card", "bundle", "importance_file", "training.config"],
     ["_persample", "importance", "estimators", "sambar", "methods", "data", "policies", "training"],
     ["distributed", "stage", "finetune", "evaluate", "merge", "hub", "sim"],
     ["experiments"],
