@@ -17,6 +17,8 @@ from typer.core import TyperCommand, TyperGroup
 
 from sambar_artifacts import __version__
 
+from ._coercion import light_command, lighten
+
 # name -> (module, Typer attribute, short help). The short help is what `sambar --help` lists.
 COMMANDS: dict[str, tuple[str, str, str]] = {
     "init": ("bundles", "app", "Turn a safetensors checkpoint (+ importance, + task list) into a bundle."),
@@ -49,6 +51,7 @@ def tidy_help(cmd: Any) -> Any:
     Typer's boxed layout spends half of an 80-column screen on empty columns and ``<bool>``.
     """
     cmd.rich_markup_mode = None
+    light_command(cmd)  # not help: coercion without pydantic (cli/_coercion.py), here because every command passes here
     for sub in getattr(cmd, "commands", {}).values():
         tidy_help(sub)
     for p in getattr(cmd, "params", []):
@@ -90,6 +93,9 @@ class LazyGroup(TyperGroup):
     """A group whose commands are imported on first use (see :data:`COMMANDS`)."""
 
     _listing = False
+
+    def get_params(self, ctx: Context) -> list[Any]:
+        return lighten(super().get_params(ctx))  # --verbose, --help, ...: coerced without pydantic (cli/_coercion.py)
 
     def list_commands(self, ctx: Context) -> list[str]:
         return list(COMMANDS)

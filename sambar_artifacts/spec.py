@@ -70,8 +70,27 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
+@functools.lru_cache(maxsize=1)
+def _checker() -> Any:
+    from ._fastschema import Checker
+
+    return Checker(schema())
+
+
+def _surely_valid(data: Any) -> bool:
+    """True only where jsonschema finds no error (``_fastschema``: no jsonschema import); False: ask it."""
+    from ._fastschema import Unsupported
+
+    try:
+        return bool(_checker().is_valid(data))
+    except Unsupported:
+        return False
+
+
 def schema_errors(data: Any) -> list[str]:
     """Every schema violation of ``data``, each as ``at PATH: message``."""
+    if _surely_valid(data):  # the common case, without importing jsonschema (a third of `sambar inspect`)
+        return []
     errors = sorted(_validator().iter_errors(data), key=lambda e: list(e.absolute_path))
     out = []
     for err in errors:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import importlib
 import subprocess
 import sys
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 from typer.testing import CliRunner
@@ -83,7 +84,54 @@ def test_inspect_does_not_import_torch(saved_bundle, tmp_path):
     code = (
         "import sys\nfrom sambar_cli.main import app\n"
         "try:\n    app(['inspect', sys.argv[1]], prog_name='sambar')\nexcept SystemExit as e:\n    print('RC', e.code)\n"
-        "print('TORCH', 'torch' in sys.modules)"
+        "print('TORCH', 'torch' in sys.modules)\n"
+        "print('HEAVY', sorted(m for m in ('pydantic', 'jsonschema') if m in sys.modules))"
     )
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "bundle")], capture_output=True, text=True, timeout=300)
     assert "RC 0" in r.stdout and "TORCH False" in r.stdout, r.stdout + r.stderr
+    # typer's pydantic adapters (cli/_coercion.py) and jsonschema (sambar_artifacts/_fastschema.py)
+    # were the two largest shares of what remained of inspect's start-up.
+    assert "HEAVY []" in r.stdout, r.stdout + r.stderr
+
+
+def test_light_coercion_gives_typers_results(tmp_path):
+    """cli/_coercion.py's LightParam against typer's own (pydantic) coercion: the same values, the same errors."""
+    import typer._coercion as tc
+    from typer._click import Context
+    from typer._click.exceptions import BadParameter
+
+    from sambar_cli._coercion import LightParam, _plain
+
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "dir").mkdir()
+    app = typer.Typer()
+
+    @app.command()
+    def cmd(a: Path, b: Annotated[Path, typer.Option(exists=True)] = Path("."), c: Annotated[Path, typer.Option(file_okay=False)] = Path("."),
+            d: Annotated[Path, typer.Option(dir_okay=False, resolve_path=True)] = Path("."),
+            e: Annotated[Path, typer.Option(allow_dash=True, exists=True)] = Path("."), n: int = 0, x: float = 0.0, s: str = "",
+            f: bool = False, m: Annotated[int, typer.Option(min=1)] = 1, o: Optional[Path] = None) -> None: ...
+
+    command = typer.main.get_command(app)
+    ctx = Context(command)
+    values = ["x", "./x", "", "a//b", "-", str(tmp_path / "file"), str(tmp_path / "dir"), str(tmp_path / "none"), "./" + str(tmp_path / "file"),
+              Path("x"), tmp_path / "file", tmp_path / "dir", b"x", 0, 5, -3, "5", "1.5", 5.0, 1.5, True, False, "true", "no", None]
+    plain = set()
+    for param in command.params:
+        d = param.type_descriptor
+        if not _plain(d):
+            assert param.name in ("m", "o"), param.name  # a range, an Optional: typer's coercion only
+            continue
+        plain.add(param.name)
+        light = LightParam(parameter_info=d.parameter_info, annotation=d.annotation, descriptor=d)
+        full = tc.build_runtime_param(d)
+        for v in values:
+            results = []
+            for runtime in (light, full):
+                try:
+                    out = runtime.coerce(v, param=param, ctx=ctx)
+                    results.append(("ok", type(out), out))
+                except BadParameter as exc:
+                    results.append(("error", exc.format_message()))
+            assert results[0] == results[1], (param.name, v, results)
+    assert set("abcdenxsf") <= plain  # (and typer's completion flags)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FLOOR = ["constants", "errors", "spec", "tensor_read", "tensor_write", "hashed_write", "bounded", "atomic", "card", "bundle", "importance_file", "registry", "params"]
+FLOOR = ["constants", "errors", "_fastschema", "spec", "tensor_read", "tensor_write", "hashed_write", "bounded", "atomic", "card", "bundle", "importance_file", "registry", "params"]
 NETWORK = re.compile(r"^\s*(import|from)\s+(huggingface_hub|httpx|requests|urllib\.request|http\.client|socket)\b", re.M)
 
 
@@ -86,7 +86,7 @@ def test_the_stage_modules_import_no_private_names_and_form_no_cycle():
 # higher (a name is a module or a package; the longest match places a module). The package's
 # __init__ is the public facade over every floor (and holds __version__), so it is outside them.
 FLOORS = [
-    ["constants", "errors", "bounded", "params", "registry", "machine", "hardware"],
+    ["constants", "errors", "bounded", "params", "registry", "machine", "hardware", "_fastschema"],
     ["spec", "tensor_read", "hashed_write", "tensor_write", "atomic", "card", "bundle", "importance_file", "training.config"],
     ["_persample", "importance", "estimators", "sambar", "methods", "data", "policies", "training"],
     ["distributed", "stage", "finetune", "evaluate", "merge", "hub", "sim"],

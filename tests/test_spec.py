@@ -108,3 +108,72 @@ def test_1_0_manifests_keep_the_1_0_rule_and_are_upgraded_when_written():
     assert up["spec_version"] == SPEC_VERSION
     assert up["tasks"][0]["demos"]["sources"] == [{"sha256": "ef" * 32, "subset": ["reach-v3"]}]
     assert schema_errors(up) == []
+
+
+def _mutations(data, rng, n):
+    """``n`` manifests, each ``data`` with one to three random edits anywhere in it."""
+    import random  # noqa: F401  (rng is a random.Random)
+
+    pool = [None, True, False, 0, -1, 1, 2.0, 1.5, float("nan"), "", "x", "sha256:" + "0" * 64, "0" * 64, "../a", "a/../b", "/abs",
+            "a\\b", "1.1", "batch", "sample", "float32", "init", "finetune", "2026-01-01T00:00:00Z", [], {}, [1], ["a"], {"a": 1}]
+
+    def paths(node, prefix=()):
+        yield prefix
+        if isinstance(node, dict):
+            for k, v in node.items():
+                yield from paths(v, (*prefix, k))
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                yield from paths(v, (*prefix, i))
+
+    for _ in range(n):
+        d = copy.deepcopy(data)
+        for _ in range(rng.randint(1, 3)):
+            where = rng.choice(list(paths(d))[1:])
+            parent = d
+            for k in where[:-1]:
+                parent = parent[k]
+            op = rng.random()
+            if op < 0.15 and isinstance(parent, dict):
+                del parent[where[-1]]
+            elif op < 0.25 and isinstance(parent[where[-1]], dict):
+                parent[where[-1]]["unknown_key"] = rng.choice(pool)
+            elif op < 0.35 and isinstance(parent[where[-1]], list):
+                parent[where[-1]].append(copy.deepcopy(rng.choice(pool)))
+            else:
+                parent[where[-1]] = copy.deepcopy(rng.choice(pool))
+        yield d
+
+
+def test_the_fast_schema_check_gives_jsonschemas_answer():
+    """spec.schema_errors answers "valid" without jsonschema (sambar_artifacts/_fastschema.py); it must
+    never call valid what jsonschema rejects, and should call valid what it accepts."""
+    import random
+
+    import jsonschema.validators
+
+    from sambar_artifacts._fastschema import Checker
+
+    cls = jsonschema.validators.validator_for(schema())
+    full = cls(schema(), format_checker=cls.FORMAT_CHECKER)
+    fast = Checker(schema())
+    rng = random.Random(0)
+    counts = {True: 0, False: 0}
+    for path in EXAMPLES:
+        data = json.loads(path.read_text())
+        assert fast.is_valid(data)
+        for d in _mutations(data, rng, 400):
+            want = not list(full.iter_errors(d))
+            assert fast.is_valid(d) == want, (want, json.dumps(d)[:2000])
+            counts[want] += 1
+    assert min(counts.values()) > 100, counts  # both answers were exercised, not only one
+
+
+def test_the_fast_schema_check_refuses_what_it_does_not_implement():
+    from sambar_artifacts._fastschema import Checker, Unsupported
+
+    for sch, value in [({"maxLength": 2}, "abc"), ({"type": "string", "format": "uri"}, "x"), ({"$ref": "other.json#/a"}, 1),
+                       ({"items": [{"type": "string"}]}, ["a"]), ({"enum": [[1]]}, [1])]:
+        with pytest.raises(Unsupported):
+            Checker(sch).is_valid(value)
+    assert schema_errors({"format": "sambar-bundle"})  # an invalid manifest still gets jsonschema's messages
