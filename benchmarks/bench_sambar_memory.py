@@ -240,7 +240,7 @@ def z_error(width: int, layers: int, steps: int, seed: int = 0) -> dict:
     theta = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
     star = torch.cat([anchor[k].reshape(-1) for k, _ in model.named_parameters()])
     drift = theta - star
-    out: dict = {"n_params": theta.numel(), "steps": steps, "lr": LR, "theta_abs_mean": float(star.abs().mean()),
+    out: dict = {"n_params": theta.numel(), "steps": steps, "lr": LR, "theta_abs_mean": float(star.abs().mean()), "theta_abs_max": float(star.abs().max()),
                  "step_abs_mean": float(last_step.mean()), "step_abs_median": float(last_step.median()),
                  "drift_rms": float(drift.square().mean().sqrt()), "drift_abs_max": float(drift.abs().max())}
     w = torch.cat([v.reshape(-1) for v in (sambar.w or {}).values()])
@@ -282,7 +282,8 @@ def render(res: dict) -> str:
     rows = res["rows"]
     sizes = sorted({r["n_params"] for r in rows})
     by = {(r["case"], r["n_params"]): r for r in rows}
-    L = [f"`{res['command']}`, {res['date']}, {res['wall_s']:.0f} s. Machine: {res['machine']}; torch {res['torch']}; "
+    resumed = f" (resuming a run of {res['resumed_from']}: its cases kept)" if res.get("resumed_from") else ""
+    L = [f"`{res['command']}`, {res['date']}{resumed}, {res['wall_s']:.0f} s. Machine: {res['machine']}; torch {res['torch']}; "
          f"load average {res['load_start']} at the start, {res['load_end']} at the end (the 2 cores are shared; memory does not "
          "depend on the load).", "",
          f"Model: a stack of `nn.Linear({res['width']}, {res['width']})` residual blocks (x + tanh(Wx + b)), fp32, batch {BATCH}; "
@@ -363,7 +364,8 @@ def main() -> None:
     ap.add_argument("--drift-steps", type=int, default=300, help="finetuning steps before z is compared")
     ap.add_argument("--drift-width", type=int, default=1024)
     ap.add_argument("--drift-layers", type=int, default=4)
-    ap.add_argument("--json", type=Path, help="dump the raw results here")
+    ap.add_argument("--json", type=Path, help="dump the raw results here (rewritten after every case)")
+    ap.add_argument("--resume", action="store_true", help="keep the cases already in --json and measure only the others")
     ap.add_argument("--write-docs", action="store_true", help=f"write the section of {DOC_PATH.relative_to(ROOT)}")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--from-json", type=Path, help="render (and with --write-docs write) results saved with --json; runs nothing")
@@ -391,8 +393,15 @@ def main() -> None:
                  "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "load_start": loadavg(),
                  "machine": f"{os.cpu_count()} CPUs ({cpu_model()}), {mem_available() / GB:.1f} GB available",
                  "torch": torch.__version__, "width": args.width, "warmup": args.warmup, "rows": []}
+    if args.resume and args.json and args.json.exists():
+        old = json.loads(args.json.read_text())
+        res["rows"] = [r for r in old["rows"] if r.get("width") == args.width]
+        res["resumed_from"] = old["date"]
+    done = {(r["case"], r["layers"]) for r in res["rows"]}
     for s in sizes:
         for case in CASES:  # one at a time: two large children side by side would not fit
+            if (case, max(1, round(s / (args.width * args.width + args.width)))) in done:  # build_stack's layer count
+                continue
             log(f"{case} at {s:.3g} parameters")
             r = run_child({"case": case, "n_params": s, "width": args.width, "warmup": args.warmup})
             log(f"  step peak {r['step_peak_bytes'] / GB if r['step_peak_bytes'] else float('nan'):.2f} GB")

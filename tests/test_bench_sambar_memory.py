@@ -1,0 +1,42 @@
+"""benchmarks/bench_sambar_memory.py runs end to end at a small size, so it cannot rot (figures: docs/benchmarks-sambar.md)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_sambar_memory as bench  # noqa: E402
+
+
+def test_a_small_run_measures_what_sambar_adds(tmp_path):
+    out = tmp_path / "mem.json"
+    n = 2e6  # 8 layers of 512²: SAMBAR's fp32 state is 24 MB, bf16 16 MB, far above the RSS noise
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_sambar_memory.py"), "--sizes", str(n), "--width", "512",
+         "--drift-steps", "20", "--drift-width", "128", "--drift-layers", "2", "--json", str(out)],
+        capture_output=True, text=True, timeout=1800,  # three fresh processes importing torch; a minute when idle
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    rows = {row["case"]: row for row in res["rows"]}
+    assert set(rows) == set(bench.CASES)
+    params = rows["adamw"]["n_params"]
+    peak = {c: rows[c]["step_peak_bytes"] for c in bench.CASES}
+    assert all(rows[c]["hwm_reset"] for c in bench.CASES)
+    assert peak["adamw"] > 16 * params * 0.9  # θ, grad, m and v are resident during the step
+    assert peak["sambar-fp32"] > peak["adamw"] + 0.5 * 12 * params  # u, θ*, q: 12 B per parameter
+    assert peak["sambar-bf16"] < peak["sambar-fp32"] - 0.5 * 4 * params  # θ* and q in bf16 save 4 B
+    z = res["z"]
+    assert 0.2 * z["lr"] < z["step_abs_mean"] < 2 * z["lr"]  # Adam's step is about lr per coordinate
+    fp32, exact, bound = z["fp32 θ*"], z["bf16-representable θ*"], z["w = 1 (no importance, z = θ*)"]
+    # Round to nearest bf16 is off by at most 2⁻⁹ of the value; z = θ* shows the whole of it.
+    assert 0 < bound["max"] <= 2**-9 * z["theta_abs_max"] * (1 + 1e-6)
+    assert fp32["max"] <= 2**-8 * (z["theta_abs_max"] + z["drift_abs_max"])
+    assert exact["max"] < fp32["max"]  # θ* already bf16: only q's rounding is left
+    text = bench.render(res)
+    assert all(f"| {c} |" in text for c in bench.CASES) and "Extrapolated" in text
