@@ -329,7 +329,14 @@ def render(res: dict) -> str:
     for label in ("fp32 θ*", "bf16-representable θ*", "w = 1 (no importance, z = θ*)"):
         e = z[label]
         L.append(f"| {label} | {e['max']:.2e} | {e['rms']:.2e} | {e['max'] / z['step_abs_mean']:.2f} | {e['rms'] / z['step_abs_mean']:.2f} |")
-    L += ["", what_fits(fits)]
+    f, e, step = z["fp32 θ*"], z["bf16-representable θ*"], z["step_abs_mean"]
+    L += ["", f"Reading it: bf16 state rounds θ* once, when Sambar is built, so z is off by a fixed amount, not by one that "
+          f"grows with the steps: at most {f['max']:.1e} ({f['max'] / step:.1f} AdamW steps' worth), {f['rms']:.1e} RMS "
+          f"({f['rms'] / step:.2f} steps), weighted by w, the share of θ* in z; the w = 1 row is the whole rounding of θ* "
+          f"(at most 2⁻⁹ |θ*|). Where θ* is already bf16 (a bf16 checkpoint) only q is rounded: at most {e['max']:.1e}. "
+          "So bf16 θ* is acceptable where an anchor moved by up to that many steps in the coordinates the old tasks hold "
+          "is: that is the rounding a bf16 deployment applies to θ anyway, and with a bf16 θ* it is exact. Keep fp32 "
+          "state (the default) for anchors that must hold to fp32.", "", what_fits(fits)]
     return "\n".join(L) + "\n"
 
 
@@ -352,6 +359,13 @@ def what_fits(fits: dict, n: float = 3.6e9, gpu_gb: float = 80.0) -> str:
         one = c * n / GB
         slope = f"{fits[case]['slope']:.2f}" if fits.get(case) else "—"
         L.append(f"| {case} | {c} | {slope} | {one:.1f} GB | {'yes' if one < gpu_gb else '**no**'} | {one / 2:.1f} GB |")
+    L += ["", f"So on one {gpu_gb:.0f} GB GPU full finetuning of pi0.5 fits with AdamW alone but not with SAMBAR, in fp32 or bf16 "
+          "state; FSDP2 over 2 GPUs (or more) fits either, or train fewer parameters (`train_expert_only`: frozen parameters "
+          "cost only their weights). Not in these counts: `sambar finetune` also keeps Ω̄ and Ω on the model's device for "
+          "the stage's close (`stage.setup_stage`, 8 B per trained parameter in fp32), `state_dtype` is a library argument "
+          "(`Sambar(...)`), not a CLI flag yet, and on CUDA AdamW's default `foreach` step allocates temporaries over all "
+          "parameters (up to one more fp32 copy; `fused=True` avoids it). The CPU step peaks above exceed the counted "
+          "bytes by AdamW's and backward's per-tensor temporaries and the allocator."]
     return "\n".join(L)
 
 
