@@ -310,6 +310,10 @@ def render(res: dict) -> str:
           "24 GiB): slope × N + intercept.", "",
           "| case | slope (B/param) | intercept | " + " | ".join(f"{k}, extrapolated" for k in TARGETS) + " | ÷ AdamW |",
           "|---|---:|---:|" + "---:|" * len(TARGETS) + "---:|"]
+    if max(sizes) < 1e8:  # the default sizes were not run: say what small ones cannot show
+        L[-3] += (f" Only {len(sizes)} sizes up to {max(sizes) / 1e6:.0f}M parameters were run: at these sizes a step's RSS moves by "
+                  "tens of MB from run to run (glibc's heap, torch's temporaries), which moves these slopes by a few B/param; "
+                  "read the counted bytes below for the state itself.")
     for case in CASES:
         f = fits[case]
         if not f:
