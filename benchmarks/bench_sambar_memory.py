@@ -337,7 +337,7 @@ def render(res: dict) -> str:
     L += ["", f"Reading it: bf16 state rounds θ* once, when Sambar is built, so z is off by a fixed amount, not by one that "
           f"grows with the steps: at most {f['max']:.1e} ({f['max'] / step:.1f} AdamW steps' worth), {f['rms']:.1e} RMS "
           f"({f['rms'] / step:.2f} steps), weighted by w, the share of θ* in z; the w = 1 row is the whole rounding of θ* "
-          f"(at most 2⁻⁹ |θ*|). Where θ* is already bf16 (a bf16 checkpoint) only q is rounded: at most {e['max']:.1e}. "
+          f"(at most 2⁻⁸ |θ*|: bf16 keeps 8 significant bits). Where θ* is already bf16 (a bf16 checkpoint) only q is rounded: at most {e['max']:.1e}. "
           "So bf16 θ* is acceptable where an anchor moved by up to that many steps in the coordinates the old tasks hold "
           "is: that is the rounding a bf16 deployment applies to θ anyway, and with a bf16 θ* it is exact. Keep fp32 "
           "state (the default) for anchors that must hold to fp32.", "", what_fits(fits)]

@@ -36,8 +36,8 @@ def test_a_small_run_measures_what_sambar_adds(tmp_path):
     z = res["z"]
     assert 0.2 * z["lr"] < z["step_abs_mean"] < 2 * z["lr"]  # Adam's step is about lr per coordinate
     fp32, exact, bound = z["fp32 θ*"], z["bf16-representable θ*"], z["w = 1 (no importance, z = θ*)"]
-    # Round to nearest bf16 is off by at most 2⁻⁹ of the value; z = θ* shows the whole of it.
-    assert 0 < bound["max"] <= 2**-9 * z["theta_abs_max"] * (1 + 1e-6)
+    # Round to nearest bf16 (8 significant bits) is off by at most 2⁻⁸ of the value; z = θ* shows all of it.
+    assert 0 < bound["max"] <= 2**-8 * z["theta_abs_max"] * (1 + 1e-6)
     assert fp32["max"] <= 2**-8 * (z["theta_abs_max"] + z["drift_abs_max"])
     assert exact["max"] < fp32["max"]  # θ* already bf16: only q's rounding is left
     text = bench.render(res)
