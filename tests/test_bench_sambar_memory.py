@@ -30,15 +30,15 @@ def test_a_small_run_measures_what_sambar_adds(tmp_path):
     params = rows["adamw"]["n_params"]
     peak = {c: rows[c]["step_peak_bytes"] for c in bench.CASES}
     assert all(rows[c]["hwm_reset"] for c in bench.CASES)
-    assert peak["adamw"] > 16 * params * 0.9  # θ, grad, m and v are resident during the step
-    assert peak["sambar-fp32"] > peak["adamw"] + 0.5 * 12 * params  # u, θ*, q: 12 B per parameter
-    assert peak["sambar-bf16"] < peak["sambar-fp32"] - 0.25 * 4 * params  # θ* and q in bf16 save 4 B
+    assert peak["adamw"] > 16 * params * 0.9, (params, peak)  # θ, grad, m and v are resident during the step
+    assert peak["sambar-fp32"] > peak["adamw"] + 0.5 * 12 * params, (params, peak)  # u, θ*, q: 12 B per parameter
+    assert peak["sambar-bf16"] < peak["sambar-fp32"] - 0.25 * 4 * params, (params, peak)  # θ* and q in bf16 save 4 B
     z = res["z"]
-    assert 0.2 * z["lr"] < z["step_abs_mean"] < 2 * z["lr"]  # Adam's step is about lr per coordinate
+    assert 0.2 * z["lr"] < z["step_abs_mean"] < 2 * z["lr"], z  # Adam's step is about lr per coordinate
     fp32, exact, bound = z["fp32 θ*"], z["bf16-representable θ*"], z["w = 1 (no importance, z = θ*)"]
     # Round to nearest bf16 (8 significant bits) is off by at most 2⁻⁸ of the value; z = θ* shows all of it.
-    assert 0 < bound["max"] <= 2**-8 * z["theta_abs_max"] * (1 + 1e-6)
-    assert fp32["max"] <= 2**-8 * (z["theta_abs_max"] + z["drift_abs_max"])
-    assert exact["max"] < fp32["max"]  # θ* already bf16: only q's rounding is left
+    assert 0 < bound["max"] <= 2**-8 * z["theta_abs_max"] * (1 + 1e-6), z
+    assert fp32["max"] <= 2**-8 * (z["theta_abs_max"] + z["drift_abs_max"]), z
+    assert exact["max"] < fp32["max"], z  # θ* already bf16: only q's rounding is left
     text = bench.render(res)
     assert all(f"| {c} |" in text for c in bench.CASES) and "Extrapolated" in text
