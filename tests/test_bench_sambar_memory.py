@@ -32,7 +32,9 @@ def test_a_small_run_measures_what_sambar_adds(tmp_path):
     assert all(rows[c]["hwm_reset"] for c in bench.CASES)
     assert peak["adamw"] > 16 * params * 0.9, (params, peak)  # θ, grad, m and v are resident during the step
     assert peak["sambar-fp32"] > peak["adamw"] + 0.5 * 12 * params, (params, peak)  # u, θ*, q: 12 B per parameter
-    assert peak["sambar-bf16"] < peak["sambar-fp32"] - 0.25 * 4 * params, (params, peak)  # θ* and q in bf16 save 4 B
+    # bf16's saving (4 B per parameter, 34 MB here) is within a step's RSS noise of ±20 MB, so the
+    # RSS peaks only bound it loosely; the state's own bytes say it exactly (below).
+    assert peak["sambar-bf16"] < peak["sambar-fp32"] + 20e6, (params, peak)
     z = res["z"]
     assert 0.2 * z["lr"] < z["step_abs_mean"] < 2 * z["lr"], z  # Adam's step is about lr per coordinate
     fp32, exact, bound = z["fp32 θ*"], z["bf16-representable θ*"], z["w = 1 (no importance, z = θ*)"]
@@ -42,3 +44,21 @@ def test_a_small_run_measures_what_sambar_adds(tmp_path):
     assert exact["max"] < fp32["max"], z  # θ* already bf16: only q's rounding is left
     text = bench.render(res)
     assert all(f"| {c} |" in text for c in bench.CASES) and "Extrapolated" in text
+
+
+def test_bf16_state_holds_theta_star_and_q_in_half_the_bytes():
+    import torch
+
+    from sambar_artifacts.sambar import Sambar
+
+    model = torch.nn.Linear(300, 200)
+    anchor = {k: p.detach().clone() for k, p in model.named_parameters()}
+    imp = {k: torch.rand_like(p) for k, p in model.named_parameters()}
+    n = sum(p.numel() for p in model.parameters())
+
+    def state_bytes(dtype: torch.dtype) -> int:
+        s = Sambar(model, anchor, imp, imp, state_dtype=dtype)
+        return sum(t.numel() * t.element_size() for t in s.state_dict()["tensors"].values())
+
+    assert state_bytes(torch.float32) == 12 * n  # u, θ*, q
+    assert state_bytes(torch.bfloat16) == 8 * n  # u fp32; θ* and q bf16
