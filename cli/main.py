@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "finetune": ("training", "app", "Learn one new task into a bundle: new θ*, Ω̄ by eq. (11), task appended."),
     "pretrain": ("sim", "app", "Multi-task BC of the built-in policy on m tasks, then Ω̄₀ = the mean per-task importance."),
     "eval": ("sim", "app", "Per-task success rates, Pretrain / Finetune / Weighted Avg SR (mean ± 95% CI over seeds); optional retention gate."),
-    "quickstart": ("sim", "app", "The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar and cotrain (replay, the ceiling) → evaluate → compare."),
+    "quickstart": ("sim", "app", "The main job: demos → pretrain with Ω̄₀ → finetune a new task with sft, sambar, sambar-ramp and cotrain (replay, the ceiling) → evaluate → compare."),
     "demos": ("sim", "demos_app", "Make demonstration sets."),
     "merge": ("merge", "app", "Merge bundles: weights by METHOD, Ω̄ and task counts exactly (a shared ancestor's tasks counted once)."),
     "push": ("hub", "app", "Verify a bundle and push it to ORG/NAME as one commit (unchanged files are not re-uploaded)."),

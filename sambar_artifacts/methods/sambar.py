@@ -163,8 +163,8 @@ class SambarRamp(SambarMethod):
     # The decision reads the violation over all parameters, which an FSDP rank does not hold.
     whole_parameters: ClassVar[bool] = True
     rho_max: float = param(1.0, "the largest ρ the ramp reaches (≥ rho)", gt=0)
-    growth: float = param(1.5, "factor ρ grows by at a check where ‖θ − z‖ has not fallen", gt=1)
-    checks: int = param(10, "checks per stage, evenly spaced", ge=1)
+    growth: float = param(1.5, "factor ρ grows by at a check where ‖θ − z‖ has not fallen", gt=1, advanced=True)
+    checks: int = param(10, "checks per stage, evenly spaced", ge=1, advanced=True)
 
     def __post_init__(self) -> None:
         super().__post_init__()
