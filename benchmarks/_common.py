@@ -40,3 +40,25 @@ def write_section(path: Path, heading: str, body: str, title: str = "# Benchmark
         out = "".join(lines[:start]) + new + ("\n" + tail if tail else "")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(out)
+
+
+def reset_hwm() -> bool:
+    """Reset VmHWM to the current VmRSS (``clear_refs`` 5); False where the kernel does not allow it."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def trim() -> None:
+    """Return freed heap memory to the kernel (glibc), so VmRSS counts live memory only."""
+    import gc
+
+    gc.collect()
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
-from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _common import cpu_model, reset_hwm, trim  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
 SECTION = "## SAMBAR bookkeeping"
@@ -305,25 +305,6 @@ def _status_kb(key: str) -> int:
     return -1
 
 
-def _reset_hwm() -> bool:
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
-
-
-def _trim() -> None:
-    """Return freed heap memory to the kernel (glibc), so VmRSS counts live memory."""
-    gc.collect()
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
 def child(spec: dict) -> None:
     """RSS growth of AdamW's first step, then of constructing and running Sambar (JSON line)."""
     from sambar_artifacts.sambar import Sambar
@@ -335,14 +316,14 @@ def child(spec: dict) -> None:
     pbytes = sum(p.numel() * p.element_size() for p in params)
     opt = torch.optim.AdamW(params, lr=1e-4)
     loss_fn(model, batch).backward()
-    _trim()
+    trim()
     r0 = _status_kb("VmRSS")
     opt.step()
     opt.zero_grad(set_to_none=False)  # keep the gradients allocated: a steady-state step
-    _trim()
+    trim()
     r1 = _status_kb("VmRSS")
     anchor, prior, task = sambar_inputs(model)  # inputs the caller owns (a bundle's tensors)
-    _trim()
+    trim()
     r2 = _status_kb("VmRSS")
 
     def steps(sambar=None) -> None:
@@ -355,17 +336,17 @@ def child(spec: dict) -> None:
             if sambar is not None:
                 sambar.dual_update()
 
-    reset = _reset_hwm()
+    reset = reset_hwm()
     steps()
     plain_peak = _status_kb("VmHWM") - r2  # a plain step's own transients (backward, AdamW's temporaries)
-    _trim()
-    _reset_hwm()
+    trim()
+    reset_hwm()
     sambar = Sambar(model, anchor, prior, task, state_dtype=dtype)
     construct_peak = _status_kb("VmHWM") - r2
-    _reset_hwm()
+    reset_hwm()
     steps(sambar)
     step_peak = _status_kb("VmHWM") - r2
-    _trim()
+    trim()
     r3 = _status_kb("VmRSS")
     print(json.dumps({"param_bytes": pbytes, "adamw_kb": r1 - r0, "sambar_kb": r3 - r2, "hwm_reset": reset,
                       "plain_peak_kb": plain_peak if reset else None, "construct_peak_kb": construct_peak if reset else None,

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import gc
 import json
 import math
 import os
@@ -44,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import torch  # noqa: E402
-from _common import cpu_model, loadavg, write_section  # noqa: E402
+from _common import cpu_model, loadavg, reset_hwm, trim, write_section  # noqa: E402
 from torch import nn  # noqa: E402
 
 DOC_PATH = ROOT / "docs" / "benchmarks-sambar.md"
@@ -111,31 +110,12 @@ def _status_kb(key: str) -> int:
     raise RuntimeError(f"/proc/self/status has no {key}")
 
 
-def _reset_hwm() -> bool:
-    try:
-        Path("/proc/self/clear_refs").write_text("5")  # 5: reset VmHWM to the current VmRSS
-        return True
-    except OSError:
-        return False
-
-
-def _trim() -> None:
-    """Return freed heap memory to the kernel (glibc), so VmRSS counts live memory only."""
-    gc.collect()
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
 def child(spec: dict) -> dict:
     """One case in this (fresh) process: the peak RSS of a training step over the post-import baseline."""
     torch.set_num_threads(1)
     from sambar_artifacts.sambar import Sambar
 
-    _trim()
+    trim()
     base_kb = _status_kb("VmRSS")
     model = build_stack(spec["n_params"], spec["width"])
     params = [p for p in model.parameters()]
@@ -163,13 +143,13 @@ def child(spec: dict) -> dict:
     for _ in range(spec["warmup"]):
         step()
     process_kb = _status_kb("VmHWM") - base_kb  # construction and warm-up steps included
-    _trim()
-    reset = _reset_hwm()
+    trim()
+    reset = reset_hwm()
     t1 = time.perf_counter()
     step()
     step_s = time.perf_counter() - t1
     peak_kb = _status_kb("VmHWM") - base_kb
-    _trim()
+    trim()
     held_kb = _status_kb("VmRSS") - base_kb
     return {"case": spec["case"], "n_params": n, "layers": len(model.layers), "width": spec["width"], "base_kb": base_kb,
             "hwm_reset": reset, "step_peak_bytes": peak_kb * 1024 if reset else None, "process_peak_bytes": process_kb * 1024,

@@ -311,6 +311,15 @@ def _verdict(diffs: dict[str, Any], needed: int) -> str:
     return "does not pass"
 
 
+def _table_verdicts(res: dict[str, Any]) -> dict[str, str]:
+    """The registered verdict per sequence of a Protocol.table result (its paired differences against sft and cotrain)."""
+    out = {}
+    for name, r in res.items():
+        paired = (r.get("paired") or {}).get("differences", {})
+        out[name] = _verdict({m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}, len(RUNS))
+    return out
+
+
 def _plot(res: dict[str, Any], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -452,11 +461,7 @@ class Sequences(rp.Protocol):
     def seq_table(self) -> None:
         self.table(None, "report")
         res = json.loads((self.docs / "report.json").read_text())
-        verdicts = {}
-        for name, r in res.items():
-            paired = (r.get("paired") or {}).get("differences", {})
-            diffs = {m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}
-            verdicts[name] = _verdict(diffs, len(RUNS))
+        verdicts = _table_verdicts(res)
         (self.docs / "verdicts.json").write_text(json.dumps(verdicts, indent=2))
         print(json.dumps(verdicts, indent=2))
 
@@ -568,10 +573,7 @@ class Narrow30(Sequences):
     def narrow30_table(self) -> None:
         self.table(None, "narrow30", rows_name="narrow30.jsonl")
         res = json.loads((self.docs / "narrow30.json").read_text())
-        verdicts = {}
-        for name, r in res.items():
-            paired = (r.get("paired") or {}).get("differences", {})
-            verdicts[name] = _verdict({m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}, len(RUNS))
+        verdicts = _table_verdicts(res)
         (self.docs / "narrow30-verdict.json").write_text(json.dumps(verdicts, indent=2))
         print(json.dumps(verdicts, indent=2))
 
@@ -582,10 +584,7 @@ def ramp_table(family: str, root: Path) -> None:
     sel = json.loads((sq.docs / "selection.json").read_text())["selected"]
     sq.table(None, "report-ramp", reference=sel)
     res = json.loads((sq.docs / "report-ramp.json").read_text())
-    verdicts = {}
-    for name, r in res.items():
-        paired = (r.get("paired") or {}).get("differences", {})
-        verdicts[name] = _verdict({m: {**d, "n": len(d["per_run"])} for m, d in paired.items() if m in ("sft", "cotrain")}, len(RUNS))
+    verdicts = _table_verdicts(res)
     (sq.docs / "verdicts-ramp.json").write_text(json.dumps({"selected": sel, "verdicts": verdicts}, indent=2))
     print(json.dumps(verdicts, indent=2))
 
