@@ -18,8 +18,9 @@ Each command runs as the real CLI (``python -m sambar_cli``) in a fresh process:
 - ``push`` of A to the project's local Hub server (``tests/hubserver.py``, in this process),
   ``pull`` of it into a new directory, and a ``pull`` killed (SIGKILL) while the largest file is
   half downloaded (the server holds the body there), then run again, and ``verify`` of what it
-  wrote. (huggingface_hub 2.x does not resume across processes: the rerun downloads the file
-  again and the killed one's partial file stays in the cache; the report counts both.)
+  wrote. (The rerun's ranged requests and the partial files left in the Hub cache are counted:
+  ``sambar pull`` resumes its own ``<sha256>.sambar-partial``; huggingface_hub 2.x alone would
+  start again and leave its process-unique ``.incomplete`` file behind.)
 
 Just before each command the same process tree runs its copy: ``cp -r`` of the bytes the command
 reads and writes, then ``sync`` of every copied file (the commands fsync what they write); for
@@ -45,6 +46,7 @@ machine hits both. Per command:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -248,6 +250,17 @@ def _rss_anon_kb(pid: int) -> int:
     return 0
 
 
+def _partial_bytes(cache: Path) -> int:
+    """Bytes in partial downloads under a Hub cache: sambar's resumable ``.sambar-partial`` files
+    and the client's ``.incomplete`` ones."""
+    total = 0
+    for pattern in ("*.sambar-partial", "*.incomplete"):
+        for f in cache.rglob(pattern):
+            with contextlib.suppress(FileNotFoundError):
+                total += f.stat().st_size
+    return total
+
+
 def run_measured(cmd: list[str], env: dict | None = None, watch: Callable[[subprocess.Popen], bool] | None = None) -> dict:
     """Run ``cmd``; wall and CPU seconds of its process tree and the peak sum of RssAnon over it.
 
@@ -402,7 +415,7 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
             if not server.stall_reached.is_set():
                 return False
             stalled_at[:1] = stalled_at[:1] or [time.perf_counter()]
-            part = sum(f.stat().st_size for f in (hf_home / "hub").rglob("*.incomplete") if f.exists())
+            part = _partial_bytes(hf_home / "hub")
             return part >= server.stall_download_after_bytes - (16 << 20) or time.perf_counter() - stalled_at[0] > 2
 
         killed = run_measured([*sambar, "pull", repo, str(work / "pulled")], env=env, watch=half_done)
@@ -410,14 +423,12 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         server.stall_release.set()
         if not killed["killed"]:
             raise RuntimeError(f"the pull to kill finished first: {killed['output']}")
-        partial_bytes = sum(f.stat().st_size for f in (hf_home / "hub").rglob("*.incomplete"))
+        partial_bytes = _partial_bytes(hf_home / "hub")
         ranged = len([r for r in server.requests if r.get("status") == 206])
         measure("pull (resumed after kill)", [*sambar, "pull", repo, str(work / "pulled")], copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
         resumed_ranges = len([r for r in server.requests if r.get("status") == 206]) - ranged
         measure("verify (resumed pull)", [*sambar, "verify", str(work / "pulled")], cat_cmd(work / "pulled"), a_bytes)
-        # huggingface_hub 2.x downloads into a process-unique `<etag>.<uuid>.incomplete`: a killed
-        # pull's partial file is never resumed by the next process, nor removed.
-        orphans = sum(f.stat().st_size for f in (hf_home / "hub").rglob("*.incomplete"))
+        orphans = _partial_bytes(hf_home / "hub")  # what no later pull will use
         resume = {"killed_after_s": killed["seconds"], "partial_bytes_left": partial_bytes, "range_requests": resumed_ranges,
                   "orphan_bytes_after_rerun": orphans}
     finally:

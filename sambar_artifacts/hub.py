@@ -524,16 +524,89 @@ def _byte_cap(limit: int, where: str) -> type:
 
 
 def _download(repo_id: str, filename: str, revision: str | None, *, token: str | bool | None, endpoint: str | None,
-              cache_dir: str | os.PathLike[str] | None, repo_type: str = "model", limit: int | None = None) -> str:
-    """``hf_hub_download``; with ``limit``, a reply over ``limit`` bytes is stopped as it streams."""
+              cache_dir: str | os.PathLike[str] | None, repo_type: str = "model", limit: int | None = None,
+              sha256: str | None = None) -> str:
+    """``hf_hub_download``; with ``limit``, a reply over ``limit`` bytes is stopped as it streams.
+
+    With ``sha256`` (a file the manifest names by its digest, fetched at a commit), the file is
+    first brought into the cache's blob by :func:`_resume_blob`, which resumes what a killed pull
+    left; the client then only links it into the snapshot."""
     from huggingface_hub import hf_hub_download
 
     at = revision[:12] if revision and _HEX40.match(revision) else revision or "main"
     cap = None if limit is None else _byte_cap(limit, f"{repo_id}@{at}: {filename}")
+    if sha256 is not None and limit is not None and revision and _HEX40.match(revision) and not _offline():
+        _resume_blob(repo_id, filename, revision, sha256, limit, cap, token=token, endpoint=endpoint, cache_dir=cache_dir, repo_type=repo_type)
     return hf_hub_download(
         repo_id, filename, revision=revision, repo_type=repo_type, token=token, endpoint=endpoint, cache_dir=cache_dir,
         tqdm_class=cap,
     )
+
+
+_PARTIAL_SUFFIX = ".sambar-partial"
+
+
+def _resume_blob(repo_id: str, filename: str, commit: str, sha256: str, size: int, cap: type | None, *,
+                 token: str | bool | None, endpoint: str | None, cache_dir: str | os.PathLike[str] | None,
+                 repo_type: str) -> None:
+    """Download ``filename`` into the Hub cache's blob ``blobs/<sha256>``, resuming a partial file.
+
+    huggingface_hub 2.x downloads into a process-unique ``<etag>.<uuid>.incomplete`` file that
+    only the same process resumes, so a killed pull started a 14 GB file again from byte 0 and
+    left the partial file in the cache. Here the partial file has one name per blob
+    (``<sha256>.sambar-partial``), written under the client's own lock for that blob, and a rerun
+    asks only for the rest (a ranged request); the client's orphaned partial files of that blob
+    are removed under the same lock. The cache keeps its layout, so the client then finds the
+    blob, links it into the snapshot, and offline pulls see it. Only a file whose Hub etag is the
+    manifest's digest and size (an LFS file) is fetched this way; anything else is left to the
+    client. The pull checks the blob's sha256 afterwards, as for any download, and purges a bad one.
+    """
+    from urllib.parse import urlsplit
+
+    from huggingface_hub import constants, get_hf_file_metadata, hf_hub_url
+    from huggingface_hub.file_download import http_get, is_xet_available, repo_folder_name  # in 1.x and 2.x alike
+    from huggingface_hub.utils import WeakFileLock, build_hf_headers
+
+    url = hf_hub_url(repo_id, filename, revision=commit, repo_type=repo_type, endpoint=endpoint)
+    meta = get_hf_file_metadata(url, token=token, endpoint=endpoint)
+    if meta.etag != sha256 or meta.size != size or (meta.xet_file_data is not None and is_xet_available()):
+        return  # not the manifest's LFS file, or hf_xet's (chunked, with its own cache): the client's
+    folder = repo_folder_name(repo_id=repo_id, repo_type=repo_type)
+    cache = Path(cache_dir if cache_dir is not None else constants.HF_HUB_CACHE)
+    blobs = cache / folder / "blobs"
+    blob = blobs / sha256
+    if blob.exists():
+        return
+    headers = build_hf_headers(token=token)
+    if meta.xet_file_data is None and meta.location != url:
+        if urlsplit(meta.location).netloc != urlsplit(url).netloc:
+            headers.pop("authorization", None)  # a signed CDN address, as the client does
+        url = meta.location
+    blobs.mkdir(parents=True, exist_ok=True)
+    lock = cache / ".locks" / folder / f"{sha256}.lock"
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with WeakFileLock(lock):
+        if blob.exists():
+            return  # another process finished it while this one waited
+        for orphan in blobs.glob(f"{sha256}.*.incomplete"):  # the lock is free: no live download owns them
+            with contextlib.suppress(FileNotFoundError):
+                orphan.unlink()
+        partial = blobs / f"{sha256}{_PARTIAL_SUFFIX}"
+        fd = os.open(partial, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
+        with os.fdopen(fd, "r+b") as f:
+            have = os.fstat(fd).st_size
+            if have > size:
+                f.truncate(0)
+                have = 0
+            f.seek(have)
+            try:
+                http_get(url, f, resume_size=have, headers=headers, expected_size=size, displayed_filename=filename, tqdm_class=cap)
+            except HubError:
+                partial.unlink(missing_ok=True)  # refused by the cap: nothing half-written is kept
+                raise
+            f.flush()
+            os.fsync(fd)
+        os.replace(partial, blob)
 
 
 # What a checkpoint repo may give `sambar init`: configs, weights, processor states, the card.
@@ -745,7 +818,7 @@ def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, mani
         rel = _check_rel(entry["path"], f"{where}/{MANIFEST_NAME}")
         with _hub_errors(repo_id, revision, "pull"):
             try:
-                cached[rel] = _download(repo_id, rel, commit, **kw, limit=entry["size"])  # no more than the manifest says
+                cached[rel] = _download(repo_id, rel, commit, **kw, limit=entry["size"], sha256=entry["sha256"])  # no more than the manifest says
             except Exception as exc:
                 from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 

@@ -36,12 +36,11 @@ def test_quick_run_measures_every_command(tmp_path):
     for name, r in bench_scale.ratios(saved).items():
         assert all(math.isfinite(v) and v >= 0 for v in r.values()), (name, r)
         assert r["x_copy"] > 0 and r["peak_anon_mib"] > 0, name
-    # The pull was killed in the middle of a file (part of it on disk); the rerun completed and
-    # verified (its rows above). huggingface_hub 2.x does not resume across processes: the rerun
-    # downloads the file again and the killed pull's partial file stays behind, which is counted.
+    # The pull was killed in the middle of a file (part of it on disk); the rerun resumed it with
+    # a ranged request, completed and verified (its rows above), and left no partial file.
     rs = saved["resume"]
     assert rs["partial_bytes_left"] > 0
-    assert rs["range_requests"] >= 1 or rs["orphan_bytes_after_rerun"] >= rs["partial_bytes_left"]  # resumed, or left behind
+    assert rs["range_requests"] == 1 and rs["orphan_bytes_after_rerun"] == 0, rs
     assert saved["shards"] == 3
     table = bench_scale.render(saved)
     assert all(f"| {name} |" in table for name in bench_scale.COMMANDS)

@@ -395,6 +395,56 @@ print(json.dumps({"lazy": lazy, "runs": [[r.exit_code, r.stdout, r.stderr] for r
     assert sambar_hub.check_repo_id("org/name") == "org/name"
 
 
+def test_a_pull_killed_mid_file_resumes_in_the_next_process(hub, hub_repo_id, tmp_path) -> None:
+    """SIGKILL while a tensor file is half downloaded; the next pull (another process) asks only
+    for the rest (one HTTP 206), removes the client's orphaned partial files of that blob, leaves
+    no partial file in the cache, and its bundle is the pushed one."""
+    import signal
+    import time
+
+    g = torch.Generator().manual_seed(0)
+    sd = {"enc.weight": torch.randn(6 << 20, generator=g), "enc.bias": torch.randn(8, generator=g)}  # 24 MiB files
+    b = Bundle.create(sd, policy={"family": "generic", "config": {"hidden": 8}},
+                      importance={k: torch.rand(v.shape, generator=g) for k, v in sd.items()},
+                      provenance={"granularity": "batch", "batch_size": 4, "num_batches": 2, "loss": "nll", "seed": 0},
+                      tasks=[task_entry("reach", "reach the goal", "pretrain")], task_count=TaskCount(1, 0))
+    b.save(tmp_path / "b")
+    push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url)
+    cache = tmp_path / "hf-cache"
+    size = (tmp_path / "b" / "model.safetensors").stat().st_size
+    half = size // 2  # both tensor files are this large: the first one downloaded is held half way
+    chunk = 10 << 20  # the client writes what it receives in 10 MiB chunks (DOWNLOAD_CHUNK_SIZE)
+    hub.stall_download_after_bytes = half
+    hub.stall_release.clear()
+    env = {**os.environ, "HF_HUB_CACHE": str(cache), "HF_TOKEN": hub.token, "HF_ENDPOINT": hub.url,
+           "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "sambar_cli", "pull", hub_repo_id, str(tmp_path / "first")], env=env,
+                            cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        assert hub.stall_reached.wait(120), "the pull never reached the held body"
+        deadline = time.monotonic() + 60
+        while not any(p.stat().st_size >= chunk for p in cache.rglob("*.sambar-partial")):
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        hub.stall_download_after_bytes = None
+        hub.stall_release.set()
+    (partial,) = cache.rglob("*.sambar-partial")
+    assert chunk <= partial.stat().st_size <= half and not (tmp_path / "first" / "sambar.json").exists()
+    orphan = partial.with_name(partial.name.replace(".sambar-partial", ".0123abcd.incomplete"))  # the client's, of a dead process
+    orphan.write_bytes(b"x" * 1000)
+
+    seen = len(hub.requests)
+    pulled = pull(hub_repo_id, local_dir=tmp_path / "second", **kw(hub, tmp_path))
+    ranged = [r for r in hub.requests[seen:] if r["status"] == 206]
+    assert len(ranged) == 1, hub.requests[seen:]
+    assert pulled.content_id == b.content_id and pulled.verify() == []
+    assert file_shas(tmp_path / "second")["model.safetensors"] == file_shas(tmp_path / "b")["model.safetensors"]
+    assert not list(cache.rglob("*.sambar-partial")) and not list(cache.rglob("*.incomplete"))
+
+
 def test_init_from_a_hub_checkpoint_repo_fetches_configs_and_safetensors_only(hub, hub_repo_id, tmp_path) -> None:
     """`sambar init ORG/NAME` (a LeRobot-style save_pretrained folder on the Hub): no pickle is fetched."""
     import json as _json
