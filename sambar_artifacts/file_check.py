@@ -3,8 +3,9 @@
 ``sambar verify``, ``push`` and ``pull`` read each file of a bundle once through :func:`check_file`
 (docs/benchmarks-scale.md measured them reading it two to four times): the chunk just read is
 hashed, and the tensors in it are checked, against the header parsed from those same bytes, before
-the next chunk is read, so memory stays at one chunk whatever the file's size. torch is imported
-only when values are checked.
+the next chunk is read, so memory stays at one chunk whatever the file's size. The checks use
+numpy, not torch: ``verify``, ``push`` and ``pull`` never import torch (about 3.5 s of CPU here,
+more than checking a 1 GB bundle takes).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 from .bounded import open_regular
 from .constants import SAFETENSORS_MAX_HEADER_BYTES
 from .errors import BundleError
-from .tensor_read import FLOAT_DTYPES, ITEMSIZE, TensorInfo, parse_header, torch_dtype
+from .tensor_read import FLOAT_DTYPES, ITEMSIZE, TensorInfo, parse_header
 
 CHECK_CHUNK_BYTES = 16 << 20  # bytes per read of check_file: its memory, whatever the file's size
 _preadv = getattr(os, "preadv", None)
@@ -120,7 +121,7 @@ class _ValueCheck:
         if self.kind == "importance":
             self.fn = self._importance if dtype == "F32" else None
         elif dtype in ("F8_E4M3", "F8_E5M2"):
-            self.fn = self._f8(0x7F if dtype == "F8_E4M3" else 0x7C)  # e4m3fn: NaN only (S.1111.111); e5m2: exponent 11111
+            self.fn = self._f8(0x7F if dtype == "F8_E4M3" else 0x7C)
         elif dtype in FLOAT_DTYPES:
             self.fn = self._weights(dtype)
 
@@ -143,30 +144,41 @@ class _ValueCheck:
             self.pending += mv[whole:]
 
     def _weights(self, dtype: str) -> Callable[[memoryview], None]:
-        import torch
+        import numpy as np
 
-        tdt = torch_dtype(dtype)
+        if dtype == "BF16":  # numpy has no bfloat16: NaN or Inf is an all-ones exponent (bits 7..14)
+            return self._bits(np.uint16, 0x7FFF, 0x7F80)
+
+        ndt = {"F64": np.float64, "F32": np.float32, "F16": np.float16}[dtype]
 
         def check(mv: memoryview) -> None:
-            lo, hi = torch.frombuffer(mv, dtype=tdt).aminmax()  # one pass; NaN propagates, Inf is an extreme
+            a = np.frombuffer(mv, dtype=ndt)
+            lo, hi = a.min(), a.max()  # NaN propagates, Inf is an extreme
             if not (math.isfinite(float(lo)) and math.isfinite(float(hi))):
                 self.bad = True
 
         return check
 
     def _f8(self, mask: int) -> Callable[[memoryview], None]:
-        import torch
+        import numpy as np
+
+        return self._bits(np.uint8, mask, mask)  # e4m3fn: NaN only (S.1111.111); e5m2: exponent 11111
+
+    def _bits(self, udt: Any, mask: int, bad_from: int) -> Callable[[memoryview], None]:
+        """Bad when ``bits & mask >= bad_from`` for any element (the magnitude's all-ones exponent)."""
+        import numpy as np
 
         def check(mv: memoryview) -> None:
-            if bool(((torch.frombuffer(mv, dtype=torch.uint8) & mask) == mask).any()):
+            if int(np.bitwise_and(np.frombuffer(mv, dtype=udt), udt(mask)).max(initial=0)) >= bad_from:
                 self.bad = True
 
         return check
 
     def _importance(self, mv: memoryview) -> None:
-        import torch
+        import numpy as np
 
-        lo, hi = (float(x) for x in torch.frombuffer(mv, dtype=torch.float32).aminmax())
+        a = np.frombuffer(mv, dtype=np.float32)
+        lo, hi = float(a.min()), float(a.max())
         if not (math.isfinite(lo) and math.isfinite(hi)):
             self.bad = True
         else:

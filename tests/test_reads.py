@@ -116,6 +116,36 @@ def test_float8_weights_are_checked_by_their_bits(tmp_path):
     assert sorted(file_check.check_path(tmp_path / "bad.safetensors", "weights").problems) == ["a", "b"]
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.float16, torch.bfloat16])
+def test_every_float_dtype_is_checked_without_torch_and_finite_extremes_pass(tmp_path, dtype):
+    """The checks are numpy's (bfloat16 by its exponent bits): NaN, +Inf, -Inf are found in any
+    tensor of the dtype, the dtype's largest finite values and -0.0 are not, and negative Ω̄ is."""
+    big = torch.finfo(dtype).max
+    ok = torch.tensor([big, -big, -0.0, torch.finfo(dtype).tiny, 1.0] * 5, dtype=dtype)
+    save_file({"w": ok}, str(tmp_path / "ok.safetensors"))
+    assert file_check.check_path(tmp_path / "ok.safetensors", "weights").problems == {}
+    for bad in (float("nan"), float("inf"), float("-inf")):
+        t = ok.clone()
+        t[13] = bad
+        save_file({"w": t, "fine": ok}, str(tmp_path / "bad.safetensors"))
+        assert list(file_check.check_path(tmp_path / "bad.safetensors", "weights").problems) == ["w"], bad
+    if dtype == torch.float32:
+        save_file({"omega": torch.tensor([0.0, -0.0, 1.0, -1e-30])}, str(tmp_path / "imp.safetensors"))
+        assert "negative" in file_check.check_path(tmp_path / "imp.safetensors", "importance").problems["omega"]
+
+
+def test_verify_does_not_import_torch(tmp_path):
+    """verify (like push and pull, which check through it) starts without torch: ~3.5 s of CPU here."""
+    import subprocess
+    import sys
+
+    big_bundle(tmp_path / "b")
+    code = ("import sys; from sambar_artifacts.bundle import Bundle; "
+            f"assert Bundle.load({str(tmp_path / 'b')!r}).verify() == []; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stdout + out.stderr
+
+
 def test_a_file_that_is_no_safetensors_is_hashed_and_left_to_the_header_check(tmp_path):
     (tmp_path / "x.safetensors").write_bytes(b"\xff" * 100)
     got = file_check.check_path(tmp_path / "x.safetensors", "weights")
