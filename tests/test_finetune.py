@@ -243,6 +243,32 @@ def test_close_stage_updates_importance_appends_the_task_and_saves(world, tmp_pa
     assert Bundle.load(tmp_path / "child").content_id == child.content_id
 
 
+def test_sambar_state_dtype_bfloat16_keeps_the_anchor_in_bf16_and_stays_close_to_fp32(world, tmp_path):
+    """``--state-dtype bfloat16`` (a method parameter, so a CLI flag): θ* and q in bf16, u fp32,
+    recorded in the ledger; the stage's weights stay within a few bf16 roundings of fp32 state's."""
+    from sambar_artifacts.errors import ParameterError
+    from sambar_artifacts.methods import get_method
+
+    cfg = TrainConfig(steps=30, lr=1e-3, **FAST)
+    runs = {}
+    for dt in ("float32", "bfloat16"):
+        finetune(world / "pre", world / "new-demos", task="c-v3", out=tmp_path / dt, method="sambar",
+                 method_params={"state_dtype": dt}, config=cfg)
+        runs[dt] = Bundle.load(tmp_path / dt)
+        assert runs[dt].tasks[-1]["hyperparameters"]["method"]["state_dtype"] == dt
+    m = get_method("sambar", state_dtype="bfloat16")
+    lin = torch.nn.Linear(3, 2)
+    anchor = {k: v.detach().clone() for k, v in lin.named_parameters()}
+    m.start(lin, anchor, {k: torch.rand_like(v) for k, v in anchor.items()}, {k: torch.rand_like(v) for k, v in anchor.items()})
+    dtypes = {k: v.dtype for k, v in m.state_tensors().items()}
+    assert torch.bfloat16 in dtypes.values() and torch.float32 in dtypes.values(), dtypes  # θ*, q bf16; u fp32
+    w32, w16 = runs["float32"].weights, runs["bfloat16"].weights
+    diff = max((w32[k] - w16[k]).abs().max().item() for k in w32 if w32[k].is_floating_point())
+    assert 0 < diff < 1e-2, diff
+    with pytest.raises(ParameterError, match="state_dtype"):
+        get_method("sambar", state_dtype="float16")
+
+
 def test_sambar_ramp_runs_a_stage_logs_its_rho_and_is_refused_under_fsdp(world, tmp_path):
     from sambar_artifacts.stage import StageRequest, prepare_stage
 

@@ -46,7 +46,7 @@ def _train(method: Method, model, steps=5, prior=None, task=None):
 
 def test_every_builtin_is_registered_in_order_with_declared_params():
     assert METHODS.names()[:7] == ["sft", "l2", "ewc", "sambar-uniform", "sambar", "sambar-norm", "sambar-post"]
-    assert set(get_method_class("sambar").params()) == {"rho", "eps"}
+    assert set(get_method_class("sambar").params()) == {"rho", "eps", "state_dtype"}
     assert set(get_method_class("lora").params()) == {"rank", "lora_alpha"}
     assert get_method_class("sft").params() == {}
     assert get_method("sambar").rho == get_method_class("sambar").params()["rho"].default == 0.02

@@ -26,6 +26,8 @@ class SambarMethod(Method):
     use_importance: ClassVar[bool] = True
     rho: float = param(0.02, "penalty ρ and dual step size (picked on validation seeds, docs/results.md)", gt=0)
     eps: float = param(1e-8, "stabilizer ε of w = Ω̄/(Ω̄+Ω+ε)", gt=0)
+    state_dtype: str = param("float32", "dtype of θ* and q; bfloat16 saves 4 B per parameter (docs/benchmarks-sambar.md)",
+                             choices=("float32", "bfloat16"), advanced=True)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -35,7 +37,10 @@ class SambarMethod(Method):
         from ..sambar import Sambar
 
         super().start(model, anchor, prior_importance, task_importance)
-        self._sambar = Sambar(model, anchor, prior_importance, task_importance, rho=self.rho, eps=self.eps, use_importance=self.use_importance)
+        import torch
+
+        self._sambar = Sambar(model, anchor, prior_importance, task_importance, rho=self.rho, eps=self.eps,
+                              use_importance=self.use_importance, state_dtype=getattr(torch, self.state_dtype))
 
     def augment_gradients(self) -> None:
         self._sambar.augment_gradients()
