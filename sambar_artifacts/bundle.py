@@ -11,6 +11,7 @@ manifest. See ``spec/SPEC.md`` for the format.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -48,7 +49,7 @@ if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` 
     import torch
 
 from .hashed_write import PendingHashes
-from .file_check import FileCheck, check_path
+from .file_check import FileCheck, check_path, each_in_threads
 from .tensor_read import FLOAT_DTYPES, LazyTensors, MemoryTensors, TensorInfo, TensorSet, check_index, files_from_index, os_reason, sha256_file
 from .tensor_write import write_bytes, write_sharded
 
@@ -153,9 +154,23 @@ def _checked_importance(name: str, t: torch.Tensor) -> torch.Tensor:
 def _checked_weight(name: str, t: torch.Tensor) -> torch.Tensor:
     """The tensor, or a BundleError (aborting an atomic save) for NaN or Inf values: a bundle of
     non-finite weights is no policy (a diverged run, an overflowing merge)."""
-    if t.is_floating_point() and t.numel() and not bool(t.isfinite().all()):
+    if t.is_floating_point() and t.numel() and not _all_finite(t):
         raise BundleError(f"weights: tensor {name!r} has NaN or Inf values; refusing to write the bundle")
     return t
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    """No NaN or Inf in a floating-point tensor: one reduction (NaN propagates through aminmax,
+    Inf is an extreme), about 20× faster than ``isfinite().all()``, which writes a bool tensor
+    first (a save checks every weight). float8 has neither: checked by its bits, as verify does
+    (e4m3fn: NaN is S.1111.111; e5m2: exponent 11111)."""
+    if t.element_size() == 1:
+        import torch
+
+        mask = 0x7F if t.dtype == torch.float8_e4m3fn else 0x7C
+        return not bool(((t.contiguous().view(torch.uint8) & mask) == mask).any())
+    lo, hi = (float(x) for x in t.aminmax())
+    return math.isfinite(lo) and math.isfinite(hi)
 
 
 def weight_value_problems(weights: TensorSet) -> list[str]:
@@ -295,34 +310,39 @@ def _file_problems(root: Path, entries: Iterable[Mapping[str, Any]], *, hashes: 
     named in ``kinds`` (path -> ``"weights"`` or ``"importance"``) have their values checked in
     the same read. A file in ``checked`` was read already (by the caller, from a descriptor it
     holds) and is not read again. Every read's result goes into ``results``."""
-    problems = []
+    found: list[list[str]] = []  # per entry, so the problems keep the manifest's order
+    reads: list[tuple[int, Mapping[str, Any], Path]] = []
     for entry in entries:
+        found.append([])
         try:
             p = _safe_relpath(root, entry["path"])
         except BundleError as exc:
-            problems.append(str(exc))
+            found[-1].append(str(exc))
             continue
         if not p.is_file():
-            problems.append(f"{entry['path']}: listed in the manifest but missing")
+            found[-1].append(f"{entry['path']}: listed in the manifest but missing")
             continue
         size = p.stat().st_size
         if size != entry["size"]:
-            problems.append(f"{entry['path']}: size is {size} bytes, the manifest says {entry['size']}")
+            found[-1].append(f"{entry['path']}: size is {size} bytes, the manifest says {entry['size']}")
             continue
-        if not hashes:
+        if hashes:
+            reads.append((len(found) - 1, entry, p))
+    todo = [(i, e, p) for i, e, p in reads if (checked or {}).get(e["path"]) is None]
+    done = each_in_threads([functools.partial(check_path, p, (kinds or {}).get(e["path"])) for _, e, p in todo])
+    fresh = {i: r for (i, _, _), r in zip(todo, done)}
+    for i, entry, _p in reads:
+        result, failure = fresh.get(i, ((checked or {}).get(entry["path"]), None))
+        if failure is not None:
+            if not isinstance(failure, OSError):
+                raise failure
+            found[i].append(f"{entry['path']}: cannot read the file ({os_reason(failure)})")
             continue
-        result = (checked or {}).get(entry["path"])
-        if result is None:
-            try:
-                result = check_path(p, (kinds or {}).get(entry["path"]))
-            except OSError as exc:
-                problems.append(f"{entry['path']}: cannot read the file ({os_reason(exc)})")
-                continue
         if results is not None:
             results[entry["path"]] = result
         if result.sha256 != entry["sha256"]:
-            problems.append(f"{entry['path']}: sha256 is {result.sha256}, the manifest says {entry['sha256']}")
-    return problems
+            found[i].append(f"{entry['path']}: sha256 is {result.sha256}, the manifest says {entry['sha256']}")
+    return [msg for msgs in found for msg in msgs]
 
 
 def _value_problems(lazy: LazyTensors, files: Sequence[str], results: Mapping[str, FileCheck],

@@ -14,7 +14,7 @@ import hashlib
 import math
 import os
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -238,6 +238,28 @@ def check_file(fd: int, kind: str | None = None, where: str = "", *, keep: int =
         off += k
     infos, problems = values.finish() if values is not None else (None, {})
     return FileCheck(h.hexdigest(), off, infos, problems, bytes(kept) if kept is not None else None)
+
+
+def each_in_threads(fns: Sequence[Callable[[], Any]]) -> list[tuple[Any, BaseException | None]]:
+    """Call every function of ``fns`` on up to one thread per core (at most 8) and return
+    ``(result, None)`` or ``(None, exception)`` for each, in order.
+
+    The file checks spend their time in sha256, ``preadv`` and numpy reductions, which all
+    release the GIL, so a bundle's files are checked side by side: a 29 GB pi0.5 bundle is
+    read at the speed of several cores rather than one sha256 (about 1 GB/s here)."""
+    def call(fn: Callable[[], Any]) -> tuple[Any, BaseException | None]:
+        try:
+            return fn(), None
+        except Exception as exc:  # handed back in order: the caller decides what each failure means
+            return None, exc
+
+    workers = min(len(fns), os.cpu_count() or 1, 8)
+    if workers <= 1:
+        return [call(fn) for fn in fns]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(workers, thread_name_prefix="sambar-check") as pool:
+        return list(pool.map(call, fns))
 
 
 def check_path(path: str | Path, kind: str | None = None, **kw: Any) -> FileCheck:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import logging
 import os
 import re
@@ -40,7 +41,7 @@ from .constants import CARD_NAME, MANIFEST_NAME
 from .errors import BundleError, HubError, SambarError
 from .spec import loads_manifest, parse_manifest, public_manifest
 from .bounded import CONFIG_MAX_BYTES, MANIFEST_MAX_BYTES, open_regular, read_limited
-from .file_check import FileCheck, check_file, check_path
+from .file_check import FileCheck, check_file, check_path, each_in_threads
 from .tensor_read import os_reason, sha256_file
 
 if TYPE_CHECKING:
@@ -327,9 +328,12 @@ def _verified_files(bundle: Bundle, stack: contextlib.ExitStack) -> dict[str, tu
         if _dir_id(root) == start:
             checked: dict[str, FileCheck] = {}
             with _read_errors(root):
-                for rel, fh in held.items():
-                    small = 0 if rel.endswith(".safetensors") else _SMALL_FILE_BYTES
-                    checked[rel] = check_file(fh.fileno(), kinds.get(rel), str(root / rel), keep=small)
+                jobs = [functools.partial(check_file, fh.fileno(), kinds.get(rel), str(root / rel),
+                                          keep=0 if rel.endswith(".safetensors") else _SMALL_FILE_BYTES) for rel, fh in held.items()]
+                for rel, (result, exc) in zip(held, each_in_threads(jobs)):  # side by side: positional reads
+                    if exc is not None:
+                        raise exc
+                    checked[rel] = result
             problems = bundle._verify(checked)
             if _dir_id(root) == start:
                 if problems:
@@ -837,10 +841,14 @@ def _pull_into(repo_id: str, revision: str | None, commit: str, where: str, mani
         checked: dict[str, FileCheck] = {}
         bad: list[BundleError] = []
         for entry in manifest.files:
+            (tmp / entry["path"]).parent.mkdir(parents=True, exist_ok=True)
+        # Each file's one read (sha256 and values), the files side by side.
+        staged_files = each_in_threads([functools.partial(_stage, cached[e["path"]], tmp / e["path"], kinds.get(e["path"])) for e in manifest.files])
+        for entry, (result, exc) in zip(manifest.files, staged_files):
+            if exc is not None:
+                raise exc
             rel = entry["path"]
-            dest = tmp / rel
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            checked[rel] = _stage(cached[rel], dest, kinds.get(rel))  # its one read: sha256 and values
+            checked[rel] = result
             try:
                 _check_digest(cached[rel], checked[rel].sha256, entry, f"{where}: {rel}")
             except BundleError as exc:

@@ -312,3 +312,21 @@ def test_bad_values_in_a_lazy_importance_abort_the_save(tmp_path, state_dict):
     with pytest.raises(BundleError, match="'net.2.bias' has NaN or Inf"):
         b.save(tmp_path / "out")
     assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["imp.safetensors"]
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32", "float16", "bfloat16", "float8_e4m3fn", "float8_e5m2"])
+def test_a_save_refuses_nan_or_inf_weights_of_every_float_dtype(tmp_path, dtype):
+    """The save's one-reduction check (float8 by its bits) finds NaN and ±Inf in any float dtype
+    and lets the dtype's finite extremes through."""
+    dt = getattr(torch, dtype)
+    big = float(torch.finfo(dt).max)
+    ok = torch.tensor([big, -big, 0.5, -0.0] * 4, dtype=torch.float64).to(dt)
+    Bundle.create({"w": ok}, policy={"family": "g"}).save(tmp_path / "ok")
+    assert Bundle.load(tmp_path / "ok").verify() == []
+    bads = [float("nan")] + ([float("inf"), float("-inf")] if dtype != "float8_e4m3fn" else [])  # e4m3fn has no Inf
+    for i, bad in enumerate(bads):
+        t = ok.clone()
+        t[5] = bad
+        with pytest.raises(BundleError, match="'w' has NaN or Inf values; refusing to write the bundle"):
+            Bundle.create({"w": t}, policy={"family": "g"}).save(tmp_path / f"bad{i}")
+        assert not (tmp_path / f"bad{i}").exists()
