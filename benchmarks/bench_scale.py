@@ -517,6 +517,37 @@ def render(res: dict) -> str:
     return "\n".join(lines)
 
 
+def plot(results: list[dict], out: Path) -> None:
+    """A PNG: × copy and peak anonymous memory ÷ the largest tensor, per command, one bar per run,
+    with the goals (1.2× the copy; 2× the largest tensor above the fixed budget)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in COMMANDS if all(n in r["rows"] for r in results)]
+    fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    width = 0.8 / len(results)
+    for j, res in enumerate(results):
+        rs = ratios(res)
+        xs = [i + (j - (len(results) - 1) / 2) * width for i in range(len(names))]
+        label = f"{res['params'] / 1e9:.3g}B ({res['bundle_bytes'] / GB:.2f} GB bundle)"
+        axes[0].bar(xs, [rs[n]["x_copy"] for n in names], width, label=label)
+        axes[1].bar(xs, [rs[n]["anon_x_largest"] for n in names], width, label=label)
+    axes[0].axhline(1.2, color="k", ls="--", lw=1, label="goal: 1.2× the copy")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("wall ÷ copy of the same bytes")
+    axes[1].axhline(2.0, color="k", ls="--", lw=1, label="2× the largest tensor (goal: plus a fixed budget)")
+    axes[1].set_ylabel("(peak anon − --version's) ÷ largest")
+    axes[1].set_xticks(range(len(names)), names, rotation=30, ha="right")
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"bench_scale on {results[-1]['meta'].get('machine', '')}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--params", type=float, default=1e8, help="parameter count of the synthetic checkpoint (e.g. 1e8, 1e9, 3.6e9)")
@@ -525,6 +556,7 @@ def main() -> None:
     ap.add_argument("--tmp", default=None, help="parent directory of the work directory (default: system temp)")
     ap.add_argument("--json", default=None, help="also write the raw results to this file")
     ap.add_argument("--from-results", nargs="+", help="print the tables of earlier --json files")
+    ap.add_argument("--plot", type=Path, default=None, help="with --from-results: also draw them into this PNG")
     ap.add_argument("--export-before", type=Path, default=None,
                     help="only export, by this tree and by the older tree in DIR (its packages under their import names), alternately")
     args = ap.parse_args()
@@ -540,8 +572,11 @@ def main() -> None:
             atomic_json(Path(args.json), res)
         return
     if args.from_results:
-        for f in args.from_results:
-            print(render(json.loads(Path(f).read_text())), end="\n\n")
+        loaded = [json.loads(Path(f).read_text()) for f in args.from_results]
+        for res in loaded:
+            print(render(res), end="\n\n")
+        if args.plot:
+            plot(loaded, args.plot)
         return
     params = QUICK_PARAMS if args.quick else args.params
     with tempfile.TemporaryDirectory(prefix="sambar-bench-scale-", dir=args.tmp) as tmp:
