@@ -11,7 +11,6 @@ from rich.markup import escape
 from rich.panel import Panel
 from rich.table import Table
 
-from sambar_artifacts.atomic import output_lock
 from sambar_artifacts.bundle import Bundle, TaskCount, check_bundle_output, read_task_list
 from sambar_artifacts.constants import DEFAULT_MAX_SHARD_BYTES
 from sambar_artifacts.errors import BundleError, HubError
@@ -42,6 +41,8 @@ def init(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing bundle (atomically).")] = False,
 ) -> None:
     """Turn a safetensors checkpoint (+ importance, + task list) into a bundle."""
+    from sambar_artifacts.atomic import output_lock  # the writers stay out of inspect's start-up
+
     with output_lock(out):  # before any work: a second writer to OUT is refused at once
         _init(checkpoint, out, importance, tasks, family, config, pretrain_tasks, provenance, max_shard_size, overwrite)
 

@@ -22,8 +22,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from . import __version__
-from .atomic import atomic_dir, atomic_write_bytes, check_replaceable, output_lock
-from .card import render_card
 from .constants import (
     CARD_NAME,
     DEFAULT_MAX_SHARD_BYTES,
@@ -48,10 +46,8 @@ from .spec import (
 if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` reads headers only
     import torch
 
-from .hashed_write import PendingHashes
 from .file_check import FileCheck, check_path, each_in_threads
 from .tensor_read import FLOAT_DTYPES, LazyTensors, MemoryTensors, TensorInfo, TensorSet, check_index, files_from_index, os_reason, sha256_file
-from .tensor_write import write_bytes, write_sharded
 
 ROLES = ("pretrain", "finetune")
 MAX_TASKS = 10**9  # a task count above this is damage, not a ledger (and would overflow the averages' float32)
@@ -434,6 +430,7 @@ def check_bundle_output(out: str | Path, overwrite: bool, what: str = "bundle") 
         return
     if not overwrite:
         raise SambarError(f"{out}: {what} directory already exists (pass overwrite=True to replace it)")
+    from .atomic import check_replaceable  # writers are imported by what writes (inspect starts faster)
     check_replaceable(out, what, not_a_bundle)
 
 
@@ -810,6 +807,10 @@ class Bundle:
         data = upgrade_manifest(copy.deepcopy(self._data))
         # Saving over the directory this bundle was read from is fine: the lazy sources keep
         # reading the old files (open handles keep the old inodes) until the swap.
+        from .atomic import atomic_dir
+        from .hashed_write import PendingHashes
+        from .tensor_write import write_sharded
+        
         with atomic_dir(path, overwrite=overwrite, what="bundle", replaceable=not_a_bundle) as tmp:
             files: list[dict[str, Any]] = []
             pending = PendingHashes()  # weights and importance hash on threads of their own
@@ -863,6 +864,8 @@ class Bundle:
         rec["content_id"] = self.content_id
         rec.pop("digest", None)
         rec["digest"] = evaluation_digest(rec)
+        from .atomic import output_lock
+        
         with output_lock(self.path, wait=30.0):  # another record takes milliseconds; a training run is refused after 30 s
             data = read_manifest(Path(self.path) / MANIFEST_NAME).data
             if data["content_id"] != self.content_id:
@@ -1008,6 +1011,8 @@ class Bundle:
 def card_and_manifest_bytes(data: dict[str, Any]) -> tuple[bytes, bytes]:
     """Render the card from ``data``, list it in ``data["files"]`` (in place), and return the
     card's and the manifest's bytes, as a save writes them."""
+    from .card import render_card
+    
     card = render_card(data).encode("utf-8")
     data["files"] = [f for f in data["files"] if f["path"] != CARD_NAME]
     data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
@@ -1016,6 +1021,9 @@ def card_and_manifest_bytes(data: dict[str, Any]) -> tuple[bytes, bytes]:
 
 def _write_card_and_manifest(directory: Path, data: dict[str, Any], atomic: bool) -> None:
     """Render the card, list it in ``files``, then write the manifest last."""
+    from .atomic import atomic_write_bytes
+    from .tensor_write import write_bytes
+    
     write = atomic_write_bytes if atomic else write_bytes
     card, manifest = card_and_manifest_bytes(data)
     write(directory / CARD_NAME, card)

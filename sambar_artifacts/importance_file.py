@@ -11,12 +11,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .atomic import atomic_file
 from .constants import PROVENANCE_METADATA_KEY
 from .errors import BundleError
 from .bounded import json_loads_bounded
 from .tensor_read import LazyTensors, info_of, open_checkpoint
-from .tensor_write import write_safetensors
 
 if TYPE_CHECKING:
     import torch
@@ -31,6 +29,9 @@ def save_importance(path: str | Path, importance: Mapping[str, "torch.Tensor"], 
     import torch
 
     tensors = {k: v.detach().to(torch.float32) for k, v in importance.items()}
+    from .atomic import atomic_file  # only a save needs the writers
+    from .tensor_write import write_safetensors
+
     with atomic_file(path) as tmp:
         write_safetensors(tmp, {k: info_of(v) for k, v in tensors.items()}, tensors.__getitem__,
                           {PROVENANCE_METADATA_KEY: json.dumps(dict(provenance))}, hold_source=True)
