@@ -40,7 +40,10 @@ machine hits both. Per command:
     python benchmarks/bench_scale.py --params 1e8            # prints the table
     python benchmarks/bench_scale.py --quick                 # ~2M parameters, seconds
     python benchmarks/bench_scale.py --params 1e9 --json out/scale-1e9.json
+    python benchmarks/bench_scale.py --params 3.6e9 --skip merges,hub   # pi0.5's size where the disk holds two bundles, not four
     python benchmarks/bench_scale.py --from-results out/scale-1e8.json out/scale-1e9.json  # one table per run
+
+A run that needs more disk at once than is free (``disk_needed``) stops before it builds anything.
 """
 
 from __future__ import annotations
@@ -311,8 +314,29 @@ def cat_cmd(src: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- the run
-def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = print, partial: Path | None = None) -> dict:
-    """Build the inputs under ``work`` and measure every command; ``partial`` gets the rows so far after each one."""
+# The groups of commands --skip can leave out: at pi0.5's size the merges need four bundles on disk
+# at once and the Hub's round trip four (A, the server's copy, the client's cache, the copy).
+SKIPPABLE = {
+    "merges": ("merge linear", "merge fisher", "merge ties"),
+    "hub": ("push", "pull", "pull (resumed after kill)", "verify (resumed pull)"),
+}
+
+
+def disk_needed(weight_bytes: int, omega_bytes: int, skip: frozenset[str] = frozenset()) -> int:
+    """The most bytes the run holds on disk at once (the baseline's copy is removed before its command runs)."""
+    bundle = weight_bytes + omega_bytes
+    phases = [2 * bundle, bundle + 2 * weight_bytes]  # init: the source and its copy, then A; export: A, E, the copy or X
+    if "merges" not in skip:
+        phases.append(3 * bundle + weight_bytes)  # A, B, P's weights, the copy of A or the merge's output
+    if "hub" not in skip:
+        phases.append(4 * bundle)  # A, the server's storage, the cache (a killed pull's files), the copy of A
+    return max(phases)
+
+
+def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = print, partial: Path | None = None,
+        skip: frozenset[str] = frozenset()) -> dict:
+    """Build the inputs under ``work`` and measure every command (but the groups in ``skip``);
+    ``partial`` gets the rows so far after each one."""
     from hubserver import HubServer
 
     shapes = pi05_shapes(params)
@@ -322,6 +346,10 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
     largest = max(TensorInfo("F32", s).nbytes for s in shapes.values())  # Ω̄ is float32: its largest tensor is the largest
     n_params = sum(math.prod(s) for s in shapes.values())
     weight_bytes = sum(i.nbytes for i in infos.values())
+    need, free = disk_needed(weight_bytes, 4 * n_params, skip), shutil.disk_usage(work).free
+    if need > free * 0.97:
+        raise SystemExit(f"bench_scale: {params:g} parameters need about {need / GB:.0f} GB under {work} at once, "
+                         f"{free / GB:.0f} GB are free (--skip merges,hub needs {disk_needed(weight_bytes, 4 * n_params, frozenset(SKIPPABLE)) / GB:.0f} GB)")
     shard_bytes = weight_bytes // 3 + 1  # 3 shards, as a 14 GB pi0.5 export at the Hub's 5 GB default
     sambar = [sys.executable, "-m", "sambar_cli"]
 
@@ -352,6 +380,13 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
             f"CPU {r['cpu_seconds']:.1f} s, peak anon {r['peak_anon_kb'] / 1024:.0f} MiB (load {meta['load'][-1]})")
         return r
 
+    def _result() -> dict:
+        return {
+            "params": n_params, "dtype": dtype, "tensors": len(shapes), "largest_bytes": largest, "weight_bytes": weight_bytes,
+            "bundle_bytes": a_bytes, "shards": math.ceil(weight_bytes / shard_bytes), "version_peak_anon_kb": version["peak_anon_kb"],
+            "version_seconds": version["seconds"], "rows": rows, "resume": resume, "meta": meta, "skipped": sorted(skip),
+        }
+
     try:
         version = run_measured([*sambar, "--version"], env=env)
         t0 = time.perf_counter()
@@ -372,18 +407,19 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         a_bytes = _bytes(a)
         measure("inspect", [*sambar, "inspect", str(a)], cat_cmd(a), a_bytes)
         measure("verify", [*sambar, "verify", str(a)], cat_cmd(a), a_bytes)
-        t0 = time.perf_counter()
-        b, p = work / "B", work / "P"
-        build_bundle(b, shapes, dtype, 10, ["place"])
-        build_bundle(p, shapes, dtype, 20, ["pick", "place"], importance=False)  # ties' base: its weights only
-        log(f"  built B and P in {time.perf_counter() - t0:.0f} s")
-        out = work / "M"
-        for method, extra in (("linear", []), ("fisher", []), ("ties", ["--base", str(p)])):
-            measure(f"merge {method}", [*sambar, "merge", str(a), str(b), "-m", method, *extra, "-o", str(out), "--no-progress"],
-                    copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
-            shutil.rmtree(out)
-        shutil.rmtree(b)
-        shutil.rmtree(p)
+        if "merges" not in skip:
+            t0 = time.perf_counter()
+            b, p = work / "B", work / "P"
+            build_bundle(b, shapes, dtype, 10, ["place"])
+            build_bundle(p, shapes, dtype, 20, ["pick", "place"], importance=False)  # ties' base: its weights only
+            log(f"  built B and P in {time.perf_counter() - t0:.0f} s")
+            out = work / "M"
+            for method, extra in (("linear", []), ("fisher", []), ("ties", ["--base", str(p)])):
+                measure(f"merge {method}", [*sambar, "merge", str(a), str(b), "-m", method, *extra, "-o", str(out), "--no-progress"],
+                        copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
+                shutil.rmtree(out)
+            shutil.rmtree(b)
+            shutil.rmtree(p)
         e = work / "E"
         build_export_bundle(a, e)
         e_weights = work / "E-weights"
@@ -394,6 +430,9 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         measure("export", [*sambar, "export", str(e), "-o", str(work / "X")], copy_cmd(e_weights, work / "copy"), _bytes(e_weights), [work / "copy"])
         for d in (e, e_weights, work / "X"):
             shutil.rmtree(d)
+        resume = None
+        if "hub" in skip:
+            return _result()
         repo = "bench/pi05-scale"
         measure("push", [*sambar, "push", str(a), repo], copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
         measure("pull", [*sambar, "pull", repo, str(work / "pulled")], copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
@@ -431,14 +470,10 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         orphans = _partial_bytes(hf_home / "hub")  # what no later pull will use
         resume = {"killed_after_s": killed["seconds"], "partial_bytes_left": partial_bytes, "range_requests": resumed_ranges,
                   "orphan_bytes_after_rerun": orphans}
+        return _result()
     finally:
         server.stall_release.set()
         server.stop()
-    return {
-        "params": n_params, "dtype": dtype, "tensors": len(shapes), "largest_bytes": largest, "weight_bytes": weight_bytes,
-        "bundle_bytes": a_bytes, "shards": math.ceil(weight_bytes / shard_bytes), "version_peak_anon_kb": version["peak_anon_kb"],
-        "version_seconds": version["seconds"], "rows": rows, "resume": resume, "meta": meta,
-    }
 
 
 def atomic_json(path: Path, data: dict) -> None:
@@ -510,6 +545,8 @@ def render(res: dict) -> str:
             f"| {name} | {r['seconds']:.2f} | {r['copy_seconds']:.2f} | {r['x_copy']:.2f} | {res['rows'][name]['cpu_seconds']:.1f} | "
             f"{r['cpu_x_copy']:.1f} | {r['cpu_s_per_gb']:.2f} | {r['peak_anon_mib']:.0f} | {r['anon_x_largest']:.2f} |"
         )
+    if res.get("skipped"):
+        lines += ["", f"Not run (`--skip {','.join(res['skipped'])}`): {', '.join(n for g in res['skipped'] for n in SKIPPABLE[g])}."]
     rs = res.get("resume")
     lines += [] if rs is None else ["", f"Killed pull: SIGKILL after {rs['killed_after_s']:.1f} s with {rs['partial_bytes_left'] / GB:.3f} GB in the cache's partial file; "
               f"the rerun made {rs['range_requests']} ranged request(s) (HTTP 206: a resumed download), its bundle verifies, and "
@@ -525,15 +562,15 @@ def plot(results: list[dict], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [n for n in COMMANDS if all(n in r["rows"] for r in results)]
+    names = [n for n in COMMANDS if any(n in r["rows"] for r in results)]  # a run with --skip has gaps
     fig, axes = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
     width = 0.8 / len(results)
     for j, res in enumerate(results):
         rs = ratios(res)
         xs = [i + (j - (len(results) - 1) / 2) * width for i in range(len(names))]
         label = f"{res['params'] / 1e9:.3g}B ({res['bundle_bytes'] / GB:.2f} GB bundle)"
-        axes[0].bar(xs, [rs[n]["x_copy"] for n in names], width, label=label)
-        axes[1].bar(xs, [rs[n]["anon_x_largest"] for n in names], width, label=label)
+        axes[0].bar(xs, [rs[n]["x_copy"] if n in rs else 0 for n in names], width, label=label)
+        axes[1].bar(xs, [rs[n]["anon_x_largest"] if n in rs else 0 for n in names], width, label=label)
     axes[0].axhline(1.2, color="k", ls="--", lw=1, label="goal: 1.2× the copy")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("wall ÷ copy of the same bytes")
@@ -555,6 +592,7 @@ def main() -> None:
     ap.add_argument("--dtype", choices=("f32", "bf16"), default="f32", help="weights' dtype (Ω̄ is always float32)")
     ap.add_argument("--tmp", default=None, help="parent directory of the work directory (default: system temp)")
     ap.add_argument("--json", default=None, help="also write the raw results to this file")
+    ap.add_argument("--skip", default="", help=f"leave out these groups, comma-separated ({', '.join(SKIPPABLE)}): for a disk too small for them")
     ap.add_argument("--from-results", nargs="+", help="print the tables of earlier --json files")
     ap.add_argument("--plot", type=Path, default=None, help="with --from-results: also draw them into this PNG")
     ap.add_argument("--export-before", type=Path, default=None,
@@ -579,10 +617,13 @@ def main() -> None:
             plot(loaded, args.plot)
         return
     params = QUICK_PARAMS if args.quick else args.params
+    skip = frozenset(g for g in args.skip.split(",") if g)
+    if skip - SKIPPABLE.keys():
+        ap.error(f"--skip: unknown group(s) {', '.join(sorted(skip - SKIPPABLE.keys()))} (known: {', '.join(SKIPPABLE)})")
     with tempfile.TemporaryDirectory(prefix="sambar-bench-scale-", dir=args.tmp) as tmp:
         print(f"bench_scale: {params:g} parameters under {tmp}", flush=True)
         res = run(params, {"f32": "F32", "bf16": "BF16"}[args.dtype], Path(tmp), log=lambda s: print(s, flush=True),
-                  partial=Path(args.json) if args.json else None)
+                  partial=Path(args.json) if args.json else None, skip=skip)
     import torch
 
     res["meta"].update(

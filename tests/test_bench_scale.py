@@ -45,3 +45,22 @@ def test_quick_run_measures_every_command(tmp_path):
     table = bench_scale.render(saved)
     assert all(f"| {name} |" in table for name in bench_scale.COMMANDS)
     assert not list(tmp_path.glob("sambar-bench-scale-*"))  # the work directory is removed
+
+
+def test_skip_leaves_out_the_merges_and_the_hub_and_the_disk_it_needs(tmp_path):
+    w, o = 14_400_000_000, 14_400_000_000  # pi0.5: float32 weights and Ω̄
+    full, local = bench_scale.disk_needed(w, o), bench_scale.disk_needed(w, o, frozenset(bench_scale.SKIPPABLE))
+    assert full == 4 * (w + o) and local == 2 * (w + o)  # the Hub's round trip holds four bundles, init two
+    assert bench_scale.disk_needed(w, o, frozenset({"hub"})) == 3 * (w + o) + w  # the merges: A, B, P's weights, M
+    out = tmp_path / "scale.json"
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_scale.py"), "--quick", "--skip", "merges,hub", "--tmp", str(tmp_path), "--json", str(out)],
+        capture_output=True, text=True, timeout=1200,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    saved = json.loads(out.read_text())
+    assert list(saved["rows"]) == ["init", "inspect", "verify", "export"] and saved["skipped"] == ["hub", "merges"]
+    assert "Not run (`--skip hub,merges`): push" in bench_scale.render(saved)
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_scale.py"), "--quick", "--skip", "hubs"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--skip: unknown group(s) hubs" in bad.stderr
