@@ -346,8 +346,8 @@ def what_fits(fits: dict, n: float = 3.6e9, gpu_gb: float = 80.0) -> str:
     L += ["", f"So on one {gpu_gb:.0f} GB GPU full finetuning of pi0.5 fits with AdamW alone but not with SAMBAR, in fp32 or bf16 "
           "state; FSDP2 over 2 GPUs (or more) fits either, or train fewer parameters (`train_expert_only`: frozen parameters "
           "cost only their weights). Not in these counts: `sambar finetune` also keeps Ω̄ and Ω on the model's device for "
-          "the stage's close (`stage.setup_stage`, 8 B per trained parameter in fp32), `state_dtype` is a library argument "
-          "(`Sambar(...)`), not a CLI flag yet, and on CUDA AdamW's default `foreach` step allocates temporaries over all "
+          "the stage's close (`stage.setup_stage`, 8 B per trained parameter in fp32); the bf16 state is "
+          "`sambar finetune --state-dtype bfloat16` (or `Sambar(..., state_dtype=torch.bfloat16)`); and on CUDA AdamW's default `foreach` step allocates temporaries over all "
           "parameters (up to one more fp32 copy; `fused=True` avoids it). The CPU step peaks above exceed the counted "
           "bytes by AdamW's and backward's per-tensor temporaries and the allocator."]
     return "\n".join(L)
