@@ -24,8 +24,9 @@ Each command runs as the real CLI (``python -m sambar_cli``) in a fresh process:
 
 Just before each command the same process tree runs its copy: ``cp -r`` of the bytes the command
 reads and writes, then ``sync`` of every copied file (the commands fsync what they write); for
-``inspect`` and ``verify``, which write nothing, ``cat`` of the bundle's files to /dev/null. A
-command's wall time is divided by that copy's, so a burst of load from other jobs on a shared
+``inspect`` and ``verify``, which write nothing, ``cat`` of the bundle's files to /dev/null (the
+resumed pull's copy runs before the killed pull, while the cache is empty, so that the disk holds
+three bundles at most). A command's wall time is divided by that copy's, so a burst of load from other jobs on a shared
 machine hits both. Per command:
 
 - × copy: wall ÷ the copy's wall, measured just before it;
@@ -40,7 +41,7 @@ machine hits both. Per command:
     python benchmarks/bench_scale.py --params 1e8            # prints the table
     python benchmarks/bench_scale.py --quick                 # ~2M parameters, seconds
     python benchmarks/bench_scale.py --params 1e9 --json out/scale-1e9.json
-    python benchmarks/bench_scale.py --params 3.6e9 --skip merges,hub   # pi0.5's size where the disk holds two bundles, not four
+    python benchmarks/bench_scale.py --params 3.6e9 --skip merges,hub   # pi0.5's size where the disk holds two bundles, not three
     python benchmarks/bench_scale.py --from-results out/scale-1e8.json out/scale-1e9.json  # one table per run
 
 A run that needs more disk at once than is free (``disk_needed``) stops before it builds anything.
@@ -314,8 +315,8 @@ def cat_cmd(src: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- the run
-# The groups of commands --skip can leave out: at pi0.5's size the merges need four bundles on disk
-# at once and the Hub's round trip four (A, the server's copy, the client's cache, the copy).
+# The groups of commands --skip can leave out: at pi0.5's size the merges need three bundles and
+# a set of weights on disk at once, the Hub's round trip three (A, the server's copy, the cache).
 SKIPPABLE = {
     "merges": ("merge linear", "merge fisher", "merge ties"),
     "hub": ("push", "pull", "pull (resumed after kill)", "verify (resumed pull)"),
@@ -329,7 +330,7 @@ def disk_needed(weight_bytes: int, omega_bytes: int, skip: frozenset[str] = froz
     if "merges" not in skip:
         phases.append(3 * bundle + weight_bytes)  # A, B, P's weights, the copy of A or the merge's output
     if "hub" not in skip:
-        phases.append(4 * bundle)  # A, the server's storage, the cache (a killed pull's files), the copy of A
+        phases.append(3 * bundle)  # A, the server's storage, the copy of A or the cache
     return max(phases)
 
 
@@ -361,12 +362,16 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
     rows: dict[str, dict] = {}
     meta = {"load": [loadavg()]}
 
-    def measure(name: str, cmd: list[str], baseline: list[str], handled: int, cleanup: list[Path] = (), watch=None, ok_rc=(0,)) -> dict:
-        base = run_measured(baseline)
+    def baseline(cmd: list[str], name: str, cleanup: list[Path] = ()) -> dict:
+        base = run_measured(cmd)
         for p in cleanup:
             shutil.rmtree(p, ignore_errors=True)
         if base["rc"] != 0:
             raise RuntimeError(f"{name}: baseline failed: {base['output']}")
+        return base
+
+    def measure(name: str, cmd: list[str], copy: list[str] | dict, handled: int, cleanup: list[Path] = (), watch=None, ok_rc=(0,)) -> dict:
+        base = copy if isinstance(copy, dict) else baseline(copy, name, cleanup)  # a dict: measured earlier
         r = run_measured(cmd, env=env, watch=watch)
         if r["rc"] not in ok_rc and not r["killed"]:
             raise RuntimeError(f"{name}: {' '.join(cmd[2:])} failed (rc {r['rc']}):\n{r['output']}")
@@ -438,6 +443,9 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         measure("pull", [*sambar, "pull", repo, str(work / "pulled")], copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
         shutil.rmtree(work / "pulled")
         shutil.rmtree(hf_home / "hub", ignore_errors=True)  # a cold cache: the killed pull downloads again
+        # The resumed pull's copy runs now, while the cache is empty: then the disk holds three
+        # bundles at most (A, the server's, the cache's), not four.
+        resumed_copy = baseline(copy_cmd(a, work / "copy"), "pull (resumed after kill)", [work / "copy"])
 
         # The killed pull: the server holds the largest file's body half way; once the partial file
         # holds those bytes, the pull's process group gets SIGKILL.
@@ -464,7 +472,7 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
             raise RuntimeError(f"the pull to kill finished first: {killed['output']}")
         partial_bytes = _partial_bytes(hf_home / "hub")
         ranged = len([r for r in server.requests if r.get("status") == 206])
-        measure("pull (resumed after kill)", [*sambar, "pull", repo, str(work / "pulled")], copy_cmd(a, work / "copy"), a_bytes, [work / "copy"])
+        measure("pull (resumed after kill)", [*sambar, "pull", repo, str(work / "pulled")], resumed_copy, a_bytes)
         resumed_ranges = len([r for r in server.requests if r.get("status") == 206]) - ranged
         measure("verify (resumed pull)", [*sambar, "verify", str(work / "pulled")], cat_cmd(work / "pulled"), a_bytes)
         orphans = _partial_bytes(hf_home / "hub")  # what no later pull will use

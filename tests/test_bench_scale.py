@@ -50,8 +50,8 @@ def test_quick_run_measures_every_command(tmp_path):
 def test_skip_leaves_out_the_merges_and_the_hub_and_the_disk_it_needs(tmp_path):
     w, o = 14_400_000_000, 14_400_000_000  # pi0.5: float32 weights and Ω̄
     full, local = bench_scale.disk_needed(w, o), bench_scale.disk_needed(w, o, frozenset(bench_scale.SKIPPABLE))
-    assert full == 4 * (w + o) and local == 2 * (w + o)  # the Hub's round trip holds four bundles, init two
-    assert bench_scale.disk_needed(w, o, frozenset({"hub"})) == 3 * (w + o) + w  # the merges: A, B, P's weights, M
+    assert full == 3 * (w + o) + w and local == 2 * (w + o)  # the merges: A, B, P's weights, M; init: the source and A
+    assert bench_scale.disk_needed(w, o, frozenset({"merges"})) == 3 * (w + o)  # the Hub: A, the server's, the cache
     out = tmp_path / "scale.json"
     res = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "bench_scale.py"), "--quick", "--skip", "merges,hub", "--tmp", str(tmp_path), "--json", str(out)],
