@@ -562,6 +562,33 @@ def render(res: dict) -> str:
     return "\n".join(lines)
 
 
+def render_growth(results: list[dict]) -> str:
+    """One row per command across runs (smallest first): wall, CPU s per GB, × copy and peak anon,
+    and how the wall grew against the bytes."""
+    results = sorted(results, key=lambda r: r["params"])
+    label = " → ".join(f"{r['params'] / 1e9:.2g}B" for r in results)
+    grew = [r["bundle_bytes"] / results[0]["bundle_bytes"] for r in results[1:]]
+    sizes = " → ".join(f"{r['bundle_bytes'] / GB:.2f}" for r in results)
+    lines = [
+        f"Bundles of {sizes} GB "
+        f"({', '.join(f'{g:.1f}×' for g in grew)} the bytes of the first); – where a run left the command out.",
+        "",
+        f"| command | wall, {label} (s) | wall grew | CPU s / GB | × copy | peak anon (MiB) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    rs = [ratios(r) for r in results]
+
+    def cells(key: str, fmt: str, name: str) -> str:
+        return " → ".join(format(r[name][key], fmt) if name in r else "–" for r in rs)
+
+    for name in (n for n in COMMANDS if any(n in r for r in rs)):
+        present = [r[name]["seconds"] for r in rs if name in r]
+        growth = " → ".join(f"{x / present[0]:.1f}×" for x in present[1:]) if len(present) > 1 else "–"
+        lines.append(f"| {name} | {cells('seconds', '.1f', name)} | {growth} | {cells('cpu_s_per_gb', '.2f', name)} | "
+                     f"{cells('x_copy', '.2f', name)} | {cells('peak_anon_mib', '.0f', name)} |")
+    return "\n".join(lines)
+
+
 def plot(results: list[dict], out: Path) -> None:
     """A PNG: × copy and peak anonymous memory ÷ the largest tensor, per command, one bar per run,
     with the goals (1.2× the copy; 2× the largest tensor above the fixed budget)."""
@@ -621,6 +648,8 @@ def main() -> None:
         loaded = [json.loads(Path(f).read_text()) for f in args.from_results]
         for res in loaded:
             print(render(res), end="\n\n")
+        if len(loaded) > 1:
+            print(render_growth(loaded), end="\n\n")
         if args.plot:
             plot(loaded, args.plot)
         return

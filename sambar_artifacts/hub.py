@@ -31,6 +31,7 @@ import functools
 import logging
 import os
 import re
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -548,6 +549,37 @@ def _download(repo_id: str, filename: str, revision: str | None, *, token: str |
 
 
 _PARTIAL_SUFFIX = ".sambar-partial"
+_chunking_lock = threading.Lock()
+_unchunked = 0  # downloads in progress with the client's chunk size switched off
+_saved_chunk_size: Any = None
+
+
+@contextlib.contextmanager
+def _reads_as_they_come(constants: Any) -> Iterator[None]:
+    """``http_get`` with ``constants.DOWNLOAD_CHUNK_SIZE = None`` while the block runs.
+
+    The client streams a body through httpx's ``iter_bytes(chunk_size=10 MiB)``, which gathers
+    every 64 KiB socket read in a ``BytesIO`` and slices 10 MiB chunks out of it: 1.6 CPU s per GB
+    in a profile of a 0.8 GB pull (docs/benchmarks-scale.md), more than writing the file costs.
+    Without a chunk size each read goes to the file as it comes. Both majors read the constant at
+    call time; a download another thread runs meanwhile only gets smaller writes.
+    """
+    global _unchunked, _saved_chunk_size
+    if not hasattr(constants, "DOWNLOAD_CHUNK_SIZE"):
+        yield
+        return
+    with _chunking_lock:
+        if _unchunked == 0:
+            _saved_chunk_size = constants.DOWNLOAD_CHUNK_SIZE
+            constants.DOWNLOAD_CHUNK_SIZE = None
+        _unchunked += 1
+    try:
+        yield
+    finally:
+        with _chunking_lock:
+            _unchunked -= 1
+            if _unchunked == 0:
+                constants.DOWNLOAD_CHUNK_SIZE = _saved_chunk_size
 
 
 def _resume_blob(repo_id: str, filename: str, commit: str, sha256: str, size: int, cap: type | None, *,
@@ -604,7 +636,8 @@ def _resume_blob(repo_id: str, filename: str, commit: str, sha256: str, size: in
                 have = 0
             f.seek(have)
             try:
-                http_get(url, f, resume_size=have, headers=headers, expected_size=size, displayed_filename=filename, tqdm_class=cap)
+                with _reads_as_they_come(constants):
+                    http_get(url, f, resume_size=have, headers=headers, expected_size=size, displayed_filename=filename, tqdm_class=cap)
             except HubError:
                 partial.unlink(missing_ok=True)  # refused by the cap: nothing half-written is kept
                 raise

@@ -745,7 +745,7 @@ class _Handler(BaseHTTPRequestHandler):
         received = 0
         try:
             with open(tmp, "wb") as f:
-                for chunk in self._iter_body():
+                for chunk in self._iter_body(1 << 16 if drop_at is not None else 1 << 20):  # MiB reads unless a cut is counted
                     if drop_at is not None and received + len(chunk) >= drop_at:
                         raise _DropConnection()
                     received += len(chunk)
@@ -1090,6 +1090,17 @@ class _Handler(BaseHTTPRequestHandler):
             pos = start
             remaining = length
             stall = self.hub.stall_download_after_bytes
+            if stall is None and not corrupt and hasattr(os, "sendfile"):
+                # Nothing injected: the kernel sends the bytes, as a CDN would cost the client's
+                # machine nothing (a Python loop here took a core from the client it serves).
+                self.wfile.flush()
+                while remaining:
+                    sent = os.sendfile(self.connection.fileno(), f.fileno(), pos, min(remaining, 1 << 30))
+                    if sent <= 0:
+                        break
+                    pos += sent
+                    remaining -= sent
+                return
             while remaining:
                 want = min(remaining, 1 << 16)
                 if stall is not None:

@@ -61,6 +61,11 @@ def test_skip_leaves_out_the_merges_and_the_hub_and_the_disk_it_needs(tmp_path):
     saved = json.loads(out.read_text())
     assert list(saved["rows"]) == ["init", "inspect", "verify", "export"] and saved["skipped"] == ["hub", "merges"]
     assert "Not run (`--skip hub,merges`): push" in bench_scale.render(saved)
+    bigger = {**saved, "params": 2 * saved["params"], "bundle_bytes": 2 * saved["bundle_bytes"],
+              "rows": {k: {**r, "seconds": 3 * r["seconds"]} for k, r in saved["rows"].items() if k != "export"}}
+    growth = bench_scale.render_growth([bigger, saved])  # sorted by size; a command one run left out shows –
+    assert "(2.0× the bytes of the first)" in growth and "| merge linear |" not in growth
+    assert "| init |" in growth and "| 3.0× |" in growth and "| export |" in growth and " → –" in growth
     bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_scale.py"), "--quick", "--skip", "hubs"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--skip: unknown group(s) hubs" in bad.stderr

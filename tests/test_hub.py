@@ -83,6 +83,27 @@ def test_push_pull_round_trip_sha256_equal_and_source_recorded(hub, hub_repo_id,
     assert not list(tmp_path.glob(".out.*"))  # no temporary siblings left behind
 
 
+def test_pulls_in_threads_stream_without_the_clients_chunking_and_restore_it(hub, hub_repo_id, tmp_path) -> None:
+    """sambar's downloads switch the client's 10 MiB re-chunking off while they run (it cost more
+    CPU than writing the file); two pulls side by side both come out whole, and the client's
+    setting is back afterwards, for the caller's own downloads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from huggingface_hub import constants
+
+    before = constants.DOWNLOAD_CHUNK_SIZE
+    for i in range(2):
+        make_bundle(tmp_path / f"b{i}", seed=i)
+        push_to_hub(tmp_path / f"b{i}", f"{hub_repo_id}-{i}", token=hub.token, endpoint=hub.url)
+    with ThreadPoolExecutor(2) as ex:
+        got = list(ex.map(lambda i: pull(f"{hub_repo_id}-{i}", local_dir=tmp_path / f"p{i}", **kw(hub, tmp_path)), range(2)))
+    assert [g.verify() for g in got] == [[], []]
+    for i in range(2):
+        src, dst = file_shas(tmp_path / f"b{i}"), file_shas(tmp_path / f"p{i}")
+        assert dst["model.safetensors"] == src["model.safetensors"] and dst["importance.safetensors"] == src["importance.safetensors"]
+    assert constants.DOWNLOAD_CHUNK_SIZE == before and before is not None
+
+
 def test_repush_of_unchanged_bundle_uploads_no_bytes_and_changed_importance_uploads_only_it(hub, hub_repo_id, tmp_path) -> None:
     make_bundle(tmp_path / "b")
     first = push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url)

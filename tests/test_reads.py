@@ -221,9 +221,11 @@ def test_pull_writes_every_byte_once_and_reads_it_once(hub, hub_repo_id, tmp_pat
     push_to_hub(tmp_path / "b", hub_repo_id, token=hub.token, endpoint=hub.url)
     with counted() as io:
         got = pull(hub_repo_id, local_dir=tmp_path / "p", **kw(hub, tmp_path))
-    # read: the server's read of what it serves (it runs in this process) and the pull's one read
+    # The server runs in this process and sends the files with sendfile(2), which the kernel
+    # counts as a read and a write: read = its n and the pull's one read; written = its n and the
+    # download (the staged files are links).
     assert 2 * n <= io["read"] <= 2.15 * n, io
-    assert n <= io["written"] <= 1.1 * n, io  # the download; the staged files are links
+    assert 2 * n <= io["written"] <= 2.1 * n, io
     assert got.verify() == []
     cache = tmp_path / "hf-cache"
     blobs = {p.stat().st_ino: p for p in cache.rglob("blobs/*")}
@@ -276,8 +278,8 @@ def test_a_cache_on_another_filesystem_is_copied_in_one_read(hub, hub_repo_id, t
         with counted() as io:
             got = pull(hub_repo_id, local_dir=tmp_path / "p", **kw(hub, tmp_path, Path(cache)))
         assert got.verify() == [] and (tmp_path / "p" / "model.safetensors").stat().st_nlink == 1
-        assert 2 * n <= io["read"] <= 2.15 * n, io  # the server's, and the copy's one read
-        assert 2 * n <= io["written"] <= 2.15 * n, io  # the download and the copy
+        assert 2 * n <= io["read"] <= 2.15 * n, io  # the server's sendfile, and the copy's one read
+        assert 3 * n <= io["written"] <= 3.15 * n, io  # the server's sendfile, the download and the copy
         hub.corrupt_downloads = True
         with pytest.raises(BundleError, match=r"sha256 of the download is .*the manifest says"):
             pull(hub_repo_id, local_dir=tmp_path / "bad", **kw(hub, tmp_path, Path(cache) / "fresh"))
