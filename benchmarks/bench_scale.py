@@ -519,6 +519,17 @@ def export_before_after(params: float, dtype: str, work: Path, before: Path, rou
 
 
 # ---------------------------------------------------------------------------- report
+# The memory goal's fixed budget (docs/benchmarks-scale.md): `--version`'s 10 MiB, torch's 133 MiB
+# where it is imported, the writer's two 16 MiB staging buffers and the merges' chunk buffers.
+TORCH_COMMANDS = ("init", "merge linear", "merge fisher", "merge ties", "export")
+BUDGET_MIB = {"torch": 190, "other": 90}
+
+
+def memory_goal_bytes(name: str, largest: int) -> int:
+    """The goal for a command's peak anonymous memory: 2 × the largest tensor + the fixed budget."""
+    return 2 * largest + BUDGET_MIB["torch" if name in TORCH_COMMANDS else "other"] * 2**20
+
+
 def ratios(res: dict) -> dict[str, dict[str, float]]:
     """Per command: × copy, CPU s per GB, (peak anon − --version's) ÷ the largest tensor."""
     out = {}
@@ -530,6 +541,7 @@ def ratios(res: dict) -> dict[str, dict[str, float]]:
             "cpu_x_copy": r["cpu_seconds"] / max(r["copy_cpu_seconds"], 1e-3),
             "cpu_s_per_gb": r["cpu_seconds"] / (r["handled_bytes"] / GB),
             "anon_x_largest": max(0, r["peak_anon_kb"] - res["version_peak_anon_kb"]) * 1024 / res["largest_bytes"],
+            "anon_x_goal": r["peak_anon_kb"] * 1024 / memory_goal_bytes(name, res["largest_bytes"]),
             "seconds": r["seconds"], "copy_seconds": r["copy_seconds"], "peak_anon_mib": r["peak_anon_kb"] / 1024,
         }
     return out
@@ -590,8 +602,8 @@ def render_growth(results: list[dict]) -> str:
 
 
 def plot(results: list[dict], out: Path) -> None:
-    """A PNG: × copy and peak anonymous memory ÷ the largest tensor, per command, one bar per run,
-    with the goals (1.2× the copy; 2× the largest tensor above the fixed budget)."""
+    """A PNG: × copy and peak anonymous memory ÷ its goal, per command, one bar per run, with the
+    goals (1.2× the copy; 2× the largest tensor + the fixed budget)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -605,12 +617,12 @@ def plot(results: list[dict], out: Path) -> None:
         xs = [i + (j - (len(results) - 1) / 2) * width for i in range(len(names))]
         label = f"{res['params'] / 1e9:.3g}B ({res['bundle_bytes'] / GB:.2f} GB bundle)"
         axes[0].bar(xs, [rs[n]["x_copy"] if n in rs else 0 for n in names], width, label=label)
-        axes[1].bar(xs, [rs[n]["anon_x_largest"] if n in rs else 0 for n in names], width, label=label)
+        axes[1].bar(xs, [rs[n]["anon_x_goal"] if n in rs else 0 for n in names], width, label=label)
     axes[0].axhline(1.2, color="k", ls="--", lw=1, label="goal: 1.2× the copy")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("wall ÷ copy of the same bytes")
-    axes[1].axhline(2.0, color="k", ls="--", lw=1, label="2× the largest tensor (goal: plus a fixed budget)")
-    axes[1].set_ylabel("(peak anon − --version's) ÷ largest")
+    axes[1].axhline(1.0, color="k", ls="--", lw=1, label="goal: 2× the largest tensor + the fixed budget")
+    axes[1].set_ylabel("peak anon ÷ its goal")
     axes[1].set_xticks(range(len(names)), names, rotation=30, ha="right")
     for ax in axes:
         ax.legend(fontsize=8)

@@ -1,6 +1,7 @@
 """CLI start-up: `sambar --version` and `sambar inspect` against importing safetensors, typer and rich.
 
-Target (issue 11): each at most 2x the time of `python -c "import safetensors, typer, rich"`,
+Target (issue 11): each at most 2x the time of `python -c "import safetensors, typer, rich"`
+(issue 28: `inspect` at most 1.5x),
 the floor any Typer CLI that reads safetensors headers pays. The three commands run interleaved,
 round after round, in fresh processes, so machine noise hits them alike; each figure is the
 ratio of two timings of the same round, reported as min and median over rounds.
@@ -77,7 +78,14 @@ def main() -> None:
         if args.before is not None:
             cmds["inspect-before"] = cmds["inspect"]
             envs["inspect-before"] = {**os.environ, "PYTHONPATH": os.pathsep.join([str(args.before.resolve()), os.environ.get("PYTHONPATH", "")])}
-        for k, cmd in cmds.items():  # warm the page cache and .pyc files
+        # Byte-compile the trees timed, as pip does when it installs a wheel: with
+        # PYTHONDONTWRITEBYTECODE set (as on this project's CI machine) a checkout would otherwise
+        # compile every module from source on every run (bundle.py alone: 19 ms).
+        import compileall
+
+        for tree in [ROOT / "sambar_artifacts", ROOT / "cli", ROOT / "spec", *([args.before] if args.before else [])]:
+            compileall.compile_dir(str(tree), quiet=1)
+        for k, cmd in cmds.items():  # warm the page cache
             _time(cmd, envs[k])
         rows: dict[str, list[float]] = {k: [] for k in cmds}
         for _ in range(args.rounds):
@@ -92,10 +100,11 @@ def main() -> None:
         f"| `python -c \"import safetensors, typer, rich\"` (floor) | {statistics.median(rows['floor']):.3f} | 1 | {statistics.median(CPU['floor']):.3f} | 1 | |",
     ]
     labels = {"version": "`sambar --version`", "inspect": "`sambar inspect BUNDLE`", "inspect-before": f"`sambar inspect BUNDLE`, the tree in {args.before}"}
+    targets = {"version": "≤ 2", "inspect": "≤ 1.5 (issue 28)", "inspect-before": "≤ 1.5 (issue 28)"}
     for k in (k for k in labels if k in rows):
         ratios = [a / b for a, b in zip(rows[k], rows["floor"])]
         cpu = statistics.median(a / b for a, b in zip(CPU[k], CPU["floor"]))
-        lines.append(f"| {labels[k]} | {statistics.median(rows[k]):.3f} | {min(ratios):.2f} / {statistics.median(ratios):.2f} | {statistics.median(CPU[k]):.3f} | {cpu:.2f} | ≤ 2 |")
+        lines.append(f"| {labels[k]} | {statistics.median(rows[k]):.3f} | {min(ratios):.2f} / {statistics.median(ratios):.2f} | {statistics.median(CPU[k]):.3f} | {cpu:.2f} | {targets[k]} |")
     text = "\n".join(lines)
     print(text)
     if args.write_docs:

@@ -10,7 +10,6 @@ import copy
 import datetime as _dt
 import functools
 import hashlib
-import importlib.resources
 import json
 import warnings
 from pathlib import Path
@@ -52,8 +51,14 @@ FIRST = (1, 0)  # the first released format; nothing older exists
 @functools.lru_cache(maxsize=1)
 def schema() -> dict[str, Any]:
     """The manifest JSON Schema shipped in ``spec/`` (package ``sambar_spec``)."""
-    text = importlib.resources.files("sambar_spec").joinpath("manifest.schema.json").read_text()
-    return json.loads(text)
+    import sambar_spec
+
+    beside = Path(sambar_spec.__file__).with_name("manifest.schema.json")
+    if beside.is_file():  # a plain install or checkout: no importlib.resources (and its zipfile) at start-up
+        return json.loads(beside.read_text(encoding="utf-8"))
+    import importlib.resources  # a zipped install
+
+    return json.loads(importlib.resources.files("sambar_spec").joinpath("manifest.schema.json").read_text(encoding="utf-8"))
 
 
 @functools.lru_cache(maxsize=1)
