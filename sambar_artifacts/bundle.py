@@ -47,7 +47,10 @@ if TYPE_CHECKING:  # torch is imported where tensors are made: `sambar inspect` 
     import torch
 
 from .file_check import FileCheck, check_path, each_in_threads
-from .tensor_read import FLOAT_DTYPES, LazyTensors, MemoryTensors, TensorInfo, TensorSet, check_index, files_from_index, os_reason, sha256_file
+from .tensor_read import (
+    F8_NONFINITE_MASK, FLOAT_DTYPES, LazyTensors, MemoryTensors, TensorInfo, TensorSet, check_index, dtype_name_of, files_from_index, os_reason,
+    sha256_file,
+)
 
 ROLES = ("pretrain", "finetune")
 MAX_TASKS = 10**9  # a task count above this is damage, not a ledger (and would overflow the averages' float32)
@@ -159,11 +162,11 @@ def _all_finite(t: torch.Tensor) -> bool:
     """No NaN or Inf in a floating-point tensor: one reduction (NaN propagates through aminmax,
     Inf is an extreme), about 20× faster than ``isfinite().all()``, which writes a bool tensor
     first (a save checks every weight). float8 has neither: checked by its bits, as verify does
-    (e4m3fn: NaN is S.1111.111; e5m2: exponent 11111)."""
+    (``F8_NONFINITE_MASK``)."""
     if t.element_size() == 1:
         import torch
 
-        mask = 0x7F if t.dtype == torch.float8_e4m3fn else 0x7C
+        mask = F8_NONFINITE_MASK[dtype_name_of(t.dtype)]
         return not bool(((t.contiguous().view(torch.uint8) & mask) == mask).any())
     lo, hi = (float(x) for x in t.aminmax())
     return math.isfinite(lo) and math.isfinite(hi)
@@ -810,7 +813,7 @@ class Bundle:
         from .atomic import atomic_dir
         from .hashed_write import PendingHashes
         from .tensor_write import write_sharded
-        
+
         with atomic_dir(path, overwrite=overwrite, what="bundle", replaceable=not_a_bundle) as tmp:
             files: list[dict[str, Any]] = []
             pending = PendingHashes()  # weights and importance hash on threads of their own
@@ -865,7 +868,7 @@ class Bundle:
         rec.pop("digest", None)
         rec["digest"] = evaluation_digest(rec)
         from .atomic import output_lock
-        
+
         with output_lock(self.path, wait=30.0):  # another record takes milliseconds; a training run is refused after 30 s
             data = read_manifest(Path(self.path) / MANIFEST_NAME).data
             if data["content_id"] != self.content_id:
@@ -1012,7 +1015,7 @@ def card_and_manifest_bytes(data: dict[str, Any]) -> tuple[bytes, bytes]:
     """Render the card from ``data``, list it in ``data["files"]`` (in place), and return the
     card's and the manifest's bytes, as a save writes them."""
     from .card import render_card
-    
+
     card = render_card(data).encode("utf-8")
     data["files"] = [f for f in data["files"] if f["path"] != CARD_NAME]
     data["files"].append({"path": CARD_NAME, "size": len(card), "sha256": hashlib.sha256(card).hexdigest(), "role": "card"})
@@ -1023,7 +1026,7 @@ def _write_card_and_manifest(directory: Path, data: dict[str, Any], atomic: bool
     """Render the card, list it in ``files``, then write the manifest last."""
     from .atomic import atomic_write_bytes
     from .tensor_write import write_bytes
-    
+
     write = atomic_write_bytes if atomic else write_bytes
     card, manifest = card_and_manifest_bytes(data)
     write(directory / CARD_NAME, card)

@@ -22,7 +22,7 @@ from typing import Any
 from .bounded import open_regular
 from .constants import SAFETENSORS_MAX_HEADER_BYTES
 from .errors import BundleError
-from .tensor_read import FLOAT_DTYPES, ITEMSIZE, TensorInfo, parse_header
+from .tensor_read import F8_NONFINITE_MASK, FLOAT_DTYPES, ITEMSIZE, TensorInfo, parse_header
 
 CHECK_CHUNK_BYTES = 16 << 20  # bytes per read of check_file: its memory, whatever the file's size
 _preadv = getattr(os, "preadv", None)
@@ -121,7 +121,7 @@ class _ValueCheck:
         if self.kind == "importance":
             self.fn = self._importance if dtype == "F32" else None
         elif dtype in ("F8_E4M3", "F8_E5M2"):
-            self.fn = self._f8(0x7F if dtype == "F8_E4M3" else 0x7C)
+            self.fn = self._f8(F8_NONFINITE_MASK[dtype])
         elif dtype in FLOAT_DTYPES:
             self.fn = self._weights(dtype)
 
@@ -162,7 +162,7 @@ class _ValueCheck:
     def _f8(self, mask: int) -> Callable[[memoryview], None]:
         import numpy as np
 
-        return self._bits(np.uint8, mask, mask)  # e4m3fn: NaN only (S.1111.111); e5m2: exponent 11111
+        return self._bits(np.uint8, mask, mask)
 
     def _bits(self, udt: Any, mask: int, bad_from: int) -> Callable[[memoryview], None]:
         """Bad when ``bits & mask >= bad_from`` for any element (the magnitude's all-ones exponent)."""

@@ -36,6 +36,9 @@ DTYPE_TORCH_NAMES = {
 ITEMSIZE = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1, "F8_E4M3": 1, "F8_E5M2": 1}
 DTYPES = DTYPE_TORCH_NAMES  # the safetensors dtype names accepted (keys)
 FLOAT_DTYPES = frozenset({"F64", "F32", "F16", "BF16", "F8_E4M3", "F8_E5M2"})
+# float8 has no Inf in e4m3fn and NaN only as S.1111.111; e5m2's NaN and Inf have exponent 11111:
+# a value is not finite when ``byte & mask == mask`` (the save's check and verify's alike).
+F8_NONFINITE_MASK = {"F8_E4M3": 0x7F, "F8_E5M2": 0x7C}
 
 
 def torch_dtype(name: str) -> "torch.dtype":
