@@ -77,7 +77,7 @@ COMMANDS = (
     "init", "inspect", "verify", "merge linear", "merge fisher", "merge ties",
     "export", "push", "pull", "pull (resumed after kill)", "verify (resumed pull)",
 )
-QUICK_PARAMS = 1e7  # the largest file (Ω̄, 40 MB) spans several of the client's 10 MB download chunks: the killed pull leaves some
+QUICK_PARAMS = 1e7  # the largest file (Ω̄, 40 MB) is large enough for the killed pull to leave tens of MB of it
 SAMPLE_S = 0.02
 GB = 1e9
 
@@ -457,8 +457,8 @@ def run(params: float, dtype: str, work: Path, log: Callable[[str], None] = prin
         stalled_at: list[float] = []
 
         def half_done(_proc: subprocess.Popen) -> bool:
-            # The client writes the partial file in chunks (10 MB): kill once it holds the bytes the
-            # server sent, or 2 s after the body stopped.
+            # The partial file grows as the body comes: kill once it holds the bytes the server
+            # sent (within 16 MiB), or 2 s after the body stopped.
             if not server.stall_reached.is_set():
                 return False
             stalled_at[:1] = stalled_at[:1] or [time.perf_counter()]

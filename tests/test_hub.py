@@ -434,7 +434,7 @@ def test_a_pull_killed_mid_file_resumes_in_the_next_process(hub, hub_repo_id, tm
     cache = tmp_path / "hf-cache"
     size = (tmp_path / "b" / "model.safetensors").stat().st_size
     half = size // 2  # both tensor files are this large: the first one downloaded is held half way
-    chunk = 10 << 20  # the client writes what it receives in 10 MiB chunks (DOWNLOAD_CHUNK_SIZE)
+    chunk = 10 << 20  # most of the held half: sambar's download writes each read as it comes
     hub.stall_download_after_bytes = half
     hub.stall_release.clear()
     env = {**os.environ, "HF_HUB_CACHE": str(cache), "HF_TOKEN": hub.token, "HF_ENDPOINT": hub.url,
